@@ -1,0 +1,418 @@
+"""Kalman filter (2.4) and the risk-sensitive filter of Theorem 1 (2.14)-(2.15).
+
+Both filters share one step. With R_k the a-priori covariance before y_k is seen,
+
+    Σ_k       = (R_k^-1 + C'D^-1 C)^-1                      posterior covariance
+    x̂_k       = x̂_k|k-1 + Σ_k C'D^-1 (y_k - C x̂_k|k-1)      (2.14), x̂_k|k-1 = A x̂_k-1 + G u_k-1
+    R_k+1     = BB' + A (Σ_k^-1 - θQ)^-1 A'                  (2.15)
+
+where Theorem 1's B and D are read as the covariances BB' and DD'. At θ = 0 this is the
+Kalman filter (Remark 2 of Theorem 1): θ enters the Riccati propagation only, never the gain
+of the filtered estimate. The one-step predictive risk-sensitive estimate x̂_k+1|k (Remark 3,
+Banavar & Speyer) shares the same Riccati sequence but puts θ into its gain:
+
+    x̂^p_k+1|k = A x̂^p_k|k-1 + G u_k + A (Σ_k^-1 - θQ)^-1 C'D^-1 (y_k - C x̂^p_k|k-1).
+
+Conventions: ``x0`` and ``P0`` (KF) or ``R0`` (RS) are the prior mean and covariance of x_0
+before y_0 is seen. Step 0 only updates; step k >= 1 predicts with u_k-1, then updates with y_k.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix, check_symmetric
+
+
+class ExistenceError(ValueError):
+    """R_k^-1 + C'D^-1 C - θQ is not positive definite: the exponential cost is infinite."""
+
+    def __init__(self, k: int, theta: float, min_eig: float, max_theta: Optional[float] = None):
+        self.k = k
+        self.theta = theta
+        self.min_eig = min_eig
+        self.max_theta = max_theta
+        bound = '' if max_theta is None else f'; the largest admissible θ here is {max_theta:.6g}'
+        super().__init__(
+            f'risk-sensitive existence condition violated at step k={k}: '
+            f'R_k^-1 + C\'D^-1C - θQ with θ={theta:.6g} has smallest eigenvalue '
+            f'{min_eig:.6g} <= 0{bound}')
+
+
+def _sym(M: np.ndarray) -> np.ndarray:
+    # Round-off makes Riccati iterates drift from symmetry; drift compounds over long runs.
+    return 0.5 * (M + M.T)
+
+
+def posterior(P_pred: np.ndarray, C: np.ndarray, DDt: np.ndarray):
+    """Gain K, posterior covariance Σ (Joseph form) and innovation covariance S.
+
+    K = R C'(C R C' + DD')^-1 equals (R^-1 + C'D^-1C)^-1 C'D^-1 of (2.14) without inverting R;
+    the Joseph form keeps Σ positive definite where (I - KC)R loses it to round-off.
+    """
+    PCt = P_pred @ C.T
+    S = _sym(C @ PCt + DDt)
+    K = np.linalg.solve(S, PCt.T).T
+    IKC = np.eye(P_pred.shape[0]) - K @ C
+    Sigma = _sym(IKC @ P_pred @ IKC.T + K @ DDt @ K.T)
+    return K, Sigma, S
+
+
+def risk_sensitive_cov(Sigma: np.ndarray, theta: float, Q_chol: np.ndarray, k: int = 0):
+    """(Σ^-1 - θQ)^-1, the covariance that (2.15) propagates; raises :class:`ExistenceError`.
+
+    Woodbury with Q = LL': (Σ^-1 - θLL')^-1 = Σ + θ ΣL (I - θ L'ΣL)^-1 L'Σ, and
+    I - θL'ΣL > 0 exactly when Σ^-1 - θQ > 0 (a congruence), so Σ is never inverted here.
+    """
+    if theta == 0.0:
+        return Sigma
+    SL = Sigma @ Q_chol
+    M = _sym(np.eye(Q_chol.shape[1]) - theta * (Q_chol.T @ SL))
+    try:
+        Lm = np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        Lm = None
+    if Lm is None or np.min(np.diag(Lm)) <= 0.0:
+        raise ExistenceError(k, theta, existence_margin(Sigma, theta, Q_chol @ Q_chol.T),
+                             max_theta_for(Sigma, Q_chol))
+    X = np.linalg.solve(Lm, SL.T)          # Lm^-1 L'Σ
+    return _sym(Sigma + theta * (X.T @ X))
+
+
+def existence_margin(Sigma: np.ndarray, theta: float, Q: np.ndarray) -> float:
+    """Smallest eigenvalue of Σ^-1 - θQ (Theorem 1 needs it > 0)."""
+    info = np.linalg.inv(Sigma)
+    return float(np.min(np.linalg.eigvalsh(_sym(info - theta * Q))))
+
+
+def max_theta_for(Sigma: np.ndarray, Q_chol: np.ndarray) -> float:
+    """The largest θ with Σ^-1 - θQ >= 0 for this Σ: 1 / λ_max(L'ΣL)."""
+    lam = float(np.max(np.linalg.eigvalsh(_sym(Q_chol.T @ Sigma @ Q_chol))))
+    return np.inf if lam <= 0.0 else 1.0 / lam
+
+
+@dataclass(frozen=True)
+class FilterState:
+    """Everything a filter carries between steps; lets the node switch KF <-> RS in place.
+
+    ``x``/``P`` are the posterior x̂_k, covariance (KF: P_k; RS: Σ_k); ``P_prop`` is what the
+    Riccati propagates (KF: P_k; RS: (Σ_k^-1 - θQ)^-1); ``z`` is A x̂^p_k|k-1 + A K^p ν, the
+    predictor before G u_k is added. ``k`` = -1 before the first measurement.
+    """
+
+    k: int
+    x: np.ndarray
+    P: np.ndarray
+    P_prop: np.ndarray
+    z: np.ndarray
+    x_pred: np.ndarray
+    P_pred: np.ndarray
+    innovation: Optional[np.ndarray] = None
+    S: Optional[np.ndarray] = None
+
+
+@dataclass(frozen=True)
+class FilterRun:
+    """Output of a batch run: per step the posterior, the a-priori quantities and innovations."""
+
+    x: np.ndarray            # (T, N) x̂_k
+    P: np.ndarray            # (T, N, N) posterior covariance (KF: P_k; RS: Σ_k)
+    x_pred: np.ndarray       # (T, N) x̂_k|k-1 = A x̂_k-1 + G u_k-1
+    P_pred: np.ndarray       # (T, N, N) a-priori covariance (RS: R_k)
+    innovation: np.ndarray   # (T, P) y_k - C x̂_k|k-1
+    nis: np.ndarray          # (T,) normalised innovation squared ν'S^-1ν
+    prediction: np.ndarray   # (T, N) one-step prediction x̂_k+1|k (input u_k applied)
+
+
+class KalmanFilter:
+    """Conditional-mean filter under an assumed model (2.4); θ = 0 of Theorem 1.
+
+    ``step(y, u)`` incorporates y_k, where ``u`` is u_k-1, the input applied since the previous
+    step; ``step(None, u)`` predicts only (no measurement this step). ``filter(Y, U)`` restarts
+    from the prior and runs the same step over a (T, P) record, U[k] = u_k.
+    """
+
+    theta = 0.0
+
+    def __init__(self, model: LinearGaussianModel, x0=None, P0=None):
+        self._model = model
+        n = model.n_states
+        self._x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float).reshape(n)
+        if not np.all(np.isfinite(self._x0)):
+            raise ModelError(f'x0 has non-finite entries: {self._x0.tolist()}')
+        self._P0 = np.eye(n) if P0 is None else as_matrix(self._prior_name, P0, rows=n, cols=n)
+        check_symmetric(self._prior_name, self._P0, definite=self._prior_definite)
+        self.reset()
+
+    _prior_name = 'P0'
+    _prior_definite = False
+
+    # -- state ---------------------------------------------------------------------------
+    def reset(self, x0=None, P0=None):
+        """Back to the prior (or a new one) as if no measurement had been seen."""
+        if x0 is not None:
+            self._x0 = np.asarray(x0, dtype=float).reshape(self._model.n_states)
+        if P0 is not None:
+            self._P0 = as_matrix(self._prior_name, P0, rows=self._x0.shape[0],
+                                 cols=self._x0.shape[0])
+        self._state = FilterState(k=-1, x=self._x0.copy(), P=self._P0.copy(),
+                                  P_prop=self._P0.copy(), z=self._x0.copy(),
+                                  x_pred=self._x0.copy(), P_pred=self._P0.copy())
+
+    @property
+    def model(self) -> LinearGaussianModel:
+        return self._model
+
+    def set_model(self, model: LinearGaussianModel):
+        """Swap the assumed model and keep the estimate (adaptive filtering feeds Â, Ĉ here)."""
+        if (model.n_states, model.n_outputs) != (self._model.n_states, self._model.n_outputs):
+            raise ModelError(
+                f'new model has N={model.n_states}, P={model.n_outputs}; the filter has '
+                f'N={self._model.n_states}, P={self._model.n_outputs}')
+        self._model = model
+
+    @property
+    def state(self) -> FilterState:
+        return self._state
+
+    @state.setter
+    def state(self, state: FilterState):
+        self._state = state
+
+    @property
+    def k(self) -> int:
+        return self._state.k
+
+    @property
+    def x(self) -> np.ndarray:
+        """x̂_k, the filtered estimate after the latest measurement."""
+        return self._state.x
+
+    @property
+    def P(self) -> np.ndarray:
+        """Posterior covariance (KF: P_k; RS: (R_k^-1 + C'D^-1C)^-1)."""
+        return self._state.P
+
+    @property
+    def innovation(self) -> Optional[np.ndarray]:
+        return self._state.innovation
+
+    @property
+    def nis(self) -> Optional[float]:
+        """Normalised innovation squared ν'S^-1ν of the latest update (χ²_P if consistent)."""
+        s = self._state
+        if s.innovation is None:
+            return None
+        return float(s.innovation @ np.linalg.solve(s.S, s.innovation))
+
+    # -- the step --------------------------------------------------------------------------
+    def _propagation_cov(self, Sigma: np.ndarray, k: int) -> np.ndarray:
+        """The covariance (2.15) carries forward; the KF propagates Σ itself."""
+        return Sigma
+
+    def _predictor(self, x: np.ndarray, xp: np.ndarray, y, P_prop: np.ndarray) -> np.ndarray:
+        """z_k, the next prediction before G u_k; for the KF simply A x̂_k."""
+        return self._model.A @ x
+
+    def step(self, y=None, u=None) -> np.ndarray:
+        """Incorporate y_k (None: predict only) after applying u_k-1; return x̂_k.
+
+        Atomic: if the step raises (bad y, :class:`ExistenceError`) the state is unchanged.
+        """
+        m = self._model
+        s = self._state
+        k = s.k + 1
+        Gu = m.input_term(u)
+        if k == 0:
+            x_pred, P_pred, xp = s.x_pred, s.P_pred, s.z
+        else:
+            x_pred = m.A @ s.x
+            P_pred = _sym(m.A @ s.P_prop @ m.A.T + m.BBt)
+            xp = s.z
+            if Gu is not None:
+                x_pred = x_pred + Gu
+                xp = xp + Gu
+        if y is None:
+            x, Sigma, nu, S = x_pred, P_pred, None, None
+        else:
+            y = np.asarray(y, dtype=float).reshape(-1)
+            if y.shape[0] != m.n_outputs:
+                raise ValueError(f'y has length {y.shape[0]}, the model has P={m.n_outputs}')
+            if not np.all(np.isfinite(y)):
+                raise ValueError(f'y has non-finite entries: {y.tolist()}')
+            K, Sigma, S = posterior(P_pred, m.C, m.DDt)
+            nu = y - m.C @ x_pred
+            x = x_pred + K @ nu
+        P_prop = self._propagation_cov(Sigma, k)
+        z = self._predictor(x, xp, y, P_prop)
+        self._state = FilterState(k=k, x=x, P=Sigma, P_prop=P_prop, z=z,
+                                  x_pred=x_pred, P_pred=P_pred, innovation=nu, S=S)
+        return x
+
+    def prediction(self, u=None) -> np.ndarray:
+        """One-step prediction x̂_k+1|k given u_k (KF: A x̂_k + G u_k)."""
+        Gu = self._model.input_term(u)
+        return self._state.z if Gu is None else self._state.z + Gu
+
+    def prediction_cov(self) -> np.ndarray:
+        """Covariance carried into the next step: A P̃_k A' + BB' (RS: R_k+1 of (2.15))."""
+        m = self._model
+        return _sym(m.A @ self._state.P_prop @ m.A.T + m.BBt)
+
+    # -- batch -----------------------------------------------------------------------------
+    def run(self, Y, U=None) -> FilterRun:
+        """Restart from the prior and run :meth:`step` over Y (T, P); U[k] = u_k or None."""
+        Y = np.asarray(Y, dtype=float)
+        if Y.ndim == 1:
+            Y = Y.reshape(-1, 1)
+        T = Y.shape[0]
+        n, p = self._model.n_states, self._model.n_outputs
+        if Y.shape[1] != p:
+            raise ValueError(f'Y has shape {Y.shape}, the model has P={p} outputs')
+        if U is not None:
+            U = np.asarray(U, dtype=float).reshape(T, -1)
+        self.reset()
+        out = {name: np.empty(shape) for name, shape in (
+            ('x', (T, n)), ('P', (T, n, n)), ('x_pred', (T, n)), ('P_pred', (T, n, n)),
+            ('innovation', (T, p)), ('nis', (T,)), ('prediction', (T, n)))}
+        for k in range(T):
+            self.step(Y[k], None if U is None or k == 0 else U[k - 1])
+            s = self._state
+            out['x'][k], out['P'][k] = s.x, s.P
+            out['x_pred'][k], out['P_pred'][k] = s.x_pred, s.P_pred
+            out['innovation'][k] = s.innovation
+            out['nis'][k] = self.nis
+            out['prediction'][k] = self.prediction(None if U is None else U[k])
+        return FilterRun(**out)
+
+    def filter(self, Y, U=None) -> np.ndarray:
+        """Filtered estimates x̂_0..x̂_T-1 (T, N) of a record Y (T, P), from the prior."""
+        return self.run(Y, U).x
+
+
+class RiskSensitiveFilter(KalmanFilter):
+    """The risk-sensitive filter of Theorem 1: the Kalman step plus the θQ term in (2.15).
+
+    Minimises E[exp(θ Φ_0,k(ω)) | y_0..y_k] (2.9)-(2.12); needs R_k^-1 + C'D^-1C - θQ > 0 at
+    every k, else :class:`ExistenceError`. ``R0`` is the prior covariance R_0 > 0.
+    """
+
+    _prior_name = 'R0'
+    _prior_definite = True
+
+    def __init__(self, model: LinearGaussianModel, theta: float = 0.0, Q=None, x0=None,
+                 R0=None):
+        self._theta, self._Q, self._Q_chol = self._validate_risk(model, theta, Q)
+        super().__init__(model, x0=x0, P0=R0)
+
+    @staticmethod
+    def _validate_risk(model, theta, Q):
+        try:
+            theta = float(theta)
+        except (TypeError, ValueError) as exc:
+            raise ModelError(f'theta must be a number, got {theta!r}') from exc
+        if not np.isfinite(theta) or theta < 0.0:
+            raise ModelError(f'theta must be finite and >= 0, got {theta!r}')
+        n = model.n_states
+        Q = np.eye(n) if Q is None else as_matrix('Q', Q, rows=n, cols=n)
+        check_symmetric('Q', Q, definite=True)
+        return theta, Q, np.linalg.cholesky(Q)
+
+    @property
+    def theta(self) -> float:
+        return self._theta
+
+    @property
+    def Q(self) -> np.ndarray:
+        return self._Q
+
+    @property
+    def R(self) -> np.ndarray:
+        """R_k of (2.15): the a-priori covariance of the latest step."""
+        return self._state.P_pred
+
+    def set_risk(self, theta: Optional[float] = None, Q=None):
+        """Change θ and/or Q from the next step on; raise (and change nothing) if inadmissible.
+
+        Admissible means the condition of Theorem 1 holds for the current Σ_k, so that the
+        next propagation exists; the state is re-propagated with the new θ.
+        """
+        theta = self._theta if theta is None else theta
+        Q = self._Q if Q is None else Q
+        theta, Q, Q_chol = self._validate_risk(self._model, theta, Q)
+        s = self._state
+        if s.k >= 0:
+            P_prop = risk_sensitive_cov(s.P, theta, Q_chol, s.k)
+            self._state = FilterState(**{**s.__dict__, 'P_prop': P_prop})
+        self._theta, self._Q, self._Q_chol = theta, Q, Q_chol
+
+    def _propagation_cov(self, Sigma, k):
+        return risk_sensitive_cov(Sigma, self._theta, self._Q_chol, k)
+
+    def _predictor(self, x, xp, y, P_prop):
+        # Banavar & Speyer's predictor: θ in the gain (Σ^-1 - θQ)^-1 C'D^-1, its own recursion.
+        m = self._model
+        if y is None:
+            return m.A @ xp
+        return m.A @ (xp + P_prop @ m.C.T @ np.linalg.solve(m.DDt, y - m.C @ xp))
+
+    def existence_margin(self) -> float:
+        """Smallest eigenvalue of R_k^-1 + C'D^-1C - θQ at the latest step (> 0 required)."""
+        return existence_margin(self._state.P, self._theta, self._Q)
+
+    def max_theta_now(self) -> float:
+        """The largest θ the current Σ_k admits (the bound for this step only)."""
+        return max_theta_for(self._state.P, self._Q_chol)
+
+    def prediction_margin(self) -> float:
+        """Smallest eigenvalue of R_k+1^-1 - θQ: the predictive estimate's cost is finite only
+        while it is > 0 (a stronger condition than Theorem 1's)."""
+        R_next = self.prediction_cov()
+        return float(np.min(np.linalg.eigvalsh(_sym(np.linalg.inv(R_next) - self._theta
+                                                     * self._Q))))
+
+
+def existence_bound(model: LinearGaussianModel, Q=None, R0=None, max_steps: int = 5000,
+                    rtol: float = 1e-6) -> float:
+    """The largest θ for which Theorem 1's condition holds at every step of (2.15) from R0.
+
+    Bisection on θ: for each trial the Riccati recursion (2.15) is iterated from R0 until it
+    converges (or ``max_steps``); θ is admissible when no step violates the condition. The
+    step-0 bound 1/λ_max(L'Σ_0 L) brackets it from above.
+    """
+    n = model.n_states
+    Q = np.eye(n) if Q is None else as_matrix('Q', Q, rows=n, cols=n)
+    Q_chol = np.linalg.cholesky(Q)
+    R0 = np.eye(n) if R0 is None else as_matrix('R0', R0, rows=n, cols=n)
+    _, Sigma0, _ = posterior(R0, model.C, model.DDt)
+    hi = max_theta_for(Sigma0, Q_chol)
+
+    def admissible(theta: float) -> bool:
+        R = R0
+        for k in range(max_steps):
+            _, Sigma, _ = posterior(R, model.C, model.DDt)
+            try:
+                P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
+            except ExistenceError:
+                return False
+            R_next = _sym(model.A @ P_prop @ model.A.T + model.BBt)
+            if np.max(np.abs(R_next - R)) <= 1e-13 * max(1.0, np.max(np.abs(R))):
+                return True
+            R = R_next
+        return bool(np.all(np.isfinite(R)))
+
+    if not np.isfinite(hi):
+        return hi
+    lo = 0.0
+    if admissible(hi):
+        return hi
+    while hi - lo > rtol * hi:
+        mid = 0.5 * (lo + hi)
+        if admissible(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
