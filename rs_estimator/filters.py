@@ -3,7 +3,8 @@
 Both filters share one step. With R_k the a-priori covariance before y_k is seen,
 
     Σ_k       = (R_k^-1 + C'D^-1 C)^-1                      posterior covariance
-    x̂_k       = x̂_k|k-1 + Σ_k C'D^-1 (y_k - C x̂_k|k-1)      (2.14), x̂_k|k-1 = A x̂_k-1 + G u_k-1
+    x̂_k       = x̂_k|k-1 + Σ_k C'D^-1 (y_k - C x̂_k|k-1)      (2.14)
+    x̂_k|k-1   = A x̂_k-1 + G u_k-1
     R_k+1     = BB' + A (Σ_k^-1 - θQ)^-1 A'                  (2.15)
 
 where Theorem 1's B and D are read as the covariances BB' and DD'. At θ = 0 this is the
@@ -371,8 +372,8 @@ class RiskSensitiveFilter(KalmanFilter):
         """Smallest eigenvalue of R_k+1^-1 - θQ: the predictive estimate's cost is finite only
         while it is > 0 (a stronger condition than Theorem 1's)."""
         R_next = self.prediction_cov()
-        return float(np.min(np.linalg.eigvalsh(_sym(np.linalg.inv(R_next) - self._theta
-                                                     * self._Q))))
+        info = _sym(np.linalg.inv(R_next) - self._theta * self._Q)
+        return float(np.min(np.linalg.eigvalsh(info)))
 
 
 def existence_bound(model: LinearGaussianModel, Q=None, R0=None, max_steps: int = 5000,

@@ -64,4 +64,3 @@ def expected_cost(make_filter: Callable[[], object], model_set: ModelSet, T: int
     se = float(np.sqrt(np.sum((p * stds) ** 2) / max(1, len(seeds))))
     return ExpectedCost(mean=float(p @ means), std_error=se, per_model_mean=means,
                         per_model_std=stds, n_seeds=len(seeds))
-
