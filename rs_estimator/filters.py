@@ -43,10 +43,17 @@ class ExistenceError(ValueError):
             f'{min_eig:.6g} <= 0{bound}')
 
 
+def _T(M: np.ndarray) -> np.ndarray:
+    return np.swapaxes(M, -1, -2)
+
+
 def _sym(M: np.ndarray) -> np.ndarray:
     # Round-off makes Riccati iterates drift from symmetry; drift compounds over long runs.
-    return 0.5 * (M + M.T)
+    return 0.5 * (M + _T(M))
 
+
+# The step functions below take matrices with optional leading batch dimensions, so the one
+# filter object and the batched engine (many runs, models or θ values at once) share them.
 
 def posterior(P_pred: np.ndarray, C: np.ndarray, DDt: np.ndarray):
     """Gain K, posterior covariance Σ (Joseph form) and innovation covariance S.
@@ -54,45 +61,94 @@ def posterior(P_pred: np.ndarray, C: np.ndarray, DDt: np.ndarray):
     K = R C'(C R C' + DD')^-1 equals (R^-1 + C'D^-1C)^-1 C'D^-1 of (2.14) without inverting R;
     the Joseph form keeps Σ positive definite where (I - KC)R loses it to round-off.
     """
-    PCt = P_pred @ C.T
+    PCt = P_pred @ _T(C)
     S = _sym(C @ PCt + DDt)
-    K = np.linalg.solve(S, PCt.T).T
-    IKC = np.eye(P_pred.shape[0]) - K @ C
-    Sigma = _sym(IKC @ P_pred @ IKC.T + K @ DDt @ K.T)
+    K = _T(np.linalg.solve(S, _T(PCt)))
+    IKC = np.eye(P_pred.shape[-1]) - K @ C
+    Sigma = _sym(IKC @ P_pred @ _T(IKC) + K @ DDt @ _T(K))
     return K, Sigma, S
 
 
-def risk_sensitive_cov(Sigma: np.ndarray, theta: float, Q_chol: np.ndarray, k: int = 0):
+def risk_sensitive_cov(Sigma: np.ndarray, theta, Q_chol: np.ndarray, k: int = 0):
     """(Σ^-1 - θQ)^-1, the covariance that (2.15) propagates; raises :class:`ExistenceError`.
 
     Woodbury with Q = LL': (Σ^-1 - θLL')^-1 = Σ + θ ΣL (I - θ L'ΣL)^-1 L'Σ, and
     I - θL'ΣL > 0 exactly when Σ^-1 - θQ > 0 (a congruence), so Σ is never inverted here.
+    θ may be an array over the batch dimensions.
     """
-    if theta == 0.0:
+    th = np.asarray(theta, dtype=float)
+    if not np.any(th):
         return Sigma
+    th = th[..., None, None]
     SL = Sigma @ Q_chol
-    M = _sym(np.eye(Q_chol.shape[1]) - theta * (Q_chol.T @ SL))
+    M = _sym(np.eye(Q_chol.shape[-1]) - th * (_T(Q_chol) @ SL))
     try:
         Lm = np.linalg.cholesky(M)
+        ok = bool(np.all(np.diagonal(Lm, axis1=-2, axis2=-1) > 0.0))
     except np.linalg.LinAlgError:
-        Lm = None
-    if Lm is None or np.min(np.diag(Lm)) <= 0.0:
-        raise ExistenceError(k, theta, existence_margin(Sigma, theta, Q_chol @ Q_chol.T),
-                             max_theta_for(Sigma, Q_chol))
-    X = np.linalg.solve(Lm, SL.T)          # Lm^-1 L'Σ
-    return _sym(Sigma + theta * (X.T @ X))
+        ok = False
+    if not ok:
+        Q = Q_chol @ _T(Q_chol)
+        margins = np.atleast_1d(existence_margin(Sigma, theta, Q))
+        i = int(np.argmin(margins))
+        bounds = np.broadcast_to(max_theta_for(Sigma, Q_chol), margins.shape)
+        thetas = np.broadcast_to(np.asarray(theta, dtype=float), margins.shape)
+        raise ExistenceError(k, float(thetas.flat[i]), float(margins.flat[i]),
+                             float(bounds.flat[i]))
+    X = np.linalg.solve(Lm, _T(SL))          # Lm^-1 L'Σ
+    return _sym(Sigma + th * (_T(X) @ X))
 
 
-def existence_margin(Sigma: np.ndarray, theta: float, Q: np.ndarray) -> float:
-    """Smallest eigenvalue of Σ^-1 - θQ (Theorem 1 needs it > 0)."""
+def existence_margin(Sigma: np.ndarray, theta, Q: np.ndarray):
+    """Smallest eigenvalue of Σ^-1 - θQ (Theorem 1 needs it > 0); an array over batches."""
+    th = np.asarray(theta, dtype=float)[..., None, None]
     info = np.linalg.inv(Sigma)
-    return float(np.min(np.linalg.eigvalsh(_sym(info - theta * Q))))
+    lam = np.min(np.linalg.eigvalsh(_sym(info - th * Q)), axis=-1)
+    return float(lam) if lam.ndim == 0 else lam
 
 
-def max_theta_for(Sigma: np.ndarray, Q_chol: np.ndarray) -> float:
+def max_theta_for(Sigma: np.ndarray, Q_chol: np.ndarray):
     """The largest θ with Σ^-1 - θQ >= 0 for this Σ: 1 / λ_max(L'ΣL)."""
-    lam = float(np.max(np.linalg.eigvalsh(_sym(Q_chol.T @ Sigma @ Q_chol))))
-    return np.inf if lam <= 0.0 else 1.0 / lam
+    lam = np.max(np.linalg.eigvalsh(_sym(_T(Q_chol) @ Sigma @ Q_chol)), axis=-1)
+    with np.errstate(divide='ignore'):
+        bound = np.where(lam > 0.0, 1.0 / np.where(lam > 0.0, lam, 1.0), np.inf)
+    return float(bound) if bound.ndim == 0 else bound
+
+
+def batch_filter(A, BBt, C, DDt, Y, theta=0.0, Q=None, x0=None, P0=None, G=None, U=None):
+    """Filter many records at once with the same step functions as the filter objects.
+
+    Y is (..., T, P); A, BBt, C, DDt (and θ, as (...,)) may carry leading batch dimensions
+    that broadcast against Y's. The Riccati recursion (2.15) does not depend on the data, so
+    it runs over the models' batch shape only: one shared Riccati for a thousand seeds.
+    Returns x̂ (..., T, N). Raises :class:`ExistenceError` if any run violates Theorem 1.
+    """
+    A, BBt, C, DDt = (np.asarray(M, dtype=float) for M in (A, BBt, C, DDt))
+    Y = np.asarray(Y, dtype=float)
+    n = A.shape[-1]
+    T = Y.shape[-2]
+    Q_chol = np.eye(n) if Q is None else np.linalg.cholesky(np.asarray(Q, dtype=float))
+    x = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float)
+    P = np.eye(n) if P0 is None else np.asarray(P0, dtype=float)
+    if U is not None:
+        U = np.asarray(U, dtype=float)
+        G = np.asarray(G, dtype=float)
+    batch = np.broadcast_shapes(Y.shape[:-2], A.shape[:-2], C.shape[:-2],
+                                np.shape(theta), x.shape[:-1])
+    out = np.empty(batch + (T, n))
+    P_pred, x_pred, P_prop = P, x, P
+    for k in range(T):
+        if k > 0:
+            x_pred = (A @ x[..., None])[..., 0]
+            if U is not None:
+                x_pred = x_pred + (G @ U[..., k - 1, :, None])[..., 0]
+            P_pred = _sym(A @ P_prop @ _T(A) + BBt)
+        K, Sigma, _ = posterior(P_pred, C, DDt)
+        nu = Y[..., k, :] - (C @ x_pred[..., None])[..., 0]
+        x = x_pred + (K @ nu[..., None])[..., 0]
+        P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
+        out[..., k, :] = x
+    return out
 
 
 @dataclass(frozen=True)
