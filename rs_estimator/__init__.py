@@ -5,7 +5,8 @@ The core modules are pure numpy and import no ROS module; the ROS layers live in
 """
 
 from rs_estimator.filters import (ExistenceError, FilterRun, FilterState, KalmanFilter,
-                                  RiskSensitiveFilter, existence_bound)
+                                  RiskSensitiveFilter, existence_bound,
+                                  is_admissible)
 from rs_estimator.metrics import expected_cost, measured_cost, output_error
 from rs_estimator.model import LinearGaussianModel, ModelError, ModelSet
 from rs_estimator.plant import PlantSimulator, Schedule, Simulation, simulate
@@ -15,6 +16,6 @@ __version__ = '0.1.0'
 __all__ = [
     'ExistenceError', 'FilterRun', 'FilterState', 'KalmanFilter', 'LinearGaussianModel',
     'ModelError', 'ModelSet', 'PlantSimulator', 'RiskSensitiveFilter', 'Schedule',
-    'Simulation', 'existence_bound', 'expected_cost', 'measured_cost', 'output_error',
-    'simulate',
+    'Simulation', 'existence_bound', 'expected_cost', 'is_admissible', 'measured_cost',
+    'output_error', 'simulate',
 ]

@@ -432,13 +432,16 @@ class RiskSensitiveFilter(KalmanFilter):
         return float(np.min(np.linalg.eigvalsh(info)))
 
 
-def existence_bound(model: LinearGaussianModel, Q=None, R0=None, max_steps: int = 5000,
-                    rtol: float = 1e-6) -> float:
+def existence_bound(model: LinearGaussianModel, Q=None, R0=None, max_steps: int = 20000,
+                    grid: int = 32, rounds: int = 4) -> float:
     """The largest θ for which Theorem 1's condition holds at every step of (2.15) from R0.
 
-    Bisection on θ: for each trial the Riccati recursion (2.15) is iterated from R0 until it
-    converges (or ``max_steps``); θ is admissible when no step violates the condition. The
-    step-0 bound 1/λ_max(L'Σ_0 L) brackets it from above.
+    The step-0 bound 1/λ_max(L'Σ_0 L) brackets it from above. Admissibility is monotone in θ
+    (R_k grows with θ), so a grid of θ values is tested at once — the Riccati recursion runs
+    stacked over the grid until every trial has converged or failed (or ``max_steps``) — and
+    the bracket is refined ``rounds`` times: resolution bound / grid**rounds.
+    A model whose Riccati recursion has not converged after ``max_steps`` is judged on that
+    horizon only; the running filter still checks every step.
     """
     n = model.n_states
     Q = np.eye(n) if Q is None else as_matrix('Q', Q, rows=n, cols=n)
@@ -446,30 +449,48 @@ def existence_bound(model: LinearGaussianModel, Q=None, R0=None, max_steps: int 
     R0 = np.eye(n) if R0 is None else as_matrix('R0', R0, rows=n, cols=n)
     _, Sigma0, _ = posterior(R0, model.C, model.DDt)
     hi = max_theta_for(Sigma0, Q_chol)
-
-    def admissible(theta: float) -> bool:
-        R = R0
-        for k in range(max_steps):
-            _, Sigma, _ = posterior(R, model.C, model.DDt)
-            try:
-                P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
-            except ExistenceError:
-                return False
-            R_next = _sym(model.A @ P_prop @ model.A.T + model.BBt)
-            if np.max(np.abs(R_next - R)) <= 1e-13 * max(1.0, np.max(np.abs(R))):
-                return True
-            R = R_next
-        return bool(np.all(np.isfinite(R)))
-
     if not np.isfinite(hi):
         return hi
     lo = 0.0
-    if admissible(hi):
-        return hi
-    while hi - lo > rtol * hi:
-        mid = 0.5 * (lo + hi)
-        if admissible(mid):
-            lo = mid
-        else:
-            hi = mid
-    return lo
+    for _ in range(rounds):
+        thetas = np.linspace(lo, hi, grid + 1)[1:]
+        ok = _admissible(model, thetas, Q_chol, R0, max_steps)
+        if ok.all():
+            return float(hi) if hi == thetas[-1] and lo == 0.0 else float(thetas[-1])
+        first_bad = int(np.argmin(ok))
+        lo, hi = (lo if first_bad == 0 else thetas[first_bad - 1]), thetas[first_bad]
+    return float(lo)
+
+
+def is_admissible(model: LinearGaussianModel, theta: float, Q=None, R0=None,
+                  max_steps: int = 20000) -> bool:
+    """Whether θ keeps Theorem 1's condition along (2.15) from R0 (one trial; cheaper than
+    :func:`existence_bound`, which callers need only for the reason of a rejection)."""
+    n = model.n_states
+    Q = np.eye(n) if Q is None else as_matrix('Q', Q, rows=n, cols=n)
+    R0 = np.eye(n) if R0 is None else as_matrix('R0', R0, rows=n, cols=n)
+    return bool(_admissible(model, [float(theta)], np.linalg.cholesky(Q), R0, max_steps)[0])
+
+
+def _admissible(model, thetas, Q_chol, R0, max_steps):
+    """For each θ of ``thetas``, whether (2.15) from R0 keeps Theorem 1's condition."""
+    thetas = np.asarray(thetas, dtype=float)
+    alive = np.ones(thetas.shape, dtype=bool)
+    done = np.zeros(thetas.shape, dtype=bool)
+    R = np.broadcast_to(R0, thetas.shape + R0.shape)
+    eye = np.eye(Q_chol.shape[-1])
+    for _ in range(max_steps):
+        _, Sigma, _ = posterior(R, model.C, model.DDt)
+        SL = Sigma @ Q_chol
+        M = _sym(eye - thetas[:, None, None] * (_T(Q_chol) @ SL))
+        fail = np.min(np.linalg.eigvalsh(M), axis=-1) <= 0.0
+        alive &= ~fail
+        th = np.where(alive, thetas, 0.0)     # failed trials continue harmlessly at θ = 0
+        P_prop = risk_sensitive_cov(Sigma, th, Q_chol)
+        R_next = _sym(model.A @ P_prop @ model.A.T + model.BBt)
+        scale = np.maximum(1.0, np.max(np.abs(R), axis=(-2, -1)))
+        done |= np.max(np.abs(R_next - R), axis=(-2, -1)) <= 1e-11 * scale
+        if np.all(done | ~alive):
+            break
+        R = R_next
+    return alive & np.all(np.isfinite(R), axis=(-2, -1))
