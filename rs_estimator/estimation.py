@@ -1,0 +1,839 @@
+"""Parameter estimation from filtered states: ELS (3.2), the adaptive estimator (3.3)-(3.6),
+and the multi-pass (missing-data) estimator of Example 2.
+
+All estimators regress on state *estimates* from a filter run with an assumed model: the
+Kalman filter gives the adaptive estimator of (3.3)-(3.5), the risk-sensitive filter gives
+the risk-sensitive adaptive estimator (3.6). The estimators only see the estimates, so the
+driver is whatever filter feeds them.
+
+Statistics (one step, ``x_prev`` = x̂_k-1, ``x`` = x̂_k, ``y`` = y_k)::
+
+    A:  Ĵ_k = λ Ĵ_k-1 + E[x_k x_k-1'],  Ô^A_k = λ Ô^A_k-1 + E[x_k-1 x_k-1'], Â_k = Ĵ_k Ô^A_k^-1
+    C:  T̂_k = λ T̂_k-1 + y_k E[x_k]',   Ô^C_k = λ Ô^C_k-1 + E[x_k x_k'],     Ĉ_k = T̂_k Ô^C_k^-1
+
+(3.5) writes one O for both regressions; here the A regression uses the states x_0..x_k-1 it
+regresses on and the C regression uses x_0..x_k, so that with the true states both are
+exactly least squares. The two Gram matrices differ by one term and have the same limit.
+
+The expectations E[.] come in two forms, side by side:
+
+``statistics='plugin'`` (the paper, Remark 3 of Example 2)
+    E[x_k x_k-1'] ≈ x̂_k x̂_k-1',  E[x x'] ≈ x̂ x̂'. For the Kalman filter with the true model
+    Â is consistent (x̂_k - A x̂_k-1 = K ν_k is orthogonal to x̂_k-1), but Ĉ is biased:
+    E[y_k x̂_k'] = C E[x̂ x̂'] + DD'K', because x̂_k has already seen v_k.
+``statistics='covariance'``
+    The one-step conditional moments given y_0..k, exact for the Kalman filter:
+    E[x_k x_k'|y_0..k] = x̂_k x̂_k' + P_k, and for the cross term of J the one-step smoother
+    x̂_k-1|k = x̂_k-1 + L_k (x̂_k - x̂_k|k-1), L_k = P̃_k-1 A' R_k^-1, with
+    E[x_k x_k-1'|y_0..k] = x̂_k x̂_k-1|k' + P_k L_k'  (P_k L_k' = (I - K_k C) A P_k-1, the
+    lag-one filtered cross covariance). Each term then has the expectation of the true-state
+    term, so with the true model both Â and Ĉ are consistent. For the risk-sensitive filter
+    (no conditional-mean meaning, Remark 1 of Section 2.2) the same formulas are applied with
+    its Σ_k and propagated covariance P̃ = (Σ^-1 - θQ)^-1: a heuristic, not a theorem.
+
+Feedback (adaptive filtering, :class:`AdaptiveFilter`): the estimates can be substituted into
+the filter's model after each step. That lets the filter follow the plant (damage) but closes
+a loop the paper does not analyse: a biased Ĉ or an early noisy Â feeds into x̂ and from there
+into the next estimate, which can bias or destabilise both. The feedback is therefore off by
+default, waits for the warm-up, and for the risk-sensitive filter is skipped (with a reason)
+whenever the substituted model would violate Theorem 1's existence condition at the next step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Optional, Sequence
+
+import numpy as np
+
+from rs_estimator.filters import (
+    ExistenceError, FilterState, KalmanFilter, RiskSensitiveFilter, _sym, _T, batch_filter,
+    posterior, risk_sensitive_cov)
+from rs_estimator.model import LinearGaussianModel, ModelError
+
+STATISTICS = ('plugin', 'covariance')
+PARAMETERS = ('A', 'C', 'both')
+
+
+# -- small validated helpers ----------------------------------------------------------------
+
+def _vector(name: str, value, n: int, where: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float).reshape(-1)
+    if arr.shape[0] != n:
+        raise ValueError(f'{where}: {name} has length {arr.shape[0]}, expected {n}')
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f'{where}: {name} has non-finite entries {arr.tolist()}; '
+                         f'NaN/inf data would make every later estimate NaN')
+    return arr
+
+
+def _square(name: str, value, n: int, where: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0 and n == 1:
+        arr = arr.reshape(1, 1)
+    if arr.shape != (n, n):
+        raise ValueError(f'{where}: {name} has shape {arr.shape}, expected {(n, n)}')
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f'{where}: {name} has non-finite entries {arr.tolist()}')
+    return arr
+
+
+def _check_forgetting(forgetting) -> float:
+    lam = float(forgetting)
+    if not (0.0 < lam <= 1.0):
+        raise ValueError(f'forgetting must be in (0, 1], got {forgetting!r}')
+    return lam
+
+
+def _solve_right(M: np.ndarray, Og: np.ndarray, max_condition: float):
+    """M Og^-1 with a conditioning guard; returns (estimate or None, reason)."""
+    if not np.all(np.isfinite(Og)):
+        return None, 'Ô has non-finite entries'
+    cond = float(np.linalg.cond(Og))
+    if not np.isfinite(cond) or cond > max_condition:
+        return None, (f'Ô is singular or ill-conditioned (cond {cond:.3g} > max_condition '
+                      f'{max_condition:.3g}); estimate not updated')
+    est = np.linalg.solve(Og.T, M.T).T
+    if not np.all(np.isfinite(est)):
+        return None, 'estimate would be non-finite; not updated'
+    return est, ''
+
+
+def uniform_theta_bound(model: LinearGaussianModel, Q=None) -> float:
+    """The largest θ with C'D^-1C - θQ >= 0: existence (Theorem 1) then holds at every step
+    for *any* A and R_k > 0, since R_k^-1 > 0. This is the bound that survives feedback of Â.
+
+    It is 0 when C'D^-1C is singular (fewer outputs than states); then only the
+    step-dependent bound (:func:`rs_estimator.filters.existence_bound`) is available.
+    """
+    n = model.n_states
+    Q = np.eye(n) if Q is None else np.asarray(Q, dtype=float).reshape(n, n)
+    L = np.linalg.cholesky(Q)
+    info = model.C.T @ np.linalg.solve(model.DDt, model.C)
+    Linv = np.linalg.inv(L)
+    lam = np.linalg.eigvalsh(_sym(Linv @ info @ Linv.T))
+    return float(max(0.0, lam[0]))
+
+
+# -- extended least squares (3.2) -------------------------------------------------------------
+
+class ExtendedLeastSquares:
+    """Recursive least squares for C with filtered states in place of x_k: ELS (3.2).
+
+    (3.2) in the paper's normalisation is Ĉ_k+1 = Ĉ_k + (1/k)(y_k - Ĉ_k x̂_k) x̂_k' P_k with
+    P_k^-1 = (k-1)/k P_k-1^-1 + (1/k) x̂_k x̂_k' (the paper drops the regressor x̂_k from the
+    gain in the scalar case). Here the unnormalised, equivalent form is used, with an
+    exponential forgetting factor λ: P_k = (λ P_k-1^-1 + x̂ x̂')^-1 by Sherman-Morrison, O(N²)
+    per step. Until Σ x̂ x̂' is invertible the sums are kept and Ĉ stays at ``C0``; at the first
+    invertible step P and Ĉ are initialised exactly, so with λ = 1 Ĉ_k equals the least-squares
+    fit of y_0..k on x̂_0..k (no prior regularisation).
+    """
+
+    def __init__(self, n_states: int, n_outputs: int = 1, C0=None, forgetting: float = 1.0,
+                 max_condition: float = 1e10):
+        self.n_states = int(n_states)
+        self.n_outputs = int(n_outputs)
+        self.forgetting = _check_forgetting(forgetting)
+        self.max_condition = float(max_condition)
+        C0 = np.zeros((n_outputs, n_states)) if C0 is None else np.asarray(C0, dtype=float)
+        self._C0 = C0.reshape(self.n_outputs, self.n_states).copy()
+        self.reset()
+
+    def reset(self):
+        self._C = self._C0.copy()
+        self._O = np.zeros((self.n_states, self.n_states))
+        self._T = np.zeros((self.n_outputs, self.n_states))
+        self._P = None
+        self._k = 0
+        self.last_reason = 'no data yet'
+
+    @property
+    def C_hat(self) -> np.ndarray:
+        return self._C.copy()
+
+    @property
+    def k(self) -> int:
+        return self._k
+
+    @property
+    def ready(self) -> bool:
+        return self._P is not None
+
+    def update(self, x, y) -> np.ndarray:
+        """Incorporate one (x̂_k, y_k) pair; return Ĉ_k. Raises ValueError on NaN/shape."""
+        where = 'ExtendedLeastSquares.update'
+        x = _vector('x', x, self.n_states, where)
+        y = _vector('y', y, self.n_outputs, where)
+        lam = self.forgetting
+        self._k += 1
+        if self._P is None:
+            self._O = lam * self._O + np.outer(x, x)
+            self._T = lam * self._T + np.outer(y, x)
+            C, reason = _solve_right(self._T, self._O, self.max_condition)
+            if C is None:
+                self.last_reason = reason
+                return self.C_hat
+            self._P = np.linalg.inv(self._O)
+            self._C = C
+        else:
+            P = self._P / lam
+            Px = P @ x
+            g = Px / (1.0 + x @ Px)
+            self._C = self._C + np.outer(y - self._C @ x, g)
+            self._P = _sym(P - np.outer(g, Px))
+        self.last_reason = ''
+        return self.C_hat
+
+
+# -- the online adaptive estimator (3.3)-(3.6) ----------------------------------------------
+
+class AdaptiveEstimator:
+    """Online Â_k = Ĵ_k Ô_k^-1, Ĉ_k = T̂_k Ô_k^-1 (3.3)-(3.5); risk-sensitive (3.6) when fed by
+    the risk-sensitive filter. B and D are known (taken from ``model``).
+
+    Parameters
+    ----------
+    model : the assumed model; gives N, P, B, D, and the default initial guesses Â_0 = A,
+        Ĉ_0 = C (override with ``A0``/``C0``).
+    estimate : 'A', 'C' or 'both'.
+    statistics : 'plugin' (x̂x̂', the paper) or 'covariance' (one-step conditional moments);
+        see the module docstring for what each does and its bias.
+    forgetting : λ in (0, 1]; the statistics are discounted by λ per step, an effective
+        memory of about 1/(1 - λ) steps, so the estimate can track a changing plant.
+    warmup : no estimate is formed before this many (x̂_k-1, x̂_k) pairs (for C: states).
+    max_condition : Ô with a larger condition number is treated as singular: the estimate is
+        not updated and :attr:`last_reason` says why.
+
+    Memory is O(N²): the four accumulators, never the history.
+    """
+
+    def __init__(self, model: LinearGaussianModel, estimate: str = 'A',
+                 statistics: str = 'plugin', forgetting: float = 1.0, warmup: int = 10,
+                 max_condition: float = 1e8, A0=None, C0=None):
+        if estimate not in PARAMETERS:
+            raise ValueError(f'estimate must be one of {PARAMETERS}, got {estimate!r}')
+        if statistics not in STATISTICS:
+            raise ValueError(f'statistics must be one of {STATISTICS}, got {statistics!r}')
+        if int(warmup) != warmup or warmup < 1:
+            raise ValueError(f'warmup must be a positive integer, got {warmup!r}')
+        if not (float(max_condition) > 1.0):
+            raise ValueError(f'max_condition must be > 1, got {max_condition!r}')
+        self.model = model
+        self.estimate = estimate
+        self.statistics = statistics
+        self.forgetting = _check_forgetting(forgetting)
+        self.warmup = int(warmup)
+        self.max_condition = float(max_condition)
+        n, p = model.n_states, model.n_outputs
+        self._A0 = model.A.copy() if A0 is None else _square('A0', A0, n, 'AdaptiveEstimator')
+        C0 = model.C if C0 is None else np.asarray(C0, dtype=float).reshape(p, n)
+        if not np.all(np.isfinite(C0)):
+            raise ValueError(f'AdaptiveEstimator: C0 has non-finite entries {C0.tolist()}')
+        self._C0 = np.array(C0, dtype=float)
+        self.reset()
+
+    @property
+    def estimates_A(self) -> bool:
+        return self.estimate in ('A', 'both')
+
+    @property
+    def estimates_C(self) -> bool:
+        return self.estimate in ('C', 'both')
+
+    def reset(self):
+        """Forget all data: estimates back to Â_0, Ĉ_0."""
+        n, p = self.model.n_states, self.model.n_outputs
+        self._A = self._A0.copy()
+        self._C = self._C0.copy()
+        self._J = np.zeros((n, n))
+        self._OA = np.zeros((n, n))
+        self._T = np.zeros((p, n))
+        self._OC = np.zeros((n, n))
+        self._pairs = 0
+        self._states = 0
+        self._k = 0
+        self._A_ready = not self.estimates_A
+        self._C_ready = not self.estimates_C
+        self.last_reason = 'no data yet'
+
+    # read-only views
+    @property
+    def A_hat(self) -> np.ndarray:
+        return self._A.copy()
+
+    @property
+    def C_hat(self) -> np.ndarray:
+        return self._C.copy()
+
+    @property
+    def k(self) -> int:
+        """Number of :meth:`update` calls (measurements) since the last reset."""
+        return self._k
+
+    @property
+    def ready(self) -> bool:
+        """True once every estimated parameter has been formed from data at least once."""
+        return self._A_ready and self._C_ready
+
+    @property
+    def statistics_arrays(self) -> dict:
+        """Copies of Ĵ, Ô^A, T̂, Ô^C (for inspection and tests)."""
+        return {'J': self._J.copy(), 'O_A': self._OA.copy(), 'T': self._T.copy(),
+                'O_C': self._OC.copy()}
+
+    def update(self, x_prev, x, y, P_prev=None, P=None, *, x_pred=None, smoother_gain=None,
+               A_filter=None) -> np.ndarray:
+        """Incorporate one filter step and return Â_k (Ĉ_k is :attr:`C_hat`).
+
+        Arguments, all for the step that has just incorporated y_k:
+
+        x_prev : x̂_k-1, the filtered estimate before this step (N,), or None at the first
+            measurement (k = 0) or after a gap: then only the C statistics are updated.
+        x : x̂_k, the filtered estimate after y_k (N,).
+        y : y_k (P,).
+        P_prev, P : the filter's posterior covariances of x̂_k-1 and x̂_k (KF: P; RS: Σ).
+            Needed only with ``statistics='covariance'`` (P for C, both for A).
+        x_pred, smoother_gain : x̂_k|k-1 and L_k = P̃_k-1 A' R_k^-1 for the exact cross term of
+            Ĵ in 'covariance' mode (:func:`filter_step_terms` computes them from a filter). If
+            omitted they are computed from ``A_filter`` (default: ``model.A``), ``P_prev``
+            and the known BB': x̂_k|k-1 = A x̂_k-1, R_k = A P_k-1 A' + BB', which is exact for
+            a Kalman filter without input that runs with that A.
+
+        Never returns NaN: non-finite or mis-shaped input raises ValueError (nothing is
+        accumulated); a singular or ill-conditioned Ô, or the warm-up, leaves the estimate
+        unchanged with the reason in :attr:`last_reason` ('' after a successful update).
+        """
+        where = 'AdaptiveEstimator.update'
+        m = self.model
+        n, p = m.n_states, m.n_outputs
+        cov = self.statistics == 'covariance'
+        x = _vector('x', x, n, where)
+        y = _vector('y', y, p, where)
+        xp = None if x_prev is None else _vector('x_prev', x_prev, n, where)
+        need_pair = xp is not None and self.estimates_A
+        if cov:
+            if P is None or (need_pair and P_prev is None):
+                raise ValueError(f"{where}: statistics='covariance' needs P (and P_prev "
+                                 f'when x_prev is given)')
+            P = _square('P', P, n, where)
+            if need_pair:
+                P_prev = _square('P_prev', P_prev, n, where)
+                if smoother_gain is None or x_pred is None:
+                    Af = m.A if A_filter is None else _square('A_filter', A_filter, n, where)
+                    if x_pred is None:
+                        x_pred = Af @ xp
+                    if smoother_gain is None:
+                        R = _sym(Af @ P_prev @ Af.T + m.BBt)
+                        smoother_gain = np.linalg.solve(R, Af @ P_prev).T
+                x_pred = _vector('x_pred', x_pred, n, where)
+                smoother_gain = _square('smoother_gain', smoother_gain, n, where)
+        lam = self.forgetting
+        # Accumulate (everything validated above, so an update is all-or-nothing).
+        self._k += 1
+        if self.estimates_C:
+            self._T = lam * self._T + np.outer(y, x)
+            self._OC = lam * self._OC + np.outer(x, x) + (P if cov else 0.0)
+            self._states += 1
+        if need_pair:
+            if cov:
+                x_smooth = xp + smoother_gain @ (x - x_pred)
+                self._J = lam * self._J + np.outer(x, x_smooth) + P @ smoother_gain.T
+                self._OA = lam * self._OA + np.outer(xp, xp) + P_prev
+            else:
+                self._J = lam * self._J + np.outer(x, xp)
+                self._OA = lam * self._OA + np.outer(xp, xp)
+            self._pairs += 1
+        reasons = []
+        if self.estimates_A:
+            if self._pairs < self.warmup:
+                reasons.append(f'warm-up: {self._pairs} of {self.warmup} state pairs')
+            elif need_pair:
+                A, reason = _solve_right(self._J, self._OA, self.max_condition)
+                if A is None:
+                    reasons.append('A: ' + reason)
+                else:
+                    self._A, self._A_ready = A, True
+        if self.estimates_C:
+            if self._states < self.warmup:
+                reasons.append(f'warm-up: {self._states} of {self.warmup} states')
+            else:
+                C, reason = _solve_right(self._T, self._OC, self.max_condition)
+                if C is None:
+                    reasons.append('C: ' + reason)
+                else:
+                    self._C, self._C_ready = C, True
+        self.last_reason = '; '.join(dict.fromkeys(reasons))
+        return self.A_hat
+
+    def model_with_estimates(self, model: Optional[LinearGaussianModel] = None
+                             ) -> LinearGaussianModel:
+        """``model`` (default: the assumed model) with Â and/or Ĉ substituted, validated.
+
+        Only the estimated parameters are replaced; B, D (and G) stay. Raises ModelError if an
+        estimate is not usable as a model matrix.
+        """
+        model = self.model if model is None else model
+        changes = {}
+        if self.estimates_A:
+            changes['A'] = self._A
+        if self.estimates_C:
+            changes['C'] = self._C
+        return model.replace(**changes)
+
+
+def filter_step_terms(prev: FilterState, state: FilterState, A: np.ndarray):
+    """x̂_k|k-1 and the one-step smoother gain L_k = P̃_k-1 A' R_k^-1 of a filter step that
+    went from ``prev`` to ``state`` with transition matrix ``A`` (for 'covariance' stats)."""
+    L = np.linalg.solve(state.P_pred, A @ prev.P_prop).T
+    return state.x_pred, L
+
+
+def existence_after_feedback(theta: float, Q, P_prop, model: LinearGaussianModel) -> float:
+    """Smallest eigenvalue of R_k+1^-1 + C'D^-1C - θQ if ``model`` replaced the filter's
+    model now (P_prop: the filter's propagated covariance): Theorem 1 needs it > 0."""
+    R_next = _sym(model.A @ P_prop @ model.A.T + model.BBt)
+    info = np.linalg.inv(R_next) + model.C.T @ np.linalg.solve(model.DDt, model.C)
+    return float(np.min(np.linalg.eigvalsh(_sym(info - theta * np.asarray(Q)))))
+
+
+def feedback_existence_problem(theta: float, Q, P_prop, new: LinearGaussianModel,
+                               initial: LinearGaussianModel) -> str:
+    """Why substituting ``new`` into a risk-sensitive filter is refused ('' if it is not).
+
+    Two conditions: Theorem 1 must hold at the next step with the new model; and if the
+    initial model satisfied the A-independent bound θQ <= C'D^-1C (:func:`uniform_theta_bound`,
+    existence at every step whatever Â does), the new model must keep satisfying it — this
+    matters when Ĉ is fed back, since a smaller Ĉ lowers the bound.
+    """
+    margin = existence_after_feedback(theta, Q, P_prop, new)
+    if not margin > 0.0:
+        return (f'the estimated model would violate the existence condition at the next step '
+                f'(margin {margin:.3g})')
+    if theta > uniform_theta_bound(new, Q) and theta <= uniform_theta_bound(initial, Q):
+        return (f'the estimated model loses the A-independent existence bound: θ={theta:.6g} '
+                f'> {uniform_theta_bound(new, Q):.6g}')
+    return ''
+
+
+@dataclass(frozen=True)
+class AdaptiveRun:
+    """A batch run of :class:`AdaptiveFilter`: per step the filtered state and estimates."""
+
+    x: np.ndarray          # (T, N) x̂_k
+    A_hat: np.ndarray      # (T, N, N) Â_k after step k
+    C_hat: np.ndarray      # (T, P, N)
+    ready: np.ndarray      # (T,) bool
+    fed_back: np.ndarray   # (T,) bool: the estimates went into the filter after step k
+    reasons: List[str]     # last_reason per step ('' when the update succeeded)
+
+
+class AdaptiveFilter:
+    """A filter (KF or RS) driving an :class:`AdaptiveEstimator`, optionally fed back.
+
+    ``step(y, u)`` runs the filter step (y_k after u_k-1), hands (x̂_k-1, x̂_k, y_k) and the
+    covariances to the estimator, and, with ``feedback=True`` and a ready estimator,
+    substitutes Â_k/Ĉ_k into the filter's model for the next step (adaptive filtering). For a
+    risk-sensitive filter the substitution is skipped, with a reason, if it would violate
+    Theorem 1 at the next step; the filter keeps its previous model.
+    """
+
+    def __init__(self, filt: KalmanFilter, estimator: AdaptiveEstimator,
+                 feedback: bool = False):
+        self.filter = filt
+        self.estimator = estimator
+        self.feedback = bool(feedback)
+        self._model0 = filt.model
+        self.last_reason = ''
+        self.fed_back = False
+        self._gap = False
+
+    def reset(self):
+        """Filter back to its prior and initial model, estimator back to Â_0, Ĉ_0."""
+        self.filter.set_model(self._model0)
+        self.filter.reset()
+        self.estimator.reset()
+        self.last_reason = ''
+        self.fed_back = False
+        self._gap = False
+
+    def step(self, y, u=None) -> np.ndarray:
+        f, est = self.filter, self.estimator
+        prev = f.state
+        try:
+            x = f.step(y, u)
+            reverted = ''
+        except ExistenceError as exc:
+            if f.model is self._model0:
+                raise
+            # A fed-back model passed the check at its step but R_k has grown since; the
+            # initial model is the one the user vouched for (the step is atomic, so retry).
+            f.set_model(self._model0)
+            x = f.step(y, u)
+            reverted = f'existence lost with the fed-back model ({exc}); reverted to the ' \
+                'initial model; '
+        A_used = f.model.A          # the A this step predicted with
+        self.fed_back = False
+        if y is None:
+            # A prediction-only step carries no information for the regressions.
+            self.last_reason = reverted + 'no measurement: estimator not updated'
+            self._gap = True
+            return x
+        s = f.state
+        pair = prev.k >= 0 and not self._gap
+        self._gap = False
+        kwargs = {}
+        if pair and est.statistics == 'covariance':
+            kwargs['x_pred'], kwargs['smoother_gain'] = filter_step_terms(prev, s, A_used)
+        est.update(prev.x if pair else None, x, y, P_prev=prev.P if pair else None, P=s.P,
+                   **kwargs)
+        self.last_reason = reverted + est.last_reason
+        if self.feedback and est.ready:
+            try:
+                new = est.model_with_estimates(f.model)
+            except ModelError as exc:
+                self.last_reason = f'{reverted}feedback skipped: {exc}'
+                return x
+            if isinstance(f, RiskSensitiveFilter):
+                why = feedback_existence_problem(f.theta, f.Q, f.state.P_prop, new,
+                                                 self._model0)
+                if why:
+                    self.last_reason = f'{reverted}feedback skipped: {why}'
+                    return x
+            f.set_model(new)
+            self.fed_back = True
+        return x
+
+    def run(self, Y, U=None) -> AdaptiveRun:
+        """Reset, then :meth:`step` over Y (T, P); U[k] = u_k (applied before y_k+1)."""
+        Y = np.asarray(Y, dtype=float)
+        if Y.ndim == 1:
+            Y = Y.reshape(-1, 1)
+        T = Y.shape[0]
+        n, p = self.filter.model.n_states, self.filter.model.n_outputs
+        self.reset()
+        X = np.empty((T, n))
+        A = np.empty((T, n, n))
+        C = np.empty((T, p, n))
+        ready = np.empty(T, dtype=bool)
+        fed = np.empty(T, dtype=bool)
+        reasons = []
+        for k in range(T):
+            X[k] = self.step(Y[k], None if U is None or k == 0 else U[k - 1])
+            A[k], C[k] = self.estimator.A_hat, self.estimator.C_hat
+            ready[k], fed[k] = self.estimator.ready, self.fed_back
+            reasons.append(self.last_reason)
+        return AdaptiveRun(x=X, A_hat=A, C_hat=C, ready=ready, fed_back=fed, reasons=reasons)
+
+
+def make_filter(model: LinearGaussianModel, theta: float = 0.0, Q=None, x0=None, P0=None):
+    """A KalmanFilter for θ = 0, else a RiskSensitiveFilter (P0 is then R_0)."""
+    if theta == 0.0:
+        return KalmanFilter(model, x0=x0, P0=P0)
+    return RiskSensitiveFilter(model, theta=theta, Q=Q, x0=x0, R0=P0)
+
+
+# -- batched online run (Monte Carlo) ---------------------------------------------------------
+
+@dataclass(frozen=True)
+class BatchAdaptiveRun:
+    """:func:`batch_adaptive_filter` output over S records."""
+
+    x: np.ndarray          # (S, T, N)
+    A_hat: np.ndarray      # (S, T, N, N)
+    C_hat: np.ndarray      # (S, T, P, N)
+    ready: np.ndarray      # (S, T) bool
+    fed_back: np.ndarray   # (S, T) bool
+
+
+def batch_adaptive_filter(model: LinearGaussianModel, Y, theta: float = 0.0, Q=None, x0=None,
+                          P0=None, estimate: str = 'A', statistics: str = 'plugin',
+                          forgetting: float = 1.0, warmup: int = 10,
+                          max_condition: float = 1e8, A0=None, C0=None,
+                          feedback: bool = False) -> BatchAdaptiveRun:
+    """:class:`AdaptiveFilter` over many records Y (S, T, P) at once, same semantics.
+
+    Every record has its own filter, estimator and (with feedback) its own model; the step
+    functions are the filters' (``posterior``, ``risk_sensitive_cov``). Equal to running
+    ``AdaptiveFilter(make_filter(model.replace(A=A0, C=C0), ...), AdaptiveEstimator(...))``
+    record by record, to round-off. No input (G u) and no missing measurements.
+    """
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim != 3:
+        raise ValueError(f'Y must be (S, T, P), got shape {Y.shape}')
+    if not np.all(np.isfinite(Y)):
+        raise ValueError('batch_adaptive_filter: Y has non-finite entries')
+    est0 = AdaptiveEstimator(model, estimate=estimate, statistics=statistics,
+                             forgetting=forgetting, warmup=warmup,
+                             max_condition=max_condition, A0=A0, C0=C0)
+    S, T, p = Y.shape
+    n = model.n_states
+    lam = est0.forgetting
+    cov = statistics == 'covariance'
+    eA, eC = est0.estimates_A, est0.estimates_C
+    Q = np.eye(n) if Q is None else np.asarray(Q, dtype=float).reshape(n, n)
+    Q_chol = np.linalg.cholesky(Q)
+    BBt, DDt = model.BBt, model.DDt
+    A_est = np.broadcast_to(est0.A_hat, (S, n, n)).copy()
+    C_est = np.broadcast_to(est0.C_hat, (S, p, n)).copy()
+    # The filter starts with the initial guesses, like AdaptiveFilter(make_filter(m0)).
+    A_f, C_f = A_est.copy(), C_est.copy()
+    J = np.zeros((S, n, n))
+    OA = np.zeros((S, n, n))
+    Tm = np.zeros((S, p, n))
+    OC = np.zeros((S, n, n))
+    A_ok = np.full(S, not eA)
+    C_ok = np.full(S, not eC)
+    x = np.broadcast_to(np.zeros(n) if x0 is None else np.asarray(x0, float), (S, n)).copy()
+    P_prior = np.eye(n) if P0 is None else np.asarray(P0, dtype=float).reshape(n, n)
+    P_prop = np.broadcast_to(P_prior, (S, n, n)).copy()
+    P_post = P_prop.copy()
+    out = BatchAdaptiveRun(x=np.empty((S, T, n)), A_hat=np.empty((S, T, n, n)),
+                           C_hat=np.empty((S, T, p, n)), ready=np.empty((S, T), bool),
+                           fed_back=np.zeros((S, T), bool))
+    theta = float(theta)
+    uniform0 = theta <= uniform_theta_bound(est0.model_with_estimates(), Q)
+    for k in range(T):
+        x_prev, P_prev, P_prop_prev = x, P_post, P_prop
+        if k == 0:
+            x_pred, P_pred = x, P_prop
+        else:
+            x_pred = (A_f @ x[..., None])[..., 0]
+            P_pred = _sym(A_f @ P_prop @ _T(A_f) + BBt)
+        K, Sigma, _ = posterior(P_pred, C_f, DDt)
+        nu = Y[:, k, :] - (C_f @ x_pred[..., None])[..., 0]
+        x = x_pred + (K @ nu[..., None])[..., 0]
+        P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
+        P_post = Sigma
+        y = Y[:, k, :]
+        if eC:
+            Tm = lam * Tm + y[:, :, None] * x[:, None, :]
+            OC = lam * OC + x[:, :, None] * x[:, None, :] + (Sigma if cov else 0.0)
+        if eA and k > 0:
+            if cov:
+                L = _T(np.linalg.solve(P_pred, A_f @ P_prop_prev))
+                xs = x_prev + (L @ (x - x_pred)[..., None])[..., 0]
+                J = lam * J + x[:, :, None] * xs[:, None, :] + Sigma @ _T(L)
+                OA = lam * OA + x_prev[:, :, None] * x_prev[:, None, :] + P_prev
+            else:
+                J = lam * J + x[:, :, None] * x_prev[:, None, :]
+                OA = lam * OA + x_prev[:, :, None] * x_prev[:, None, :]
+        if eA and k >= warmup:          # pairs = k after step k
+            A_new, good = _batch_solve_right(J, OA, max_condition)
+            A_est = np.where(good[:, None, None], A_new, A_est)
+            A_ok = A_ok | good
+        if eC and k + 1 >= warmup:      # states = k + 1
+            C_new, good = _batch_solve_right(Tm, OC, max_condition)
+            C_est = np.where(good[:, None, None], C_new, C_est)
+            C_ok = C_ok | good
+        ready = A_ok & C_ok
+        if feedback and np.any(ready):
+            A_try = A_est if eA else A_f
+            C_try = C_est if eC else C_f
+            ok = ready.copy()
+            if theta != 0.0:
+                # The same two conditions as feedback_existence_problem.
+                R_next = _sym(A_try @ P_prop @ _T(A_try) + BBt)
+                CDC = _T(C_try) @ np.linalg.solve(DDt, C_try)
+                info = np.linalg.inv(R_next) + CDC - theta * Q
+                ok &= np.linalg.eigvalsh(_sym(info))[:, 0] > 0.0
+                if uniform0:
+                    Linv = np.linalg.inv(Q_chol)
+                    bound = np.linalg.eigvalsh(_sym(Linv @ CDC @ Linv.T))[:, 0]
+                    ok &= theta <= np.maximum(bound, 0.0)
+            A_f = np.where(ok[:, None, None], A_try, A_f)
+            C_f = np.where(ok[:, None, None], C_try, C_f)
+            out.fed_back[:, k] = ok
+        out.x[:, k], out.A_hat[:, k], out.C_hat[:, k], out.ready[:, k] = x, A_est, C_est, ready
+    return out
+
+
+def _batch_solve_right(M, Og, max_condition):
+    cond = np.linalg.cond(Og)
+    good = np.isfinite(cond) & (cond <= max_condition)
+    O_safe = np.where(good[:, None, None], Og, np.eye(Og.shape[-1]))
+    est = _T(np.linalg.solve(_T(O_safe), _T(M)))
+    good &= np.all(np.isfinite(est), axis=(-2, -1))
+    return est, good
+
+
+# -- multi-pass (missing-data) estimator, Example 2 ----------------------------------------
+
+def least_squares_A(X: np.ndarray) -> np.ndarray:
+    """Â = (Σ_k=1..T x̂_k x̂_k-1')(Σ_k=1..T x̂_k-1 x̂_k-1')^-1 over records X (..., T, N)."""
+    X = np.asarray(X, dtype=float)
+    J = _T(X[..., 1:, :]) @ X[..., :-1, :]
+    Og = _T(X[..., :-1, :]) @ X[..., :-1, :]
+    return _T(np.linalg.solve(_T(Og), _T(J))), Og
+
+
+def _output_error(Y, X, C):
+    E = Y[..., 1:, :] - X[..., 1:, :] @ _T(C)
+    return np.mean(np.sum(E * E, axis=-1), axis=-1)
+
+
+def _prediction_error(Y, X, A, C):
+    Xp = X[..., :-1, :] @ _T(A)
+    E = Y[..., 1:, :] - Xp @ _T(C)
+    return np.mean(np.sum(E * E, axis=-1), axis=-1)
+
+
+@dataclass(frozen=True)
+class MultiPassResult:
+    """Multi-pass estimation of A on one record.
+
+    ``A_hat[l]`` is Â^l (``A_hat[0]`` = Â^0); ``output_error[l]`` is the filtered output error
+    1/T Σ_k=1..T |y_k - C̄ x̂_k|² of the filter run with Â^l (the paper's measure of model
+    performance), ``prediction_error[l]`` the one-step error |y_k - C̄ Â^l x̂_k-1|² of that
+    run. ``converged`` means |Â^l - Â^l-1|_max <= tol before the pass limit.
+    """
+
+    A_hat: np.ndarray
+    output_error: np.ndarray
+    prediction_error: np.ndarray
+    x_hat: np.ndarray
+    passes: int
+    converged: bool
+    reason: str
+
+    @property
+    def A_final(self) -> np.ndarray:
+        return self.A_hat[-1]
+
+
+def multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
+               tol: Optional[float] = None, theta: float = 0.0, Q=None, x0=None,
+               P0=None) -> MultiPassResult:
+    """Example 2: pass l filters the whole record with Â^l-1 (KF for θ = 0, else RS) and sets
+    Â^l to the least-squares fit of x̂_k on x̂_k-1, k = 1..T; stops after ``passes`` passes or
+    when the largest change of Â is <= ``tol``. The assumed B, C̄, D come from ``model``.
+
+    Raises :class:`ExistenceError` (with the pass in the message) if θ is inadmissible for a
+    pass's model. A singular Σ x̂_k-1 x̂_k-1' stops the passes with ``reason`` set.
+    """
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim == 1:
+        Y = Y.reshape(-1, 1)
+    if not np.all(np.isfinite(Y)):
+        raise ValueError('multi_pass: Y has non-finite entries')
+    passes = _check_passes(passes)
+    n = model.n_states
+    A = model.A if A0 is None else _square('A0', A0, n, 'multi_pass')
+    As, oes, pes = [A], [], []
+    converged, reason = False, ''
+    X = None
+    for pass_no in range(passes + 1):
+        m = model.replace(A=A)
+        try:
+            X = make_filter(m, theta, Q, x0, P0).filter(Y)
+        except ExistenceError as exc:
+            exc.args = (f'multi_pass, pass {pass_no} with Â = {A.tolist()}: {exc}',)
+            raise
+        oes.append(float(_output_error(Y, X, m.C)))
+        pes.append(float(_prediction_error(Y, X, A, m.C)))
+        if pass_no == passes or converged:
+            break
+        A_new, Og = least_squares_A(X)
+        if np.linalg.cond(Og) > 1e12 or not np.all(np.isfinite(A_new)):
+            reason = f'pass {pass_no + 1}: Σ x̂ x̂\' is singular; stopped'
+            break
+        converged = tol is not None and np.max(np.abs(A_new - A)) <= tol
+        A = A_new
+        As.append(A)
+    return MultiPassResult(A_hat=np.array(As), output_error=np.array(oes),
+                           prediction_error=np.array(pes), x_hat=X, passes=len(As) - 1,
+                           converged=bool(converged), reason=reason)
+
+
+def _check_passes(passes) -> int:
+    if int(passes) != passes or passes < 1:
+        raise ValueError(f'passes must be a positive integer, got {passes!r}')
+    return int(passes)
+
+
+@dataclass(frozen=True)
+class BatchMultiPassResult:
+    """:func:`batch_multi_pass` over S records: arrays with a leading seed dimension.
+
+    ``A_hat`` (S, passes+1, N, N): a seed that converged keeps its Â in later columns;
+    ``passes`` (S,) is the number of passes each seed made, as :func:`multi_pass` counts.
+    """
+
+    A_hat: np.ndarray
+    output_error: np.ndarray
+    prediction_error: np.ndarray
+    passes: np.ndarray
+    converged: np.ndarray
+
+    @property
+    def A_final(self) -> np.ndarray:
+        return self.A_hat[:, -1]
+
+    @property
+    def output_error_final(self) -> np.ndarray:
+        return self.output_error[:, -1]
+
+
+def batch_multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
+                     tol: Optional[float] = None, theta=0.0, Q=None, x0=None,
+                     P0=None) -> BatchMultiPassResult:
+    """:func:`multi_pass` over many records Y (S, T, P) at once (per-seed Â as a batch of
+    models in :func:`rs_estimator.filters.batch_filter`). Equal to the serial version."""
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim != 3:
+        raise ValueError(f'Y must be (S, T, P), got shape {Y.shape}')
+    if not np.all(np.isfinite(Y)):
+        raise ValueError('batch_multi_pass: Y has non-finite entries')
+    passes = _check_passes(passes)
+    S = Y.shape[0]
+    n = model.n_states
+    A = np.broadcast_to(model.A if A0 is None else np.asarray(A0, dtype=float).reshape(
+        (-1, n, n) if np.ndim(A0) == 3 else (n, n)), (S, n, n)).copy()
+    C = model.C
+    As = np.empty((S, passes + 1, n, n))
+    oe = np.empty((S, passes + 1))
+    pe = np.empty((S, passes + 1))
+    done = np.zeros(S, dtype=bool)
+    count = np.zeros(S, dtype=int)
+    As[:, 0] = A
+    for pass_no in range(passes + 1):
+        X = batch_filter(A, model.BBt, C, model.DDt, Y, theta=theta, Q=Q, x0=x0, P0=P0)
+        oe[:, pass_no] = _output_error(Y, X, C)
+        pe[:, pass_no] = _prediction_error(Y, X, A, C)
+        if pass_no == passes:
+            break
+        A_new, Og = least_squares_A(X)
+        bad = (np.linalg.cond(Og) > 1e12) | ~np.all(np.isfinite(A_new), axis=(-2, -1))
+        if np.any(bad & ~done):
+            raise ValueError(f'batch_multi_pass: Σ x̂ x̂\' singular for seeds '
+                             f'{np.flatnonzero(bad & ~done).tolist()} at pass {pass_no + 1}')
+        moving = ~done
+        step = np.max(np.abs(A_new - A), axis=(-2, -1))
+        A = np.where(moving[:, None, None], A_new, A)
+        count += moving
+        if tol is not None:
+            done = done | (moving & (step <= tol))
+        As[:, pass_no + 1] = A
+        if tol is not None and np.all(done):
+            As[:, pass_no + 2:] = A[:, None]
+            X = batch_filter(A, model.BBt, C, model.DDt, Y, theta=theta, Q=Q, x0=x0, P0=P0)
+            oe[:, pass_no + 1:] = _output_error(Y, X, C)[:, None]
+            pe[:, pass_no + 1:] = _prediction_error(Y, X, A, C)[:, None]
+            break
+    return BatchMultiPassResult(A_hat=As, output_error=oe, prediction_error=pe,
+                                passes=count, converged=done)
+
+
+def steps_to_converge(A_hat: np.ndarray, A_true, tol: float) -> np.ndarray:
+    """First step k with max|Â_k - A| < tol over (..., T, N, N); -1 where it never happens."""
+    err = np.max(np.abs(np.asarray(A_hat) - np.asarray(A_true)), axis=(-2, -1))
+    hit = err < tol
+    first = np.argmax(hit, axis=-1)
+    return np.where(np.any(hit, axis=-1), first, -1)
+
+
+__all__: Sequence[str] = (
+    'AdaptiveEstimator', 'AdaptiveFilter', 'AdaptiveRun', 'BatchAdaptiveRun',
+    'BatchMultiPassResult', 'ExtendedLeastSquares', 'MultiPassResult', 'PARAMETERS',
+    'STATISTICS', 'batch_adaptive_filter', 'batch_multi_pass', 'existence_after_feedback',
+    'filter_step_terms', 'least_squares_A', 'make_filter', 'multi_pass', 'steps_to_converge',
+    'uniform_theta_bound')
