@@ -1,0 +1,600 @@
+"""Fast paths for the filters of (2.4) and Theorem 1 (2.14)-(2.15), same results as the step.
+
+The Riccati recursion (2.15) does not depend on the data. From a given prior it produces one
+gain sequence K_k = R_k C'(C R_k C' + DD')^-1, and the state recursion (2.14) is linear in
+the data::
+
+    x̂_k = F_k x̂_k-1 + K_k y_k + H_k u_k-1,   F_k = (I - K_k C) A,  H_k = (I - K_k C) G
+
+(step 0 only updates: F_0 = I - K_0 C). Once the Riccati iterate stops changing (relative
+change <= ``rtol``, default 1e-14) the gain is frozen at its steady-state value, and the
+filter is a fixed linear system. Two fast paths follow:
+
+* :class:`FastStepper` -- one step at a time (the node). It wraps a KalmanFilter or
+  RiskSensitiveFilter, runs the reference step while the Riccati is still moving, then
+  switches to the fixed-gain update (plain float arithmetic for N = P = 1). Anything that
+  changes the Riccati (a predict-only step, a new model, θ or Q, a new state) hands the step
+  back to the reference filter until it converges again. ``state`` gives the same
+  :class:`~rs_estimator.filters.FilterState` the reference would hold.
+* :func:`filter_records` -- a whole (T, P) record, or many of them. The gain sequence is
+  computed once (and cached) and the steady part runs as a linear recursion: a blocked
+  scan for one record, a time loop vectorised over records for many.
+
+Tolerance: before the gain is frozen the results equal the reference step (the stepper runs
+the reference step itself; the batch path re-associates the same products, ~1e-16 relative).
+After it, the only difference is the frozen gain, off by about ``rtol`` relative, so the
+estimates agree with the reference to about 1e-13 relative to the data scale (tests: 1e-12).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
+                                  RiskSensitiveFilter, _sym, posterior, risk_sensitive_cov)
+from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix
+
+DEFAULT_RTOL = 1e-14
+
+
+def _converged(new: np.ndarray, old: np.ndarray, rtol: float) -> bool:
+    scale = float(np.max(np.abs(new)))
+    return float(np.max(np.abs(new - old))) <= rtol * scale
+
+
+# -- the gain sequence ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class GainSequence:
+    """The data-independent part of the filter from one prior: (2.15) iterated to convergence.
+
+    Arrays are indexed by the step k = 0..n-1 (n = ``K.shape[0]``); for k >= n - 1 the last
+    entry holds (``steady`` True: converged at k = n - 1; False: the recursion was stopped at
+    ``max_steps`` and the caller must not run past it). ``error`` is the
+    :class:`ExistenceError` the reference raises at step ``n`` (None if admissible).
+    """
+
+    K: np.ndarray          # (n, N, P) gain K_k
+    F: np.ndarray          # (n, N, N) (I - K_k C) A  (k = 0: I - K_0 C)
+    Sigma: np.ndarray      # (n, N, N) posterior covariance Σ_k
+    P_pred: np.ndarray     # (n, N, N) a-priori covariance R_k (KF: P_k|k-1)
+    P_prop: np.ndarray     # (n, N, N) what (2.15) propagates, (Σ_k^-1 - θQ)^-1
+    S: np.ndarray          # (n, P, P) innovation covariance
+    steady: bool
+    error: Optional[ExistenceError] = None
+
+    @property
+    def n(self) -> int:
+        return self.K.shape[0]
+
+    def covers(self, T: int) -> bool:
+        return self.steady or T <= self.n
+
+
+def _scalar_riccati(model, theta, q, p0, rtol, max_steps):
+    """(2.15) for N = P = 1 in float arithmetic, mirroring posterior() / risk_sensitive_cov()."""
+    a, c = float(model.A[0, 0]), float(model.C[0, 0])
+    bb, dd = float(model.BBt[0, 0]), float(model.DDt[0, 0])
+    lq = math.sqrt(q)
+    rows = []
+    p_pred = p0
+    error = None
+    steady = False
+    for k in range(max_steps):
+        pct = p_pred * c
+        s = c * pct + dd
+        kk = pct / s
+        ikc = 1.0 - kk * c
+        sigma = ikc * p_pred * ikc + kk * dd * kk
+        if theta:
+            sl = sigma * lq
+            m = 1.0 - theta * (lq * sl)
+            if not m > 0.0:
+                try:
+                    risk_sensitive_cov(np.array([[sigma]]), theta, np.array([[lq]]), k)
+                except ExistenceError as exc:
+                    error = exc
+                break
+            xx = sl / math.sqrt(m)
+            prop = sigma + theta * (xx * xx)
+        else:
+            prop = sigma
+        f = ikc if k == 0 else ikc * a
+        rows.append((kk, f, sigma, p_pred, prop, s))
+        p_next = a * prop * a + bb
+        if k >= 1 and abs(p_pred - rows[-2][3]) <= rtol * abs(p_pred):
+            steady = True
+            break
+        p_pred = p_next
+    arr = np.array(rows, dtype=float).reshape(-1, 6)
+    cols = [arr[:, i].reshape(-1, 1, 1) for i in range(6)]
+    return GainSequence(K=cols[0], F=cols[1], Sigma=cols[2], P_pred=cols[3], P_prop=cols[4],
+                        S=cols[5], steady=steady, error=error)
+
+
+def _matrix_riccati(model, theta, Q_chol, P0, rtol, max_steps):
+    """(2.15) with the reference step functions, so the covariances equal the filter's."""
+    A, C, DDt, BBt = model.A, model.C, model.DDt, model.BBt
+    eye = np.eye(model.n_states)
+    out = {name: [] for name in ('K', 'F', 'Sigma', 'P_pred', 'P_prop', 'S')}
+    P_pred = P0
+    error = None
+    steady = False
+    for k in range(max_steps):
+        K, Sigma, S = posterior(P_pred, C, DDt)
+        try:
+            P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
+        except ExistenceError as exc:
+            error = exc
+            break
+        IKC = eye - K @ C
+        for name, value in (('K', K), ('F', IKC if k == 0 else IKC @ A), ('Sigma', Sigma),
+                            ('P_pred', P_pred), ('P_prop', P_prop), ('S', S)):
+            out[name].append(value)
+        if k >= 1 and _converged(P_pred, out['P_pred'][-2], rtol):
+            steady = True
+            break
+        P_pred = _sym(A @ P_prop @ A.T + BBt)
+    n, p = model.n_states, model.n_outputs
+    shapes = {'K': (n, p), 'S': (p, p)}
+    arrays = {name: (np.array(v) if v else np.empty((0,) + shapes.get(name, (n, n))))
+              for name, v in out.items()}
+    return GainSequence(**arrays, steady=steady, error=error)
+
+
+_CACHE: 'OrderedDict[bytes, GainSequence]' = OrderedDict()
+_CACHE_SIZE = 256
+
+
+def gain_sequence(model: LinearGaussianModel, theta: float = 0.0, Q=None, P0=None,
+                  rtol: float = DEFAULT_RTOL, max_steps: int = 100_000,
+                  cache: bool = True) -> GainSequence:
+    """The gain sequence of (2.14)-(2.15) from the prior covariance P0 (RS: R0), cached.
+
+    Iterates (2.15) until the a-priori covariance changes by at most ``rtol`` relative
+    between two steps (then the gain is steady), or ``max_steps``, or the existence condition
+    of Theorem 1 fails (recorded in ``error``, raised by the users at that step).
+    """
+    n = model.n_states
+    theta = float(theta)
+    Q = np.eye(n) if Q is None else as_matrix('Q', Q, rows=n, cols=n)
+    P0 = np.eye(n) if P0 is None else as_matrix('P0', P0, rows=n, cols=n)
+    key = b''.join(np.ascontiguousarray(M, dtype=float).tobytes() for M in (
+        model.A, model.BBt, model.C, model.DDt, Q, P0)) + np.array(
+        [theta, rtol, max_steps, n, model.n_outputs], dtype=float).tobytes()
+    if cache and key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    if n == 1 and model.n_outputs == 1:
+        seq = _scalar_riccati(model, theta, float(Q[0, 0]), float(P0[0, 0]), rtol, max_steps)
+    else:
+        seq = _matrix_riccati(model, theta, np.linalg.cholesky(Q), P0, rtol, max_steps)
+    if cache:
+        _CACHE[key] = seq
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return seq
+
+
+def clear_cache():
+    _CACHE.clear()
+
+
+# -- linear recursions --------------------------------------------------------------------------
+
+def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray) -> np.ndarray:
+    """x_k = F x_k-1 + V_k for k = 0..T-1 from x_-1 = ``x_prev``; V time-major (T, R, N).
+
+    Many records (R N² large): one time loop whose every step is one array operation over
+    the records. Few records: a blocked scan -- the zero-state response of all √T blocks at
+    once, then the block-boundary states serially, then F^j times each boundary state -- so
+    the number of numpy calls grows like √T, not T.
+    """
+    T, R, N = V.shape
+    out = np.empty_like(V)
+    if T == 0:
+        return out
+    if N == 1 and R * N * N < 64:
+        from scipy.signal import lfilter
+        f = float(F[0, 0])
+        v = np.ascontiguousarray(V[:, :, 0].T)                       # (R, T)
+        y = lfilter([1.0], [1.0, -f], v, axis=1, zi=f * x_prev.reshape(R, 1))[0]
+        out[:, :, 0] = y.T
+        return out
+    if R * N * N >= 2048 or T < 64:
+        Ft = np.ascontiguousarray(F.T)
+        x = x_prev
+        if N == 1:
+            f = float(F[0, 0])
+            for k in range(T):
+                x = f * x + V[k]
+                out[k] = x
+        else:
+            for k in range(T):
+                x = x @ Ft + V[k]
+                out[k] = x
+        return out
+    L = int(math.ceil(math.sqrt(T)))
+    nb = int(math.ceil(T / L))
+    Vp = np.zeros((nb * L, R, N))
+    Vp[:T] = V
+    Vb = Vp.reshape(nb, L, R, N)
+    Ft = np.ascontiguousarray(F.T)
+    Z = np.empty_like(Vb)
+    z = Vb[:, 0]
+    Z[:, 0] = z
+    for j in range(1, L):
+        z = z @ Ft + Vb[:, j]
+        Z[:, j] = z
+    Fpow = np.empty((L, N, N))                                       # F^(j+1)
+    Fpow[0] = F
+    for j in range(1, L):
+        Fpow[j] = F @ Fpow[j - 1]
+    FLt = np.ascontiguousarray(Fpow[L - 1].T)
+    starts = np.empty((nb, R, N))
+    s = x_prev
+    for b in range(nb):
+        starts[b] = s
+        s = s @ FLt + Z[b, L - 1]
+    # X[b, j, r, n] = Z[b, j, r, n] + Σ_m F^(j+1)[n, m] starts[b, r, m]
+    X = Z + np.tensordot(starts, Fpow, axes=([2], [2])).transpose(0, 2, 1, 3)
+    return X.reshape(nb * L, R, N)[:T]
+
+
+def filter_time_major(model: LinearGaussianModel, Y: np.ndarray, seq: GainSequence,
+                      x0: np.ndarray, U: Optional[np.ndarray] = None) -> np.ndarray:
+    """Filtered estimates (T, R, N) of time-major records Y (T, R, P), from the prior mean x0
+    (R, N), with the gain sequence ``seq``; U (T, R, U) holds u_k (U[k] drives step k+1)."""
+    T, R, _ = Y.shape
+    N = model.n_states
+    if seq.error is not None and T > seq.n:
+        raise seq.error
+    if not seq.covers(T):
+        raise ValueError(f'the gain sequence stops at {seq.n} steps (max_steps) without '
+                         f'converging; T={T} needs more')
+    use_u = U is not None and model.G is not None
+    C = model.C
+    eye = np.eye(N)
+    n_tv = min(T, seq.n - 1 if seq.steady else seq.n)   # steps with their own gain
+    X = np.empty((T, R, N))
+    x = np.broadcast_to(np.asarray(x0, dtype=float), (R, N))
+    for k in range(n_tv):
+        x = x @ seq.F[k].T + Y[k] @ seq.K[k].T
+        if use_u and k > 0:
+            x = x + U[k - 1] @ ((eye - seq.K[k] @ C) @ model.G).T
+        X[k] = x
+    if n_tv < T:
+        K, F = seq.K[-1], seq.F[-1]
+        V = Y[n_tv:] @ K.T
+        if use_u:
+            H = (eye - K @ C) @ model.G
+            V += U[n_tv - 1:T - 1] @ H.T
+        X[n_tv:] = linear_recursion(F, V, np.ascontiguousarray(x, dtype=float))
+    return X
+
+
+def filter_records(model: LinearGaussianModel, Y, theta: float = 0.0, Q=None, x0=None,
+                   P0=None, U=None, rtol: float = DEFAULT_RTOL) -> np.ndarray:
+    """Filtered estimates of (2.14) for a record Y (T, P) or records (R, T, P).
+
+    Same result as ``RiskSensitiveFilter(model, theta, Q, x0, P0).filter(Y, U)`` (θ = 0: the
+    KalmanFilter with P0) within the tolerance in the module docstring. U is (T, U) or
+    (R, T, U) with U[k] = u_k. Returns (T, N) or (R, T, N). Raises :class:`ExistenceError`
+    where the reference would.
+    """
+    Y = np.asarray(Y, dtype=float)
+    single = Y.ndim <= 2
+    if Y.ndim == 1:
+        Y = Y.reshape(-1, 1)
+    if single:
+        Y = Y[None]
+    R, T, P = Y.shape
+    N = model.n_states
+    if P != model.n_outputs:
+        raise ValueError(f'Y has {P} outputs per sample, the model has P={model.n_outputs}')
+    if not np.all(np.isfinite(Y)):
+        raise ValueError('Y has non-finite entries')
+    x0 = np.zeros(N) if x0 is None else np.asarray(x0, dtype=float)
+    Ut = None
+    if U is not None and model.G is not None:
+        U = np.asarray(U, dtype=float)
+        if U.ndim == 2 or (U.ndim == 1 and single):
+            U = np.broadcast_to(U.reshape(T, -1), (R, T, model.n_inputs))
+        Ut = U.transpose(1, 0, 2)
+    seq = gain_sequence(model, theta, Q, P0, rtol=rtol, max_steps=max(T, 2))
+    X = filter_time_major(model, Y.transpose(1, 0, 2), seq, x0.reshape(-1, N), Ut)
+    X = X.transpose(1, 0, 2)
+    return X[0] if single else X
+
+
+# -- one step at a time -------------------------------------------------------------------------
+
+class FastStepper:
+    """A drop-in for ``filt.step`` that is fast once the Riccati (2.15) has converged.
+
+    ``FastStepper(filt)`` takes over the filter object ``filt`` (KalmanFilter or
+    RiskSensitiveFilter) as its reference: while the Riccati moves, ``step`` *is*
+    ``filt.step``; when two successive a-priori covariances agree to ``rtol`` it freezes the
+    gain and updates x̂ (and, for the RS filter, the Banavar-Speyer predictor z) with the
+    fixed linear map. A predict-only step, ``set_model``, ``set_risk``, ``reset`` or setting
+    ``state`` go back through the reference. ``state`` (and ``x``, ``P``, ``innovation``,
+    ``nis``, ``prediction`` ...) have the reference filter's meaning.
+    """
+
+    def __init__(self, filt: KalmanFilter, rtol: float = DEFAULT_RTOL):
+        if not isinstance(filt, KalmanFilter):
+            raise TypeError(f'FastStepper needs a KalmanFilter or RiskSensitiveFilter, '
+                            f'got {type(filt).__name__}')
+        self._ref = filt
+        self._rtol = float(rtol)
+        self._rs = isinstance(filt, RiskSensitiveFilter)
+        self._leave_fast()
+
+    # -- mode switching ----------------------------------------------------------------
+    def _leave_fast(self):
+        self._fast = False
+        self._scalar = False
+        self.__dict__.pop('step_scalar', None)
+        self._updates = 0       # measurement updates in a row under the current setup
+
+    def _enter_fast(self, s: FilterState):
+        m = self._ref.model
+        N, P = m.n_states, m.n_outputs
+        K, Sigma, S = posterior(s.P_pred, m.C, m.DDt)
+        eye = np.eye(N)
+        IKC = eye - K @ m.C
+        F = IKC @ m.A
+        H = None if m.G is None else IKC @ m.G
+        self._ss = (Sigma, s.P_prop, s.P_pred, S)
+        if self._rs:
+            # Banavar-Speyer predictor (Remark 3): z_k = A(z_k-1 + Gu + M(y - C(z_k-1 + Gu))).
+            Mg = s.P_prop @ m.C.T @ np.linalg.inv(m.DDt)
+            Fz, Kz = m.A @ (eye - Mg @ m.C), m.A @ Mg
+            Hz = None if m.G is None else Fz @ m.G
+        self._entry = s          # materialised as-is until the first fast step
+        self._k0 = self._k = s.k
+        self._n_in = m.n_inputs
+        self._scalar = N == 1 and P == 1 and self._n_in <= 1
+        self._N, self._P = N, P
+        if self._scalar:
+            coef = (float(F[0, 0]), float(K[0, 0]), 0.0 if H is None else float(H[0, 0]))
+            if self._rs:
+                coef += (float(Fz[0, 0]), float(Kz[0, 0]), 0.0 if Hz is None else float(Hz[0, 0]))
+            self._kernel, self._kernel_state = _scalar_kernel(
+                coef, float(s.x[0]), float(s.z[0]), self._n_in > 0)
+            self.step_scalar = self._kernel
+        else:
+            # One matrix on the stacked [x; z; check; y; u] so that a step is one product; the
+            # check row sums every input, so a non-finite y shows up in one element.
+            ns = 2 * N if self._rs else N
+            width = ns + 1 + P + self._n_in
+            Zn = np.zeros((N, N))
+            rows = [np.hstack([F] + ([Zn] if self._rs else []) + [np.zeros((N, 1)), K] +
+                              ([H] if H is not None else []))]
+            if self._rs:
+                rows.append(np.hstack([Zn, Fz, np.zeros((N, 1)), Kz] +
+                                      ([Hz] if Hz is not None else [])))
+            rows.append(np.ones((1, width)))
+            self._M = np.ascontiguousarray(np.vstack(rows))
+            self._ns = ns
+            # Three rotating buffers: ``_cur`` holds [x_k-1; y_k], ``_out`` holds x_k, and the
+            # step writes x_k+1 into ``_free``; a failed step touches neither of the first two.
+            self._out = np.zeros(width)
+            self._out[:N] = s.x
+            if self._rs:
+                self._out[N:ns] = s.z
+            self._cur = np.zeros(width)
+            self._free = np.zeros(width)
+            self._yshape = (P,)
+        self._fast = True
+
+    def _materialise(self) -> FilterState:
+        """The FilterState the reference filter would hold now."""
+        if not self._fast:
+            return self._ref.state
+        m = self._ref.model
+        Sigma, P_prop, P_pred, S = self._ss
+        if self._scalar:
+            x, z, xprev, y, u, n = self._kernel_state()
+            if n == 0:
+                return self._entry
+            k = self._k0 + n
+            x = np.array([x])
+            z = np.array([z]) if self._rs else m.A @ x
+            x_pred = m.A @ np.array([xprev])
+            if u is not None and self._n_in:
+                x_pred = x_pred + m.G[:, 0] * u
+            y = np.array([y])
+        elif self._entry is not None:
+            return self._entry
+        else:
+            N, ns, P = self._N, self._ns, self._P
+            k = self._k
+            x = self._out[:N].copy()
+            z = self._out[N:ns].copy() if self._rs else m.A @ x
+            x_pred = m.A @ self._cur[:N]
+            if self._u is not None and self._n_in:
+                x_pred = x_pred + m.G @ self._cur[ns + 1 + P:]
+            y = self._cur[ns + 1:ns + 1 + P].copy()
+        return FilterState(k=k, x=x, P=Sigma, P_prop=P_prop, z=z, x_pred=x_pred,
+                           P_pred=P_pred, innovation=y - m.C @ x_pred, S=S)
+
+    def _sync(self) -> KalmanFilter:
+        if self._fast:
+            self._ref.state = self._materialise()
+        return self._ref
+
+    # -- the step ---------------------------------------------------------------------
+    def step(self, y=None, u=None) -> np.ndarray:
+        """Incorporate y_k after u_k-1 (as ``KalmanFilter.step``); return x̂_k (N,)."""
+        if self._fast and y is not None:
+            if self._scalar:
+                return np.array((self._kernel(y, u),))
+            return self._step_vector(y, u)
+        ref = self._sync()
+        updates = self._updates
+        self._leave_fast()
+        before = ref.state.P_pred
+        x = ref.step(y, u)
+        if y is None:
+            return x
+        self._updates = updates + 1
+        s = ref.state
+        # Two updates in a row under one setup with equal R_k: (2.15) is at its fixed point.
+        if self._updates >= 2 and _converged(s.P_pred, before, self._rtol):
+            self._enter_fast(s)
+        return x
+
+    def step_scalar(self, y, u=None) -> float:
+        """The N = P = 1 step as float arithmetic, x̂_k = f x̂_k-1 + k y_k + h u_k-1; returns
+        a float. (In the steady state this method is replaced by the kernel itself.)"""
+        if self._fast and self._scalar:
+            return self._kernel(y, u)
+        return float(self.step(y, u)[0])
+
+    def _step_vector(self, y, u):
+        if y.__class__ is not np.ndarray or y.shape != self._yshape:
+            y = np.asarray(y, dtype=float).reshape(-1)
+            if y.shape[0] != self._P:
+                raise ValueError(f'y has length {y.shape[0]}, the model has P={self._P}')
+        ns, P = self._ns, self._P
+        out = self._out
+        out[ns + 1:ns + 1 + P] = y
+        if self._n_in:
+            if u is None:
+                out[ns + 1 + P:] = 0.0
+            else:
+                ub = np.asarray(u, dtype=float).reshape(-1)
+                if ub.shape[0] != self._n_in:
+                    raise ModelError(f'u has length {ub.shape[0]}, G expects {self._n_in}')
+                out[ns + 1 + P:] = ub
+        free = self._free
+        np.matmul(self._M, out, out=free[:ns + 1])
+        if not math.isfinite(free[ns]):
+            raise ValueError(f'y has non-finite entries: {np.asarray(y).tolist()}')
+        self._free = self._cur
+        self._cur = out
+        self._out = free
+        self._u = u
+        self._k += 1
+        self._entry = None
+        return free[:self._N].copy()
+
+    # -- the reference filter's interface ------------------------------------------------
+    @property
+    def reference(self) -> KalmanFilter:
+        """The wrapped filter, synchronised to the current state."""
+        return self._sync()
+
+    @property
+    def steady(self) -> bool:
+        """True while the fixed-gain update is in use."""
+        return self._fast
+
+    @property
+    def k(self) -> int:
+        return self._materialise().k if self._fast else self._ref.k
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._materialise().x if self._fast else self._ref.x
+
+    @property
+    def state(self) -> FilterState:
+        return self._materialise()
+
+    @state.setter
+    def state(self, state: FilterState):
+        self._ref.state = state
+        self._leave_fast()
+
+    def reset(self, x0=None, P0=None):
+        self._ref.reset(x0, P0)
+        self._leave_fast()
+
+    def set_model(self, model: LinearGaussianModel):
+        self._sync().set_model(model)
+        self._leave_fast()
+
+    def set_risk(self, theta=None, Q=None):
+        self._sync().set_risk(theta, Q)
+        self._leave_fast()
+
+    def filter(self, Y, U=None) -> np.ndarray:
+        """The batch fast path from the reference filter's prior (restarts, like ``filter``)."""
+        ref = self._ref
+        self.reset()
+        theta, Q = (ref.theta, ref.Q) if self._rs else (0.0, None)
+        return filter_records(ref.model, Y, theta, Q, ref._x0, ref._P0, U, rtol=self._rtol)
+
+    def __getattr__(self, name):
+        # model, P, R, innovation, nis, prediction(), prediction_cov(), theta, Q, margins...
+        if name.startswith('_'):
+            raise AttributeError(name)
+        return getattr(self._sync(), name)
+
+
+def _u_scalar(u) -> float:
+    u = np.asarray(u, dtype=float).reshape(-1)
+    if u.shape[0] != 1:
+        raise ModelError(f'u has length {u.shape[0]}, G expects 1')
+    return float(u[0])
+
+
+def _y_scalar(y) -> float:
+    y = np.asarray(y, dtype=float).reshape(-1)
+    if y.shape[0] != 1:
+        raise ValueError(f'y has length {y.shape[0]}, the model has P=1')
+    return float(y[0])
+
+
+def _scalar_kernel(coef, x0: float, z0: float, has_input: bool):
+    """The steady N = P = 1 step as a closure over floats (no attribute look-ups), and a
+    function returning its state (x̂_k, z_k, x̂_k-1, y_k, u_k-1, steps taken)."""
+    x, z, xprev, ylast, ulast, n = x0, z0, x0, 0.0, None, 0
+    if len(coef) == 3:
+        f, kk, h = coef
+
+        def step(y, u=None):
+            nonlocal x, xprev, ylast, ulast, n
+            if y.__class__ is not float:
+                y = _y_scalar(y)
+            xn = f * x + kk * y
+            if u is not None and has_input:
+                if u.__class__ is not float:
+                    u = _u_scalar(u)
+                xn += h * u
+            if xn - xn != 0.0:
+                raise ValueError(f'y has non-finite entries: {[y]}')
+            xprev, x, ylast, ulast = x, xn, y, u
+            n += 1
+            return xn
+    else:
+        f, kk, h, fz, kz, hz = coef
+
+        def step(y, u=None):
+            nonlocal x, z, xprev, ylast, ulast, n
+            if y.__class__ is not float:
+                y = _y_scalar(y)
+            xn = f * x + kk * y
+            zn = fz * z + kz * y
+            if u is not None and has_input:
+                if u.__class__ is not float:
+                    u = _u_scalar(u)
+                xn += h * u
+                zn += hz * u
+            if xn - xn != 0.0:
+                raise ValueError(f'y has non-finite entries: {[y]}')
+            xprev, x, z, ylast, ulast = x, xn, zn, y, u
+            n += 1
+            return xn
+
+    def state():
+        return x, z, xprev, ylast, ulast, n
+
+    return step, state
