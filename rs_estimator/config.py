@@ -1,0 +1,790 @@
+"""One validated configuration for the estimator (and the simulator), from YAML or ROS params.
+
+The boundary speaks descriptive snake_case (``filter.theta``, ``model.A``); inside, the
+paper's symbols (θ, A, B, C, D, Q, R0). Sources:
+
+- a ``ros__parameters`` YAML file (sections ``rs_estimator:``, ``/rs_estimator:`` or ``/**:``,
+  merged in that order of precedence), nested or with dotted keys;
+- a flat mapping of ROS parameter values (what the node reads after declaring them), so the
+  node and the offline replay share one validation.
+
+**Matrices** are flat row-major lists, because ROS parameters cannot be nested lists. The
+number of states N is ``model.n_states`` or, when that is 0, inferred from ``model.A``
+(N² entries). The other shapes follow: C has P·N entries (P rows), B has N·M (M columns),
+D has P·L, G has N·U (empty: no known input), ``filter.Q`` and ``filter.P0`` N·N (empty:
+identity), ``filter.x0`` N (empty: zeros).
+
+**y** is the concatenation, in the order of ``measurements.names``, of each sensor's field
+specs; its length must equal P, the rows of C and D.
+
+Invalid configuration raises :class:`ConfigError`, naming the parameter and its value. YAML is
+read with ``yaml.safe_load``; no configuration text is ever evaluated.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Tuple
+
+import numpy as np
+import yaml
+
+from msg_adapters import FieldSpecError, compile_reader, compile_writer
+from rs_estimator.filters import existence_bound
+from rs_estimator.model import LinearGaussianModel, ModelError, check_symmetric
+from rs_estimator.plant import Schedule
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type, or inadmissible."""
+
+
+# -- the parameter table -----------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One ROS parameter: the node declares it with a descriptor built from this."""
+
+    name: str
+    kind: str                      # double, integer, bool, string, double_array, string_array
+    default: Any
+    description: str
+    min: Optional[float] = None
+    max: Optional[float] = None
+    choices: Tuple[str, ...] = ()
+    dynamic: bool = False          # settable at run time (validated by the pipeline)
+    unit: str = ''
+
+
+MODEL_PARAMS = (
+    ParamSpec('model.n_states', 'integer', 0, 'number of states N; 0 infers N from model.A',
+              0, 64),
+    ParamSpec('model.A', 'double_array', [1.0], 'state transition A (N x N), row-major',
+              dynamic=True),
+    ParamSpec('model.B', 'double_array', [1.0],
+              'process-noise input matrix B (N x M), row-major; BB\' is the covariance',
+              dynamic=True),
+    ParamSpec('model.C', 'double_array', [1.0], 'output matrix C (P x N), row-major',
+              dynamic=True),
+    ParamSpec('model.D', 'double_array', [1.0],
+              'measurement-noise input matrix D (P x L), row-major; DD\' must be > 0',
+              dynamic=True),
+    ParamSpec('model.G', 'double_array', [],
+              'known-input matrix G (N x U), row-major; empty: no known input', dynamic=True),
+    ParamSpec('model.state_names', 'string_array', [],
+              'names of the states in the outputs; empty: x0, x1, ...'),
+)
+
+ESTIMATOR_PARAMS = MODEL_PARAMS + (
+    ParamSpec('filter.mode', 'string', 'rs', 'kf (Kalman, 2.4) or rs (risk-sensitive, '
+              'Theorem 1); switchable at run time, the state carries over',
+              choices=('kf', 'rs'), dynamic=True),
+    ParamSpec('filter.theta', 'double', 0.0, 'risk parameter θ >= 0 of (2.9); must satisfy '
+              'the existence condition of Theorem 1', 0.0, 1e12, dynamic=True),
+    ParamSpec('filter.Q', 'double_array', [],
+              'risk weight Q (N x N, > 0), row-major; empty: identity', dynamic=True),
+    ParamSpec('filter.x0', 'double_array', [], 'prior mean of x_0 (N); empty: zeros'),
+    ParamSpec('filter.P0', 'double_array', [],
+              'prior covariance of x_0 (N x N; RS: R_0), row-major; empty: identity'),
+    ParamSpec('measurements.names', 'string_array', ['y'],
+              'sensors in the order their fields form y; each has measurements.<name>.*'),
+    ParamSpec('control.topic', 'string', '', 'known-input topic (u_k via model.G); empty: none'),
+    ParamSpec('control.type', 'string', 'geometry_msgs/msg/Vector3Stamped',
+              'message type of the control topic'),
+    ParamSpec('control.fields', 'string_array', ['vector.x'], 'field specs forming u'),
+    ParamSpec('control.timeout', 'double', 0.5,
+              'an input older than this counts as zero and is reported; 0: never stale',
+              0.0, 1e6, unit='s'),
+    ParamSpec('control.qos', 'string', 'reliable', 'QoS of the control subscription',
+              choices=('sensor_data', 'reliable', 'best_effort')),
+    ParamSpec('control.depth', 'integer', 10, 'queue depth of the control subscription',
+              1, 100000),
+    ParamSpec('adaptation.enabled', 'bool', False,
+              'run the online adaptive estimator of A and C (3.3)-(3.6)'),
+    ParamSpec('adaptation.driver', 'string', 'rs', 'state estimates driving it: rs (3.6, '
+              'the risk-sensitive adaptive estimator) or kf (3.3)', choices=('rs', 'kf')),
+    ParamSpec('adaptation.estimate', 'string', 'A', 'which parameters to estimate',
+              choices=('A', 'C', 'both')),
+    ParamSpec('adaptation.forgetting', 'double', 1.0,
+              'exponential forgetting factor λ in (0, 1]; 1: no forgetting', 1e-6, 1.0),
+    ParamSpec('adaptation.warmup', 'integer', 10, 'steps before the first estimate', 1,
+              1000000000),
+    ParamSpec('adaptation.statistics', 'string', 'plugin', 'plugin: x̂x̂\' (Example 2, '
+              'Remark 3); covariance: x̂x̂\' + P', choices=('plugin', 'covariance')),
+    ParamSpec('adaptation.feedback', 'bool', False,
+              'feed Â, Ĉ back into the filter model (adaptive filtering)'),
+    ParamSpec('step.mode', 'string', 'primary', 'primary: each message of the primary sensor '
+              'closes a step with the latest value of every other sensor',
+              choices=('primary',)),
+    ParamSpec('step.primary', 'string', '', 'the sensor whose messages close a step; empty: '
+              'the first of measurements.names'),
+    ParamSpec('time.use_header_stamp', 'bool', True, 'stamp steps with the message header '
+              '(types that have one); else with the receive time'),
+    ParamSpec('time.jump_threshold', 'double', 1.0, 'a step stamp going back by more than '
+              'this resets filter and estimator (a looping bag)', 0.0, 1e9, unit='s'),
+    ParamSpec('gating.enabled', 'bool', False,
+              'reject a measurement whose NIS exceeds the chi-square quantile'),
+    ParamSpec('gating.probability', 'double', 0.9999,
+              'chi-square quantile of the gate (P degrees of freedom)', 0.5, 1.0 - 1e-12),
+    ParamSpec('consistency.window', 'integer', 100, 'steps in the windowed NIS test', 1,
+              1000000),
+    ParamSpec('consistency.probability', 'double', 0.99,
+              'two-sided probability of the windowed NIS bounds', 0.5, 1.0 - 1e-12),
+    ParamSpec('consistency.action', 'string', 'none', 'when the windowed NIS leaves its '
+              'bounds: none (report), fallback_kf, or reset',
+              choices=('none', 'fallback_kf', 'reset'), dynamic=True),
+    ParamSpec('output.frame_id', 'string', 'map', 'frame_id of the outputs'),
+    ParamSpec('output.qos', 'string', 'reliable', 'QoS of the outputs',
+              choices=('sensor_data', 'reliable', 'best_effort')),
+    ParamSpec('output.depth', 'integer', 100, 'queue depth of the outputs', 1, 100000),
+    ParamSpec('output.prediction', 'bool', True, 'publish ~/prediction'),
+    ParamSpec('output.model', 'bool', True, 'publish ~/model'),
+    ParamSpec('diagnostics.period', 'double', 1.0, 'period of /diagnostics', 0.01, 3600.0,
+              unit='s'),
+)
+
+
+def measurement_params(name: str) -> Tuple[ParamSpec, ...]:
+    p = f'measurements.{name}.'
+    return (
+        ParamSpec(p + 'topic', 'string', '/measurement', f'topic of sensor {name!r}'),
+        ParamSpec(p + 'type', 'string', 'geometry_msgs/msg/Vector3Stamped',
+                  f'message type of sensor {name!r}'),
+        ParamSpec(p + 'fields', 'string_array', ['vector.x'],
+                  f'field specs of sensor {name!r} (e.g. vector.x, data[0:2]), rows of y'),
+        ParamSpec(p + 'qos', 'string', 'sensor_data', f'QoS of sensor {name!r}',
+                  choices=('sensor_data', 'reliable', 'best_effort')),
+        ParamSpec(p + 'depth', 'integer', 10, f'queue depth of sensor {name!r}', 1, 100000),
+    )
+
+
+SIMULATOR_PARAMS = MODEL_PARAMS + (
+    ParamSpec('simulator.seed', 'integer', 0, 'seed of the noise sequence', 0, 2 ** 62),
+    ParamSpec('simulator.rate', 'double', 100.0, 'sample rate 1/Δt of the plant', 1e-3, 1e6,
+              unit='Hz'),
+    ParamSpec('simulator.rate_factor', 'double', 1.0, 'wall-clock speed-up (10: ten times '
+              'faster than real time)', 1e-3, 1e6),
+    ParamSpec('simulator.steps', 'integer', 0, 'number of samples; 0: unlimited', 0,
+              2 ** 62),
+    ParamSpec('simulator.x0', 'double_array', [], 'initial state x_0 (N); empty: zeros'),
+    ParamSpec('simulator.start_time', 'double', 0.0, 'stamp of sample 0; 0: the clock at '
+              'start', 0.0, 1e10, unit='s'),
+    ParamSpec('simulator.publish_clock', 'bool', False, 'publish /clock with the stamps'),
+    ParamSpec('simulator.wait_for_subscribers', 'integer', 0, 'start only when this many '
+              'subscribers match the measurement topic', 0, 1000),
+    ParamSpec('simulator.frame_id', 'string', 'map', 'frame_id of the messages'),
+    ParamSpec('simulator.measurement.topic', 'string', '/measurement', 'measurement topic'),
+    ParamSpec('simulator.measurement.type', 'string', 'geometry_msgs/msg/Vector3Stamped',
+              'measurement message type'),
+    ParamSpec('simulator.measurement.fields', 'string_array', ['vector.x'],
+              'field specs receiving y'),
+    ParamSpec('simulator.measurement.qos', 'string', 'sensor_data', 'measurement QoS',
+              choices=('sensor_data', 'reliable', 'best_effort')),
+    ParamSpec('simulator.measurement.depth', 'integer', 10, 'measurement queue depth', 1,
+              100000),
+    ParamSpec('simulator.ground_truth.topic', 'string', '/ground_truth',
+              'true state x_k (sensor_msgs/JointState)'),
+    ParamSpec('simulator.control.topic', 'string', '', 'publishes u_k here; empty: none'),
+    ParamSpec('simulator.control.type', 'string', 'geometry_msgs/msg/Vector3Stamped',
+              'control message type'),
+    ParamSpec('simulator.control.fields', 'string_array', ['vector.x'],
+              'field specs receiving u'),
+    ParamSpec('simulator.control.profile', 'string', 'none', 'the known input u_k',
+              choices=('none', 'constant', 'sine', 'square')),
+    ParamSpec('simulator.control.amplitude', 'double', 1.0, 'amplitude of u_k', -1e9, 1e9),
+    ParamSpec('simulator.control.period', 'double', 5.0, 'period of the sine/square input',
+              1e-6, 1e9, unit='s'),
+    ParamSpec('simulator.damage.step', 'integer', -1, 'sample at which the plant changes to '
+              'simulator.damage.A/C; -1: never', -1, 2 ** 62),
+    ParamSpec('simulator.damage.A', 'double_array', [], 'A after the damage; empty: unchanged'),
+    ParamSpec('simulator.damage.C', 'double_array', [], 'C after the damage; empty: unchanged'),
+)
+
+# Parameters every ROS node has; accepted and ignored by the loaders.
+_ROS_STANDARD = ('use_sim_time', 'start_type_description_service')
+
+
+# -- the configuration tree ------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class QosConfig:
+    profile: str = 'sensor_data'      # sensor_data (best effort), reliable, best_effort
+    depth: int = 10
+
+
+@dataclass(frozen=True)
+class MeasurementConfig:
+    name: str
+    topic: str
+    type: str
+    fields: Tuple[str, ...]
+    qos: QosConfig
+    rows: Tuple[int, int]             # [start, stop) of this sensor's part of y
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    topic: str                        # '' : no known input
+    type: str
+    fields: Tuple[str, ...]
+    timeout_ns: int
+    qos: QosConfig
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.topic)
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    mode: str
+    theta: float
+    Q: np.ndarray
+    x0: np.ndarray
+    P0: np.ndarray
+
+
+@dataclass(frozen=True)
+class AdaptationConfig:
+    enabled: bool
+    driver: str
+    estimate: str
+    forgetting: float
+    warmup: int
+    statistics: str
+    feedback: bool
+
+
+@dataclass(frozen=True)
+class StepConfig:
+    mode: str
+    primary: str
+
+
+@dataclass(frozen=True)
+class TimeConfig:
+    use_header_stamp: bool
+    jump_threshold_ns: int
+
+
+@dataclass(frozen=True)
+class GatingConfig:
+    enabled: bool
+    probability: float
+
+
+@dataclass(frozen=True)
+class ConsistencyConfig:
+    window: int
+    probability: float
+    action: str
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    frame_id: str
+    qos: QosConfig
+    prediction: bool
+    model: bool
+    diagnostics_period_ns: int
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Everything the pipeline needs; ``params`` keeps the flat boundary values."""
+
+    model: LinearGaussianModel
+    state_names: Tuple[str, ...]
+    filter: FilterConfig
+    measurements: Tuple[MeasurementConfig, ...]
+    control: ControlConfig
+    adaptation: AdaptationConfig
+    step: StepConfig
+    time: TimeConfig
+    gating: GatingConfig
+    consistency: ConsistencyConfig
+    output: OutputConfig
+    params: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+
+    @property
+    def primary(self) -> MeasurementConfig:
+        return next(m for m in self.measurements if m.name == self.step.primary)
+
+
+@dataclass(frozen=True)
+class SimulatorConfig:
+    schedule: Schedule
+    state_names: Tuple[str, ...]
+    seed: int
+    rate: float
+    rate_factor: float
+    steps: int
+    x0: np.ndarray
+    start_time_ns: int
+    publish_clock: bool
+    wait_for_subscribers: int
+    frame_id: str
+    measurement: MeasurementConfig
+    ground_truth_topic: str
+    control_topic: str
+    control_type: str
+    control_fields: Tuple[str, ...]
+    control_profile: str
+    control_amplitude: float
+    control_period: float
+    params: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+
+    @property
+    def model(self) -> LinearGaussianModel:
+        return self.schedule.model_at(0)
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate
+
+    def control_at(self, k: int) -> Optional[np.ndarray]:
+        """u_k of the configured profile (the same on every input channel)."""
+        m = self.model
+        if self.control_profile == 'none' or m.G is None:
+            return None
+        t = k / self.rate
+        phase = math.sin(2.0 * math.pi * t / self.control_period)
+        value = {'constant': 1.0, 'sine': phase,
+                 'square': 1.0 if phase >= 0.0 else -1.0}[self.control_profile]
+        return np.full(m.n_inputs, self.control_amplitude * value)
+
+
+# -- reading sources -------------------------------------------------------------------------
+
+def _flatten(mapping: Mapping, prefix: str = '') -> Dict[str, Any]:
+    out: Dict[str, Any] = {}
+    for key, value in mapping.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, Mapping):
+            out.update(_flatten(value, name + '.'))
+        else:
+            out[name] = value
+    return out
+
+
+def _section(doc: Mapping, node_name: str, source: str) -> Dict[str, Any]:
+    """The node's ``ros__parameters``, with ``/**`` defaults under the node's own."""
+    if not isinstance(doc, Mapping):
+        raise ConfigError(f'{source}: expected a mapping of node names, got '
+                          f'{type(doc).__name__}')
+    if not any(isinstance(v, Mapping) and 'ros__parameters' in v for v in doc.values()):
+        return _flatten(doc)       # already a flat (or nested) parameter mapping
+    merged: Dict[str, Any] = {}
+    found = False
+    for key in ('/**', node_name, '/' + node_name):
+        section = doc.get(key)
+        if section is None:
+            continue
+        if not isinstance(section, Mapping) or not isinstance(
+                section.get('ros__parameters'), Mapping):
+            raise ConfigError(f'{source}: section {key!r} has no ros__parameters mapping')
+        merged.update(_flatten(section['ros__parameters']))
+        found = True
+    if not found:
+        raise ConfigError(f'{source}: no section for node {node_name!r} (or /**); sections: '
+                          f'{", ".join(map(str, doc))}')
+    return merged
+
+
+def read_parameters(path_or_mapping, node_name: str) -> Dict[str, Any]:
+    """Flat parameter values of ``node_name`` from a YAML path or a mapping."""
+    if isinstance(path_or_mapping, (str, os.PathLike)):
+        source = os.fspath(path_or_mapping)
+        try:
+            with open(source, encoding='utf-8') as f:
+                doc = yaml.safe_load(f)
+        except OSError as exc:
+            raise ConfigError(f'cannot read config {source}: {exc}') from exc
+        except yaml.YAMLError as exc:
+            raise ConfigError(f'config {source} is not valid YAML: {exc}') from exc
+        if doc is None:
+            doc = {}
+    elif isinstance(path_or_mapping, Mapping):
+        source, doc = 'config mapping', path_or_mapping
+    else:
+        raise ConfigError(f'config must be a path or a mapping, got '
+                          f'{type(path_or_mapping).__name__}')
+    return _section(doc, node_name, source)
+
+
+# -- validation -------------------------------------------------------------------------------
+
+def _check_kind(spec: ParamSpec, value):
+    name, kind = spec.name, spec.kind
+
+    def bad(expected):
+        return ConfigError(f'parameter {name} must be {expected}, got {value!r}')
+
+    if kind == 'bool':
+        if not isinstance(value, bool):
+            raise bad('a bool')
+        return value
+    if kind == 'integer':
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)
+            else:
+                raise bad('an integer')
+        value = int(value)
+    elif kind == 'double':
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+            raise bad('a number')
+        value = float(value)
+        if not math.isfinite(value):
+            raise bad('finite')
+    elif kind == 'string':
+        if not isinstance(value, str):
+            raise bad('a string')
+        if spec.choices and value not in spec.choices:
+            raise ConfigError(f'parameter {name} must be one of {", ".join(spec.choices)}, '
+                              f'got {value!r}')
+        return value
+    elif kind == 'double_array':
+        if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+            raise bad('a list of numbers')
+        value = list(value)
+        if any(isinstance(v, bool) or not isinstance(v, (int, float, np.number))
+               for v in value):
+            raise bad('a list of numbers')
+        value = [float(v) for v in value]
+        if not all(math.isfinite(v) for v in value):
+            raise bad('a list of finite numbers')
+        return value
+    elif kind == 'string_array':
+        if isinstance(value, str) or not isinstance(value, Iterable):
+            raise bad('a list of strings')
+        value = list(value)
+        if not all(isinstance(v, str) for v in value):
+            raise bad('a list of strings')
+        return value
+    if spec.min is not None and value < spec.min:
+        raise ConfigError(f'parameter {name}={value!r} is below its minimum {spec.min}')
+    if spec.max is not None and value > spec.max:
+        raise ConfigError(f'parameter {name}={value!r} is above its maximum {spec.max}')
+    return value
+
+
+def _resolve(raw: Mapping[str, Any], specs: Iterable[ParamSpec], what: str,
+             extra_prefixes: Tuple[str, ...] = ()) -> Dict[str, Any]:
+    """Typed values for every spec (defaults filled in); unknown names are errors."""
+    specs = list(specs)
+    known = {s.name: s for s in specs}
+    for key in raw:
+        if key in known or key in _ROS_STANDARD or key.startswith('qos_overrides.'):
+            continue
+        if any(key.startswith(p) for p in extra_prefixes):
+            continue
+        raise ConfigError(f'unknown {what} parameter {key!r} (value {raw[key]!r})')
+    return {s.name: _check_kind(s, raw[s.name]) if s.name in raw else s.default
+            for s in specs}
+
+
+def _matrix(name: str, flat, rows: Optional[int] = None, cols: Optional[int] = None,
+            default: Optional[np.ndarray] = None) -> np.ndarray:
+    """A row-major flat list as a (rows, cols) matrix; one of rows/cols may be inferred."""
+    values = np.asarray(flat, dtype=float).reshape(-1)
+    if values.size == 0 and default is not None:
+        return default
+    if values.size == 0:
+        raise ConfigError(f'parameter {name} is empty')
+    if rows is None and cols is None:
+        raise AssertionError('give rows or cols')
+    if rows is not None and cols is not None:
+        if values.size != rows * cols:
+            raise ConfigError(f'parameter {name} has {values.size} entries, expected '
+                              f'{rows}x{cols}={rows * cols} (row-major): {values.tolist()}')
+        return values.reshape(rows, cols)
+    known = rows if rows is not None else cols
+    if values.size % known:
+        raise ConfigError(f'parameter {name} has {values.size} entries, not a multiple of '
+                          f'{known} (row-major, {"rows" if rows is not None else "cols"} = '
+                          f'{known}): {values.tolist()}')
+    other = values.size // known
+    return values.reshape((rows, other) if rows is not None else (other, cols))
+
+
+def build_model(values: Mapping[str, Any], prefix: str = 'model.',
+                overrides: Optional[Mapping[str, Any]] = None) -> LinearGaussianModel:
+    """The LinearGaussianModel (2.1) from flat ``model.*`` values (see the module doc)."""
+    v = dict(values)
+    if overrides:
+        v.update(overrides)
+    A_flat = np.asarray(v[prefix + 'A'], dtype=float).reshape(-1)
+    n = int(v.get(prefix + 'n_states', 0) or 0)
+    if n == 0:
+        n = int(round(math.sqrt(A_flat.size)))
+        if n * n != A_flat.size or n == 0:
+            raise ConfigError(f'parameter {prefix}A has {A_flat.size} entries, not N^2 for '
+                              f'any N (set {prefix}n_states): {A_flat.tolist()}')
+    A = _matrix(prefix + 'A', A_flat, n, n)
+    C = _matrix(prefix + 'C', v[prefix + 'C'], cols=n)
+    B = _matrix(prefix + 'B', v[prefix + 'B'], rows=n)
+    D = _matrix(prefix + 'D', v[prefix + 'D'], rows=C.shape[0])
+    G_flat = v.get(prefix + 'G', [])
+    G = None if len(G_flat) == 0 else _matrix(prefix + 'G', G_flat, rows=n)
+    try:
+        return LinearGaussianModel(A=A, B=B, C=C, D=D, G=G)
+    except ModelError as exc:
+        raise ConfigError(f'model parameters ({prefix}*): {exc}') from exc
+
+
+def _qos(name: str, profile: str, depth: int) -> QosConfig:
+    return QosConfig(profile=profile, depth=int(depth))
+
+
+def _state_names(values, n: int, key: str = 'model.state_names') -> Tuple[str, ...]:
+    names = list(values.get(key) or [])
+    if not names:
+        return tuple(f'x{i}' for i in range(n))
+    if len(names) != n or len(set(names)) != n:
+        raise ConfigError(f'parameter {key} must hold {n} distinct names, got {names!r}')
+    return tuple(names)
+
+
+def check_risk(model: LinearGaussianModel, theta: float, Q: np.ndarray, R0: np.ndarray,
+               name: str = 'filter.theta') -> float:
+    """Raise :class:`ConfigError` unless θ keeps Theorem 1's condition along (2.15) from R0.
+
+    Returns the largest admissible θ (:func:`rs_estimator.filters.existence_bound`), or inf
+    without computing it when θ = 0.
+    """
+    if theta <= 0.0:
+        return math.inf
+    bound = existence_bound(model, Q=Q, R0=R0)
+    if not theta < bound:
+        raise ConfigError(
+            f'parameter {name}={theta!r} violates the existence condition of Theorem 1 '
+            f'(R_k^-1 + C\'D^-1C - θQ > 0) for this model and prior; the largest admissible '
+            f'θ is {bound:.6g}')
+    return bound
+
+
+def measurement_names(raw: Mapping[str, Any]) -> List[str]:
+    """The sensor names: ``measurements.names``, or every ``measurements.<name>.*`` key."""
+    if 'measurements.names' in raw:
+        names = raw['measurements.names']
+        if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+            raise ConfigError(f'parameter measurements.names must be a list of strings, got '
+                              f'{names!r}')
+        names = list(names)
+    else:
+        names = []
+        for key in raw:
+            parts = key.split('.')
+            if len(parts) == 3 and parts[0] == 'measurements' and parts[1] not in names:
+                names.append(parts[1])
+        names = names or ['y']
+    if not names or len(set(names)) != len(names):
+        raise ConfigError(f'parameter measurements.names must be distinct and non-empty, got '
+                          f'{names!r}')
+    for n in names:
+        if not n.replace('_', '').isalnum():
+            raise ConfigError(f'measurement name {n!r} must be alphanumeric (and _)')
+    return names
+
+
+def estimator_specs(names: Iterable[str]) -> Tuple[ParamSpec, ...]:
+    specs = list(ESTIMATOR_PARAMS)
+    for n in names:
+        specs.extend(measurement_params(n))
+    return tuple(specs)
+
+
+def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorConfig:
+    """The validated :class:`EstimatorConfig` from a YAML file or a flat/nested mapping."""
+    raw = read_parameters(path_or_mapping, node_name)
+    names = measurement_names(raw)
+    values = _resolve(raw, estimator_specs(names), 'estimator')
+    values['measurements.names'] = names
+    model = build_model(values)
+    n, p = model.n_states, model.n_outputs
+
+    mode = values['filter.mode']
+    theta = values['filter.theta']
+    Q = _matrix('filter.Q', values['filter.Q'], n, n, default=np.eye(n))
+    P0 = _matrix('filter.P0', values['filter.P0'], n, n, default=np.eye(n))
+    x0 = np.asarray(values['filter.x0'], dtype=float).reshape(-1)
+    if x0.size == 0:
+        x0 = np.zeros(n)
+    if x0.size != n:
+        raise ConfigError(f'parameter filter.x0 has {x0.size} entries, expected N={n}: '
+                          f'{x0.tolist()}')
+    for pname, M in (('filter.Q', Q), ('filter.P0', P0)):
+        try:
+            check_symmetric(pname, M, definite=True)
+        except ModelError as exc:
+            raise ConfigError(f'parameter {exc}') from exc
+    check_risk(model, theta, Q, P0)
+
+    measurements = []
+    sizes = []
+    readers = []
+    for name in names:
+        p_ = f'measurements.{name}.'
+        try:
+            reader = compile_reader(values[p_ + 'type'], values[p_ + 'fields'],
+                                    values[p_ + 'topic'])
+        except FieldSpecError as exc:
+            raise ConfigError(f'measurements.{name}: {exc}') from exc
+        if not values[p_ + 'topic']:
+            raise ConfigError(f'parameter {p_}topic is empty')
+        readers.append(reader)
+        sizes.append(reader.size)
+    unknown = [i for i, s in enumerate(sizes) if s is None]
+    known_total = sum(s for s in sizes if s is not None)
+    if len(unknown) > 1:
+        raise ConfigError('at most one sensor may use a whole unbounded array (its length is '
+                          f'inferred from P); these do: {[names[i] for i in unknown]}')
+    if unknown:
+        sizes[unknown[0]] = p - known_total
+        if sizes[unknown[0]] <= 0:
+            raise ConfigError(f'measurements.{names[unknown[0]]}: no rows of y left for it '
+                              f'(P={p}, the other sensors give {known_total})')
+    if sum(sizes) != p:
+        raise ConfigError(f'the measurement fields give {sum(sizes)} entries of y '
+                          f'({", ".join(f"{nm}: {s}" for nm, s in zip(names, sizes))}) but '
+                          f'model.C and model.D have P={p} rows')
+    start = 0
+    topics = set()
+    for name, size in zip(names, sizes):
+        p_ = f'measurements.{name}.'
+        topic = values[p_ + 'topic']
+        if topic in topics:
+            raise ConfigError(f'parameter {p_}topic={topic!r} is used by two sensors')
+        topics.add(topic)
+        measurements.append(MeasurementConfig(
+            name=name, topic=topic, type=values[p_ + 'type'], fields=tuple(values[p_ + 'fields']),
+            qos=_qos(p_ + 'qos', values[p_ + 'qos'], values[p_ + 'depth']),
+            rows=(start, start + size)))
+        start += size
+
+    control = ControlConfig(
+        topic=values['control.topic'], type=values['control.type'],
+        fields=tuple(values['control.fields']),
+        timeout_ns=int(round(values['control.timeout'] * 1e9)),
+        qos=_qos('control.qos', values['control.qos'], values['control.depth']))
+    if control.enabled:
+        if model.G is None:
+            raise ConfigError(f'parameter control.topic={control.topic!r} is set but model.G '
+                              f'is empty: the input has nowhere to enter')
+        try:
+            creader = compile_reader(control.type, control.fields, control.topic)
+        except FieldSpecError as exc:
+            raise ConfigError(f'control: {exc}') from exc
+        if creader.size is not None and creader.size != model.n_inputs:
+            raise ConfigError(f'parameter control.fields={list(control.fields)!r} gives '
+                              f'{creader.size} inputs, model.G has {model.n_inputs} columns')
+        if control.topic in topics:
+            raise ConfigError(f'parameter control.topic={control.topic!r} is also a sensor')
+
+    primary = values['step.primary'] or names[0]
+    if primary not in names:
+        raise ConfigError(f'parameter step.primary={primary!r} is not one of '
+                          f'measurements.names {names!r}')
+    return EstimatorConfig(
+        model=model, state_names=_state_names(values, n),
+        filter=FilterConfig(mode=mode, theta=theta, Q=Q, x0=x0, P0=P0),
+        measurements=tuple(measurements), control=control,
+        adaptation=AdaptationConfig(
+            enabled=values['adaptation.enabled'], driver=values['adaptation.driver'],
+            estimate=values['adaptation.estimate'],
+            forgetting=values['adaptation.forgetting'], warmup=values['adaptation.warmup'],
+            statistics=values['adaptation.statistics'],
+            feedback=values['adaptation.feedback']),
+        step=StepConfig(mode=values['step.mode'], primary=primary),
+        time=TimeConfig(use_header_stamp=values['time.use_header_stamp'],
+                        jump_threshold_ns=int(round(values['time.jump_threshold'] * 1e9))),
+        gating=GatingConfig(enabled=values['gating.enabled'],
+                            probability=values['gating.probability']),
+        consistency=ConsistencyConfig(window=values['consistency.window'],
+                                      probability=values['consistency.probability'],
+                                      action=values['consistency.action']),
+        output=OutputConfig(
+            frame_id=values['output.frame_id'],
+            qos=_qos('output.qos', values['output.qos'], values['output.depth']),
+            prediction=values['output.prediction'], model=values['output.model'],
+            diagnostics_period_ns=int(round(values['diagnostics.period'] * 1e9))),
+        params=values)
+
+
+def load_simulator_config(path_or_mapping,
+                          node_name: str = 'gauss_markov_simulator') -> SimulatorConfig:
+    """The validated :class:`SimulatorConfig` (the true plant and its publishing)."""
+    raw = read_parameters(path_or_mapping, node_name)
+    values = _resolve(raw, SIMULATOR_PARAMS, 'simulator')
+    model = build_model(values)
+    n = model.n_states
+    segments = [(0, model)]
+    k_damage = values['simulator.damage.step']
+    if k_damage >= 0:
+        changes = {}
+        if values['simulator.damage.A']:
+            changes['A'] = _matrix('simulator.damage.A', values['simulator.damage.A'], n, n)
+        if values['simulator.damage.C']:
+            changes['C'] = _matrix('simulator.damage.C', values['simulator.damage.C'],
+                                   model.n_outputs, n)
+        if not changes:
+            raise ConfigError(f'parameter simulator.damage.step={k_damage} is set but neither '
+                              f'simulator.damage.A nor simulator.damage.C is')
+        try:
+            damaged = model.replace(**changes)
+        except ModelError as exc:
+            raise ConfigError(f'damage model: {exc}') from exc
+        if k_damage == 0:
+            segments = [(0, damaged)]
+        else:
+            segments.append((k_damage, damaged))
+    x0 = np.asarray(values['simulator.x0'], dtype=float).reshape(-1)
+    if x0.size == 0:
+        x0 = np.zeros(n)
+    if x0.size != n:
+        raise ConfigError(f'parameter simulator.x0 has {x0.size} entries, expected N={n}')
+    topic = values['simulator.measurement.topic']
+    try:
+        writer = compile_writer(values['simulator.measurement.type'],
+                                values['simulator.measurement.fields'], topic)
+    except FieldSpecError as exc:
+        raise ConfigError(f'simulator.measurement: {exc}') from exc
+    size = sum(s.size for s in writer.specs if s.size is not None)
+    if all(s.size is not None for s in writer.specs) and size != model.n_outputs:
+        raise ConfigError(f'parameter simulator.measurement.fields='
+                          f'{values["simulator.measurement.fields"]!r} holds {size} entries, '
+                          f'the model has P={model.n_outputs} outputs')
+    if values['simulator.control.profile'] != 'none':
+        if model.G is None:
+            raise ConfigError('parameter simulator.control.profile is set but model.G is empty')
+        try:
+            compile_writer(values['simulator.control.type'],
+                           values['simulator.control.fields'],
+                           values['simulator.control.topic'])
+        except FieldSpecError as exc:
+            raise ConfigError(f'simulator.control: {exc}') from exc
+    return SimulatorConfig(
+        schedule=Schedule(tuple(segments)), state_names=_state_names(values, n),
+        seed=values['simulator.seed'], rate=values['simulator.rate'],
+        rate_factor=values['simulator.rate_factor'], steps=values['simulator.steps'],
+        x0=x0, start_time_ns=int(round(values['simulator.start_time'] * 1e9)),
+        publish_clock=values['simulator.publish_clock'],
+        wait_for_subscribers=values['simulator.wait_for_subscribers'],
+        frame_id=values['simulator.frame_id'],
+        measurement=MeasurementConfig(
+            name='y', topic=topic, type=values['simulator.measurement.type'],
+            fields=tuple(values['simulator.measurement.fields']),
+            qos=_qos('simulator.measurement.qos', values['simulator.measurement.qos'],
+                     values['simulator.measurement.depth']),
+            rows=(0, model.n_outputs)),
+        ground_truth_topic=values['simulator.ground_truth.topic'],
+        control_topic=values['simulator.control.topic'],
+        control_type=values['simulator.control.type'],
+        control_fields=tuple(values['simulator.control.fields']),
+        control_profile=values['simulator.control.profile'],
+        control_amplitude=values['simulator.control.amplitude'],
+        control_period=values['simulator.control.period'],
+        params=values)
