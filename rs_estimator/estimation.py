@@ -789,6 +789,9 @@ def batch_multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
     A = np.broadcast_to(model.A if A0 is None else np.asarray(A0, dtype=float).reshape(
         (-1, n, n) if np.ndim(A0) == 3 else (n, n)), (S, n, n)).copy()
     C = model.C
+    P0 = None if P0 is None else np.asarray(P0, dtype=float).reshape(n, n)
+    Q = None if Q is None else np.asarray(Q, dtype=float).reshape(n, n)
+    x0 = None if x0 is None else np.asarray(x0, dtype=float).reshape(n)
     As = np.empty((S, passes + 1, n, n))
     oe = np.empty((S, passes + 1))
     pe = np.empty((S, passes + 1))
