@@ -432,16 +432,14 @@ class RiskSensitiveFilter(KalmanFilter):
         return float(np.min(np.linalg.eigvalsh(info)))
 
 
-def existence_bound(model: LinearGaussianModel, Q=None, R0=None, max_steps: int = 20000,
-                    grid: int = 32, rounds: int = 4) -> float:
+def existence_bound(model: LinearGaussianModel, Q=None, R0=None, max_steps: int = 2000,
+                    grid: int = 32, rtol: float = 1e-4) -> float:
     """The largest θ for which Theorem 1's condition holds at every step of (2.15) from R0.
 
     The step-0 bound 1/λ_max(L'Σ_0 L) brackets it from above. Admissibility is monotone in θ
-    (R_k grows with θ), so a grid of θ values is tested at once — the Riccati recursion runs
-    stacked over the grid until every trial has converged or failed (or ``max_steps``) — and
-    the bracket is refined ``rounds`` times: resolution bound / grid**rounds.
-    A model whose Riccati recursion has not converged after ``max_steps`` is judged on that
-    horizon only; the running filter still checks every step.
+    (R_k grows with θ), so a grid of θ values is tested at once (:func:`_admissible`, stacked
+    over the grid): first a logarithmic grid down to 1e-12 of the step-0 bound, then linear
+    grids until the bracket is within ``rtol``. The value returned is admissible.
     """
     n = model.n_states
     Q = np.eye(n) if Q is None else as_matrix('Q', Q, rows=n, cols=n)
@@ -452,18 +450,21 @@ def existence_bound(model: LinearGaussianModel, Q=None, R0=None, max_steps: int 
     if not np.isfinite(hi):
         return hi
     lo = 0.0
-    for _ in range(rounds):
-        thetas = np.linspace(lo, hi, grid + 1)[1:]
+    thetas = hi * np.logspace(-12, 0, grid + 1)
+    for _ in range(12):
         ok = _admissible(model, thetas, Q_chol, R0, max_steps)
         if ok.all():
-            return float(hi) if hi == thetas[-1] and lo == 0.0 else float(thetas[-1])
+            return float(thetas[-1])
         first_bad = int(np.argmin(ok))
         lo, hi = (lo if first_bad == 0 else thetas[first_bad - 1]), thetas[first_bad]
+        if lo > 0.0 and hi - lo <= rtol * lo:
+            break
+        thetas = np.linspace(lo, hi, grid + 1)[1:]
     return float(lo)
 
 
 def is_admissible(model: LinearGaussianModel, theta: float, Q=None, R0=None,
-                  max_steps: int = 20000) -> bool:
+                  max_steps: int = 2000) -> bool:
     """Whether θ keeps Theorem 1's condition along (2.15) from R0 (one trial; cheaper than
     :func:`existence_bound`, which callers need only for the reason of a rejection)."""
     n = model.n_states
@@ -473,9 +474,15 @@ def is_admissible(model: LinearGaussianModel, theta: float, Q=None, R0=None,
 
 
 def _admissible(model, thetas, Q_chol, R0, max_steps):
-    """For each θ of ``thetas``, whether (2.15) from R0 keeps Theorem 1's condition."""
+    """For each θ of ``thetas``, whether (2.15) from R0 keeps Theorem 1's condition.
+
+    Two checks, both stacked over θ: the steady state R_∞(θ) of (2.15) must exist and satisfy
+    the condition (:func:`_steady_state_ok`) — a path from R0 <= R_∞ rises monotonically to
+    R_∞, where the condition is hardest — and the path itself from R0 is iterated until it
+    converges (or ``max_steps``) to catch a transient violation from a large prior.
+    """
     thetas = np.asarray(thetas, dtype=float)
-    alive = np.ones(thetas.shape, dtype=bool)
+    alive = _steady_state_ok(model, thetas, Q_chol, R0)
     done = np.zeros(thetas.shape, dtype=bool)
     R = np.broadcast_to(R0, thetas.shape + R0.shape)
     eye = np.eye(Q_chol.shape[-1])
@@ -494,3 +501,57 @@ def _admissible(model, thetas, Q_chol, R0, max_steps):
             break
         R = R_next
     return alive & np.all(np.isfinite(R), axis=(-2, -1))
+
+
+def _steady_state_ok(model, thetas, Q_chol, R0=None, max_doublings: int = 64):
+    """Whether the steady state of (2.15) exists and meets Theorem 1's condition, per θ.
+
+    (2.15) is R' = BB' + A R (I + M R)^-1 A' with M = C'D^-1C - θQ, a discrete Riccati
+    equation X = E'X(I + GX)^-1 E + H with E = A', G = M, H = BB'. The structure-preserving
+    doubling algorithm (Chu, Fan & Lin 2005) gives the iterate from R = 0 after 2^j steps in j
+    doublings, so slow modes (|λ(A)| near 1) converge in tens of steps, not 10^5. The iterates
+    from 0 rise monotonically while admissible, so the condition is checked at each of them.
+    The same matrices give the 2^j-step map from any R0, H_j + E_j'R0(I + G_j R0)^-1 E_j: with
+    θ > 0 (2.15) has a second, unstable fixed point, and a prior above it diverges (slowly, if
+    |λ(A)| is near 1), so the path from R0 is checked at every 2^j too.
+    """
+    thetas = np.asarray(thetas, dtype=float)
+    n = model.n_states
+    eye = np.eye(n)
+    Q = Q_chol @ _T(Q_chol)
+    CtDinvC = model.C.T @ np.linalg.solve(model.DDt, model.C)
+    E = np.broadcast_to(model.A.T, thetas.shape + (n, n))
+    G = _sym(CtDinvC - thetas[:, None, None] * Q)
+    H = np.broadcast_to(model.BBt, thetas.shape + (n, n))
+    ok = np.ones(thetas.shape, dtype=bool)
+    converged = np.zeros(thetas.shape, dtype=bool)
+    G0 = G
+
+    def condition_holds(R):
+        # R^-1 + M > 0 written as I + R^1/2 M R^1/2 > 0, which needs no inverse of R.
+        vals, vecs = np.linalg.eigh(np.where(ok[..., None, None], R, eye))
+        Rh = vecs * np.sqrt(np.clip(vals, 0.0, None))[..., None, :]
+        cond = _sym(eye + _T(Rh) @ G0 @ Rh)
+        good = np.all(np.isfinite(cond), axis=(-2, -1)) & (np.min(vals, axis=-1) >= 0.0)
+        cond = np.where(good[..., None, None], cond, eye)
+        return good & (np.min(np.linalg.eigvalsh(cond), axis=-1) > 0.0)
+
+    with np.errstate(over='ignore', invalid='ignore'):   # a diverging trial is marked, not fatal
+        for _ in range(max_doublings):
+            ok &= condition_holds(H)
+            if R0 is not None:
+                W0 = np.where(ok[..., None, None], eye + G @ R0, eye)
+                R_from_prior = _sym(H + _T(E) @ R0 @ np.linalg.solve(W0, E))
+                ok &= condition_holds(R_from_prior)
+            if np.all(converged | ~ok):
+                break
+            W = np.where(ok[..., None, None], eye + G @ H, eye)
+            WiE = np.linalg.solve(W, E)
+            E_next = E @ WiE
+            G_next = _sym(G + E @ np.linalg.solve(W, G) @ _T(E))
+            H_next = _sym(H + _T(E) @ H @ WiE)
+            scale = np.maximum(1.0, np.max(np.abs(H), axis=(-2, -1)))
+            converged |= np.max(np.abs(H_next - H), axis=(-2, -1)) <= 1e-12 * scale
+            ok &= np.all(np.isfinite(H_next), axis=(-2, -1))
+            E, G, H = E_next, G_next, H_next
+    return ok & converged
