@@ -187,7 +187,8 @@ def clear_cache():
 
 # -- linear recursions --------------------------------------------------------------------------
 
-def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray) -> np.ndarray:
+def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray,
+                     out: Optional[np.ndarray] = None) -> np.ndarray:
     """x_k = F x_k-1 + V_k for k = 0..T-1 from x_-1 = ``x_prev``; V time-major (T, R, N).
 
     Many records (R N² large): one time loop whose every step is one array operation over
@@ -196,28 +197,34 @@ def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray) -> np.nda
     the number of numpy calls grows like √T, not T.
     """
     T, R, N = V.shape
-    out = np.empty_like(V)
+    if out is None:
+        out = np.empty_like(V)
     if T == 0:
         return out
-    if N == 1 and R * N * N < 64:
+    if N == 1 and R < 128 and T >= 64:
         from scipy.signal import lfilter
         f = float(F[0, 0])
         v = np.ascontiguousarray(V[:, :, 0].T)                       # (R, T)
         y = lfilter([1.0], [1.0, -f], v, axis=1, zi=f * x_prev.reshape(R, 1))[0]
         out[:, :, 0] = y.T
         return out
-    if R * N * N >= 2048 or T < 64:
-        Ft = np.ascontiguousarray(F.T)
+    if R >= 128 or T < 64:
+        # In place, one or two array operations per step over the records.
         x = x_prev
         if N == 1:
             f = float(F[0, 0])
             for k in range(T):
-                x = f * x + V[k]
-                out[k] = x
+                o = out[k]
+                np.multiply(x, f, out=o)
+                o += V[k]
+                x = o
         else:
+            Ft = np.ascontiguousarray(F.T)
             for k in range(T):
-                x = x @ Ft + V[k]
-                out[k] = x
+                o = out[k]
+                np.matmul(x, Ft, out=o)
+                o += V[k]
+                x = o
         return out
     L = int(math.ceil(math.sqrt(T)))
     nb = int(math.ceil(T / L))
@@ -243,7 +250,8 @@ def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray) -> np.nda
         s = s @ FLt + Z[b, L - 1]
     # X[b, j, r, n] = Z[b, j, r, n] + Σ_m F^(j+1)[n, m] starts[b, r, m]
     X = Z + np.tensordot(starts, Fpow, axes=([2], [2])).transpose(0, 2, 1, 3)
-    return X.reshape(nb * L, R, N)[:T]
+    out[:] = X.reshape(nb * L, R, N)[:T]
+    return out
 
 
 def filter_time_major(model: LinearGaussianModel, Y: np.ndarray, seq: GainSequence,
@@ -270,11 +278,11 @@ def filter_time_major(model: LinearGaussianModel, Y: np.ndarray, seq: GainSequen
         X[k] = x
     if n_tv < T:
         K, F = seq.K[-1], seq.F[-1]
-        V = Y[n_tv:] @ K.T
+        V = Y[n_tv:] * K[0, 0] if K.shape == (1, 1) else Y[n_tv:] @ K.T
         if use_u:
             H = (eye - K @ C) @ model.G
             V += U[n_tv - 1:T - 1] @ H.T
-        X[n_tv:] = linear_recursion(F, V, np.ascontiguousarray(x, dtype=float))
+        linear_recursion(F, V, np.ascontiguousarray(x, dtype=float), out=X[n_tv:])
     return X
 
 

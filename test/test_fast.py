@@ -1,0 +1,184 @@
+"""Fast filter paths against the reference step code (rs_estimator.filters).
+
+Tolerance: 1e-12 absolute on unit-scale data (the frozen steady-state gain differs from the
+Riccati iterate by ~1e-14 relative; see rs_estimator.fast).
+"""
+
+import numpy as np
+import pytest
+
+from rs_estimator.fast import FastStepper, filter_records, gain_sequence, linear_recursion
+from rs_estimator.filters import ExistenceError, KalmanFilter, RiskSensitiveFilter
+from rs_estimator.model import LinearGaussianModel
+from rs_estimator.plant import simulate
+
+TOL = 1e-12
+FIELDS = ('x', 'P', 'P_prop', 'z', 'x_pred', 'P_pred', 'innovation', 'S')
+
+
+def random_model(N, P, with_input, seed=0):
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((N, N))
+    A *= 0.9 / np.max(np.abs(np.linalg.eigvals(A)))
+    G = rng.standard_normal((N, 2)) if with_input else None
+    return LinearGaussianModel(A, 0.5 * rng.standard_normal((N, N)),
+                               rng.standard_normal((P, N)), 0.7 * np.eye(P), G=G)
+
+
+def make(model, theta):
+    if theta:
+        return RiskSensitiveFilter(model, theta=theta, Q=np.eye(model.n_states),
+                                   x0=0.1 * np.ones(model.n_states))
+    return KalmanFilter(model, x0=0.1 * np.ones(model.n_states))
+
+
+def inputs(model, T):
+    if model.G is None:
+        return None
+    return np.random.default_rng(7).standard_normal((T, model.n_inputs))
+
+
+CASES = [(N, P, g, th) for N, P in ((1, 1), (2, 1), (2, 3), (6, 1), (6, 3))
+         for g in (False, True) for th in (0.0, 0.02)]
+
+
+@pytest.mark.parametrize('N,P,with_input,theta', CASES)
+def test_stepper_equals_reference_step(N, P, with_input, theta):
+    model = random_model(N, P, with_input)
+    T = 300
+    U = inputs(model, T)
+    Y = simulate(model, T, seed=3, U=U).y
+    ref, fast = make(model, theta), FastStepper(make(model, theta))
+    for k in range(T):
+        u = None if U is None or k == 0 else U[k - 1]
+        np.testing.assert_allclose(fast.step(Y[k], u), ref.step(Y[k], u), rtol=0, atol=TOL)
+    assert fast.steady, 'the Riccati should have converged within 300 steps'
+    a, b = fast.state, ref.state
+    assert a.k == b.k == T - 1
+    for f in FIELDS:
+        np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=0, atol=TOL, err_msg=f)
+    u_next = None if U is None else U[-1]
+    np.testing.assert_allclose(fast.prediction(u_next), ref.prediction(u_next), atol=TOL)
+    np.testing.assert_allclose(fast.nis, ref.nis, atol=1e-10)
+
+
+@pytest.mark.parametrize('N,P,with_input,theta', CASES)
+def test_batch_equals_reference_filter(N, P, with_input, theta):
+    model = random_model(N, P, with_input, seed=1)
+    T = 400
+    U = inputs(model, T)
+    Y = simulate(model, T, seed=4, U=U).y
+    ref = make(model, theta).filter(Y, U)
+    Q = np.eye(N) if theta else None
+    fast = filter_records(model, Y, theta, Q, x0=0.1 * np.ones(N), U=U)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=TOL)
+    # many records at once, each equal to its own serial run
+    Ys = np.stack([simulate(model, T, seed=s, U=U).y for s in range(3)])
+    many = filter_records(model, Ys, theta, Q, x0=0.1 * np.ones(N), U=U)
+    for s in range(3):
+        np.testing.assert_allclose(many[s], make(model, theta).filter(Ys[s], U), atol=TOL)
+
+
+def test_scalar_step_is_float_arithmetic_of_the_same_filter():
+    model = LinearGaussianModel(0.9, 1.0, 1.0, 1.2)
+    Y = simulate(model, 200, seed=0).y[:, 0]
+    ref, fast = RiskSensitiveFilter(model, theta=0.5), FastStepper(
+        RiskSensitiveFilter(model, theta=0.5))
+    for y in Y:
+        x = fast.step_scalar(float(y))
+        assert isinstance(x, float)
+        assert abs(x - ref.step(y)[0]) <= TOL
+    np.testing.assert_allclose(fast.prediction(), ref.prediction(), atol=TOL)
+    np.testing.assert_allclose(fast.state.z, ref.state.z, atol=TOL)
+
+
+def test_fallbacks_dropout_model_and_risk_changes():
+    model = random_model(2, 1, True, seed=5)
+    T = 400
+    U = inputs(model, T)
+    Y = simulate(model, T, seed=2, U=U).y
+    ref = RiskSensitiveFilter(model, theta=0.01, Q=np.eye(2))
+    fast = FastStepper(RiskSensitiveFilter(model, theta=0.01, Q=np.eye(2)))
+    model2 = model.replace(A=0.95 * model.A)
+    for k in range(T):
+        u = None if k == 0 else U[k - 1]
+        y = None if k in (150, 151) else Y[k]           # a dropout: predict only
+        if k == 200:
+            for f in (ref, fast):
+                f.set_model(model2)
+        if k == 300:
+            for f in (ref, fast):
+                f.set_risk(0.02)
+        np.testing.assert_allclose(fast.step(y, u), ref.step(y, u), atol=TOL)
+    assert fast.steady
+    for f in FIELDS:
+        np.testing.assert_allclose(getattr(fast.state, f), getattr(ref.state, f), atol=TOL)
+    # moving the state between filters: the stepper takes it and goes on equal
+    fast.state = ref.state
+    for k in range(5):
+        np.testing.assert_allclose(fast.step(Y[k], U[k]), ref.step(Y[k], U[k]), atol=TOL)
+
+
+@pytest.mark.parametrize('N', [1, 3])
+def test_bad_measurement_leaves_the_state_unchanged(N):
+    model = random_model(N, 1, False)
+    fast = FastStepper(KalmanFilter(model))
+    Y = simulate(model, 300, seed=0).y
+    for y in Y:
+        fast.step(y)
+    assert fast.steady
+    before = fast.state
+    for bad in ([np.nan], [np.inf], [1.0, 2.0]):
+        with pytest.raises(ValueError):
+            fast.step(np.array(bad))
+        after = fast.state
+        assert after.k == before.k
+        for f in FIELDS:
+            np.testing.assert_array_equal(getattr(after, f), getattr(before, f))
+
+
+def test_existence_error_at_the_same_step_as_reference():
+    model = LinearGaussianModel(1.0, 1.0, 1.0, 1.0)
+    theta = 3.0                          # beyond the bound: fails after a few steps
+    Y = simulate(model, 50, seed=0).y
+    ref = RiskSensitiveFilter(model, theta=theta)
+    k_fail = None
+    for k in range(50):
+        try:
+            ref.step(Y[k])
+        except ExistenceError:
+            k_fail = k
+            break
+    assert k_fail is not None
+    fast = FastStepper(RiskSensitiveFilter(model, theta=theta))
+    for k in range(k_fail):
+        fast.step(Y[k])
+    with pytest.raises(ExistenceError):
+        fast.step(Y[k_fail])
+    with pytest.raises(ExistenceError) as info:
+        filter_records(model, Y, theta)
+    assert info.value.k == k_fail
+
+
+def test_gain_sequence_matches_filter_covariances():
+    model = random_model(3, 2, False, seed=2)
+    seq = gain_sequence(model, 0.05, np.eye(3), None, cache=False)
+    assert seq.steady
+    f = RiskSensitiveFilter(model, theta=0.05, Q=np.eye(3))
+    run = f.run(simulate(model, seq.n, seed=0).y)
+    np.testing.assert_array_equal(seq.P_pred, run.P_pred)     # same step functions: bit-equal
+    np.testing.assert_array_equal(seq.Sigma, run.P)
+
+
+@pytest.mark.parametrize('R', [1, 3, 300])
+def test_linear_recursion_against_a_plain_loop(R):
+    rng = np.random.default_rng(0)
+    F = 0.3 * rng.standard_normal((4, 4))
+    V = rng.standard_normal((1000, R, 4))
+    x_prev = rng.standard_normal((R, 4))
+    expected = np.empty_like(V)
+    x = x_prev
+    for k in range(V.shape[0]):
+        x = x @ F.T + V[k]
+        expected[k] = x
+    np.testing.assert_allclose(linear_recursion(F, V, x_prev), expected, rtol=0, atol=1e-12)
