@@ -503,6 +503,21 @@ def _admissible(model, thetas, Q_chol, R0, max_steps):
     return alive & np.all(np.isfinite(R), axis=(-2, -1))
 
 
+def _solve_or_mark(W, B, ok):
+    """W^-1 B over a stack; a trial whose W is singular is marked not ok (in place)."""
+    try:
+        return np.linalg.solve(W, B)
+    except np.linalg.LinAlgError:
+        out = np.zeros(np.broadcast_shapes(W.shape[:-2], B.shape[:-2]) + B.shape[-2:])
+        Bb = np.broadcast_to(B, out.shape)
+        for i in np.ndindex(out.shape[:-2]):
+            try:
+                out[i] = np.linalg.solve(W[i], Bb[i])
+            except np.linalg.LinAlgError:
+                ok[i] = False
+        return out
+
+
 def _steady_state_ok(model, thetas, Q_chol, R0=None, max_doublings: int = 64):
     """Whether the steady state of (2.15) exists and meets Theorem 1's condition, per θ.
 
@@ -541,14 +556,15 @@ def _steady_state_ok(model, thetas, Q_chol, R0=None, max_doublings: int = 64):
             ok &= condition_holds(H)
             if R0 is not None:
                 W0 = np.where(ok[..., None, None], eye + G @ R0, eye)
-                R_from_prior = _sym(H + _T(E) @ R0 @ np.linalg.solve(W0, E))
+                W0iE = _solve_or_mark(W0, E, ok)
+                R_from_prior = _sym(H + _T(E) @ R0 @ W0iE)
                 ok &= condition_holds(R_from_prior)
             if np.all(converged | ~ok):
                 break
             W = np.where(ok[..., None, None], eye + G @ H, eye)
-            WiE = np.linalg.solve(W, E)
+            WiE = _solve_or_mark(W, E, ok)
             E_next = E @ WiE
-            G_next = _sym(G + E @ np.linalg.solve(W, G) @ _T(E))
+            G_next = _sym(G + E @ _solve_or_mark(W, G, ok) @ _T(E))
             H_next = _sym(H + _T(E) @ H @ WiE)
             scale = np.maximum(1.0, np.max(np.abs(H), axis=(-2, -1)))
             converged |= np.max(np.abs(H_next - H), axis=(-2, -1)) <= 1e-12 * scale
