@@ -1,0 +1,136 @@
+"""Batched Monte Carlo engine against serial filter runs, and exact split/merge."""
+
+import numpy as np
+import pytest
+
+from rs_estimator.filters import KalmanFilter, RiskSensitiveFilter
+from rs_estimator.metrics import expected_cost, measured_cost, output_error
+from rs_estimator.model import LinearGaussianModel, ModelSet
+from rs_estimator.montecarlo import (SweepResult, exact_sum, merge_all, run_sweep,
+                                     simulate_runs, split_seeds)
+from rs_estimator.plant import simulate
+
+BASE = LinearGaussianModel(1.0, 1.0, 1.0, 1.0)
+EXAMPLE1 = ModelSet([BASE.replace(A=0.8), BASE.replace(A=0.9), BASE],
+                    probabilities=[0.2, 0.3, 0.5], names=['A=0.8', 'A=0.9', 'A=1.0'])
+ASSUMED = LinearGaussianModel(0.9, 1.0, 1.0, 1.2)
+
+
+def model6(seed=0, P=2):
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((6, 6))
+    A *= 0.95 / np.max(np.abs(np.linalg.eigvals(A)))
+    return LinearGaussianModel(A, 0.4 * rng.standard_normal((6, 3)),
+                               rng.standard_normal((P, 6)), 0.5 * np.eye(P))
+
+
+@pytest.mark.parametrize('model,prior', [(BASE, None), (model6(), None),
+                                         (model6(1), (np.ones(6), 2 * np.eye(6)))])
+def test_simulation_equals_plant_simulate_bit_for_bit(model, prior):
+    seeds = [0, 5, 17, 2 ** 40]
+    X, Y = simulate_runs(model, 120, seeds, prior=prior)
+    for i, seed in enumerate(seeds):
+        sim = simulate(model, 120, seed=seed, prior=prior)
+        np.testing.assert_array_equal(X[:, i], sim.x)
+        np.testing.assert_array_equal(Y[:, i], sim.y)
+
+
+def test_per_run_costs_equal_serial_filters():
+    thetas = [0.0, 0.3, 0.6]
+    seeds = range(6)
+    T = 150
+    r = run_sweep([ASSUMED, ASSUMED.replace(A=0.8)], EXAMPLE1, thetas, seeds, T)
+    for a, assumed in enumerate((ASSUMED, ASSUMED.replace(A=0.8))):
+        for m, (_, true_model, _) in enumerate(EXAMPLE1):
+            for s in seeds:
+                sim = simulate(true_model, T + 1, seed=s)
+                for t, theta in enumerate(thetas):
+                    f = RiskSensitiveFilter(assumed, theta=theta) if theta else \
+                        KalmanFilter(assumed)
+                    xh = f.filter(sim.y)
+                    assert r.wm[a, t, m, s] == pytest.approx(measured_cost(sim.x, xh),
+                                                             rel=1e-12)
+                    assert r.oe[a, t, m, s] == pytest.approx(
+                        output_error(sim.y, xh, assumed.C), rel=1e-12)
+                assert r.wm_kf[a, m, s] == r.wm[a, 0, m, s]
+    better = (r.wm < r.wm_kf[:, None]).mean(axis=-1)
+    np.testing.assert_array_equal(r.rs_better_fraction(), better)
+
+
+def test_expected_cost_equals_metrics_expected_cost():
+    seeds = range(40)
+    T = 100
+    r = run_sweep(ASSUMED, EXAMPLE1, [0.5], seeds, T)
+    W, se = r.expected_cost()
+    ref = expected_cost(lambda: RiskSensitiveFilter(ASSUMED, theta=0.5), EXAMPLE1, T, seeds)
+    assert W[0, 0] == pytest.approx(ref.mean, rel=1e-12)
+    assert se[0, 0] == pytest.approx(ref.std_error, rel=1e-9)
+    np.testing.assert_allclose(r.mean_wm()[0, 0], ref.per_model_mean, rtol=1e-12)
+    np.testing.assert_allclose(r.std_wm()[0, 0], ref.per_model_std, rtol=1e-9)
+    Wk, sek = r.kf_expected_cost()
+    refk = expected_cost(lambda: KalmanFilter(ASSUMED), EXAMPLE1, T, seeds)
+    assert Wk[0] == pytest.approx(refk.mean, rel=1e-12)
+    lo, hi = r.confidence_interval()
+    assert lo[0, 0] == pytest.approx(W[0, 0] - 1.959963984540054 * se[0, 0])
+    assert hi[0, 0] > W[0, 0] > lo[0, 0]
+
+
+def test_six_state_engine_matches_serial():
+    model = model6(2, P=3)
+    true = ModelSet([model, model.replace(A=0.97 * model.A)])
+    r = run_sweep(model, true, [0.0, 0.01], range(4), 80, Q=np.eye(6), filter_P0=2 * np.eye(6))
+    for m, (_, tm, _) in enumerate(true):
+        for s in range(4):
+            sim = simulate(tm, 81, seed=s)
+            xh = RiskSensitiveFilter(model, theta=0.01, R0=2 * np.eye(6)).filter(sim.y)
+            assert r.wm[0, 1, m, s] == pytest.approx(measured_cost(sim.x, xh), rel=1e-11)
+
+
+def test_two_halves_merge_exactly_to_the_whole():
+    seeds = list(range(24))
+    thetas = [0.0, 0.25, 0.5]
+    whole = run_sweep(ASSUMED, EXAMPLE1, thetas, seeds, 120)
+    first, second = split_seeds(seeds, 2)
+    halves = [run_sweep(ASSUMED, EXAMPLE1, thetas, part, 120) for part in (second, first)]
+    merged = merge_all(halves)                          # order of the jobs does not matter
+    assert merged.stats.equals(whole.stats)
+    np.testing.assert_array_equal(merged.seeds, whole.seeds)
+    np.testing.assert_array_equal(merged.wm, whole.wm)
+    for a, b in zip(merged.expected_cost(), whole.expected_cost()):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(merged.rs_better_fraction(), whole.rs_better_fraction())
+    # chunking inside one job does not change a thing either
+    chunked = run_sweep(ASSUMED, EXAMPLE1, thetas, seeds, 120, max_bytes=1)
+    assert chunked.timing['chunk_runs'] == 1
+    assert chunked.stats.equals(whole.stats)
+    with pytest.raises(ValueError):
+        whole.merge(halves[0])                          # shared seeds
+
+
+def test_six_state_halves_merge_exactly(tmp_path):
+    model = model6(3)
+    whole = run_sweep(model, model, [0.0, 0.02], range(10), 60, Q=np.eye(6))
+    parts = [run_sweep(model, model, [0.0, 0.02], s, 60, Q=np.eye(6), keep_runs=False)
+             for s in split_seeds(range(10), 3)]
+    for i, p in enumerate(parts):                       # jobs on other machines: via files
+        p.save(str(tmp_path / f'part{i}.npz'))
+    merged = merge_all([SweepResult.load(str(tmp_path / f'part{i}.npz')) for i in range(3)])
+    assert merged.stats.equals(whole.stats)
+    np.testing.assert_array_equal(merged.mean_wm(), whole.mean_wm())
+    np.testing.assert_array_equal(merged.std_wm(), whole.std_wm())
+
+
+def test_exact_sum_is_exact_and_associative():
+    rng = np.random.default_rng(0)
+    v = rng.standard_normal(5000) * 10.0 ** rng.integers(-30, 30, 5000)
+    from fractions import Fraction
+    exact = sum(Fraction(float(x)) for x in v)
+    assert Fraction(exact_sum(v), 2 ** 1126) == exact
+    assert exact_sum(v[:1234]) + exact_sum(v[1234:]) == exact_sum(v)
+
+
+def test_inadmissible_theta_is_marked_not_raised():
+    r = run_sweep(ASSUMED, EXAMPLE1, [0.0, 0.5, 50.0], range(3), 50)
+    assert r.admissible.tolist() == [[True, True, False]]
+    assert np.isnan(r.expected_cost()[0][0, 2])
+    assert np.all(np.isnan(r.wm[0, 2]))
