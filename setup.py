@@ -28,6 +28,7 @@ setup(
     entry_points={
         'console_scripts': [
             'rs-experiment = rs_estimator.experiments:main',
+            'rs-tune = rs_estimator.tune:main',
         ],
     },
 )
