@@ -773,11 +773,54 @@ class BatchMultiPassResult:
         return self.output_error[:, -1]
 
 
+def _scalar_batch_filter(A, BBt, C, DDt, Y, theta, Q, x0, P0):
+    """The N = P = 1 case of :func:`rs_estimator.filters.batch_filter` elementwise on (S,)
+    arrays (the same Joseph update and Woodbury form of (2.15), without the small-matrix
+    overhead of batched linalg); equal to it to round-off. A (S,), Y (S, T) -> x̂ (S, T)."""
+    S, T = Y.shape
+    bb, c, dd = (float(np.asarray(M).reshape(())) for M in (BBt, C, DDt))
+    q = 1.0 if Q is None else float(np.asarray(Q).reshape(()))
+    th = float(theta)
+    x = np.zeros(S) + (0.0 if x0 is None else float(np.asarray(x0).reshape(())))
+    P_prop = np.full(S, 1.0 if P0 is None else float(np.asarray(P0).reshape(())))
+    out = np.empty((S, T))
+    for k in range(T):
+        if k > 0:
+            x_pred = A * x
+            P_pred = A * P_prop * A + bb
+        else:
+            x_pred, P_pred = x, P_prop
+        S_k = c * P_pred * c + dd
+        K = P_pred * c / S_k
+        ikc = 1.0 - K * c
+        Sigma = ikc * P_pred * ikc + K * dd * K
+        x = x_pred + K * (Y[:, k] - c * x_pred)
+        out[:, k] = x
+        if th != 0.0:
+            m = 1.0 - th * q * Sigma
+            if np.any(m <= 0.0):
+                i = int(np.argmin(m))
+                raise ExistenceError(k, th, float(1.0 / Sigma[i] - th * q),
+                                     float(1.0 / (q * Sigma[i])))
+            P_prop = Sigma + th * (Sigma * q * Sigma) / m
+        else:
+            P_prop = Sigma
+    return out
+
+
+def _filter_records(A, model, Y, theta, Q, x0, P0):
+    if model.n_states == 1 and model.n_outputs == 1 and np.ndim(theta) == 0:
+        return _scalar_batch_filter(A[:, 0, 0], model.BBt, model.C, model.DDt, Y[..., 0],
+                                    theta, Q, x0, P0)[..., None]
+    return batch_filter(A, model.BBt, model.C, model.DDt, Y, theta=theta, Q=Q, x0=x0, P0=P0)
+
+
 def batch_multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
                      tol: Optional[float] = None, theta=0.0, Q=None, x0=None,
                      P0=None) -> BatchMultiPassResult:
     """:func:`multi_pass` over many records Y (S, T, P) at once (per-seed Â as a batch of
-    models in :func:`rs_estimator.filters.batch_filter`). Equal to the serial version."""
+    models in :func:`rs_estimator.filters.batch_filter`; for N = P = 1 its elementwise
+    scalar form). Equal to the serial version to round-off."""
     Y = np.asarray(Y, dtype=float)
     if Y.ndim != 3:
         raise ValueError(f'Y must be (S, T, P), got shape {Y.shape}')
@@ -799,7 +842,7 @@ def batch_multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
     count = np.zeros(S, dtype=int)
     As[:, 0] = A
     for pass_no in range(passes + 1):
-        X = batch_filter(A, model.BBt, C, model.DDt, Y, theta=theta, Q=Q, x0=x0, P0=P0)
+        X = _filter_records(A, model, Y, theta, Q, x0, P0)
         oe[:, pass_no] = _output_error(Y, X, C)
         pe[:, pass_no] = _prediction_error(Y, X, A, C)
         if pass_no == passes:
@@ -818,7 +861,7 @@ def batch_multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
         As[:, pass_no + 1] = A
         if tol is not None and np.all(done):
             As[:, pass_no + 2:] = A[:, None]
-            X = batch_filter(A, model.BBt, C, model.DDt, Y, theta=theta, Q=Q, x0=x0, P0=P0)
+            X = _filter_records(A, model, Y, theta, Q, x0, P0)
             oe[:, pass_no + 1:] = _output_error(Y, X, C)[:, None]
             pe[:, pass_no + 1:] = _prediction_error(Y, X, A, C)[:, None]
             break

@@ -1,0 +1,316 @@
+"""Example 2 of the paper: estimating A with Kalman vs risk-sensitive filter states.
+
+The plant is x_k+1 = 0.9 x_k + 0.1 w_k+1, y_k = x_k + 0.1 v_k, x_0 = 0 (covariances BB' =
+DD' = 0.01). The assumed model is wrong in C: C̄ = 0.6, B̄ = D̄ = 0.1, so the true system is
+not in the model set. From Â^0 = 0.6 the multi-pass (missing-data) estimator filters the
+1000-point record with Â^l-1 and refits A from the filtered states, 10 passes, once with a
+Kalman filter and once with the risk-sensitive filter (θ = 35, Q = 1).
+
+Existence (Theorem 1): R_k^-1 + C̄²/DD' - θ > 0 at every step. Since R_k^-1 > 0, any
+θ <= C̄²/DD' (36 for C̄ = 0.6) is admissible at every step for every Â, whatever R_0 is; the
+exact bound is 36 + min_k R_k^-1 and depends on R_0 and Â. The paper's θ = 35 sits under 36.
+We take R_0 = P_0 = 0.01 = BB': x_0 = 0 is known, so the prior is tight, and R_0 must be > 0.
+For C̄ = 0.8 and 0.9 the uniform bounds are 64 and 81; we report θ = 35 (the paper's value,
+admissible for both) and θ = (35/36) C̄²/DD' (the paper's relative margin).
+
+Over many seeds this reports Â and the filtered output error 1/T Σ (y_k - C̄ x̂_k)² for KF
+and RS, the fraction of seeds where RS is closer to A = 0.9 and where it has the lower output
+error; the online estimator (3.3)/(3.6) on the same data with Â fed back into the filter; and
+the convergence speed from a poor guess (Section 3.3) with the true model in the set.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+
+import numpy as np
+
+from rs_estimator.estimation import (
+    batch_adaptive_filter, batch_multi_pass, steps_to_converge, uniform_theta_bound)
+from rs_estimator.filters import existence_bound
+from rs_estimator.model import LinearGaussianModel
+from rs_estimator.plant import simulate
+
+A_TRUE = 0.9
+TRUE = LinearGaussianModel(A=A_TRUE, B=0.1, C=1.0, D=0.1)
+PAPER = {'kf_A': 0.9474, 'rs_A': 0.9049, 'kf_output_error': 0.002964,
+         'rs_output_error': 0.001879}
+R0 = 0.01
+A0 = 0.6
+PAPER_MARGIN = 35.0 / 36.0
+CONVERGENCE_A0 = 0.0
+CONVERGENCE_TOL = 0.05
+
+
+def add_arguments(parser):
+    parser.add_argument('--seeds', type=int, default=200, help='number of seeds (default 200)')
+    parser.add_argument('--seed-base', type=int, default=0, help='first seed (default 0)')
+    parser.add_argument('--length', type=int, default=1000, help='data points (default 1000)')
+    parser.add_argument('--passes', type=int, default=10, help='passes (default 10)')
+    parser.add_argument('--theta', type=float, default=35.0, help='θ for C̄=0.6 (default 35)')
+    parser.add_argument('--json', action='store_true', help='print one JSON object')
+    parser.add_argument('--plot', metavar='PNG', help='write Â per pass and Â_k online')
+
+
+def _stats(v) -> dict:
+    v = np.asarray(v, dtype=float)
+    return {'mean': float(v.mean()), 'std': float(v.std(ddof=1)) if v.size > 1 else 0.0,
+            'median': float(np.median(v))}
+
+
+def _summary(res) -> dict:
+    A = res.A_final[:, 0, 0]
+    oe = res.output_error_final
+    pe = res.prediction_error[:, -1]
+    last_change = np.abs(res.A_hat[:, -1, 0, 0] - res.A_hat[:, -2, 0, 0])
+    return {'A_mean': float(A.mean()), 'A_std': float(A.std(ddof=1)) if A.size > 1 else 0.0,
+            'output_error_mean': float(oe.mean()),
+            'output_error_std': float(oe.std(ddof=1)) if oe.size > 1 else 0.0,
+            'prediction_error_mean': float(pe.mean()),
+            'last_pass_change_max': float(last_change.max()),
+            'A_per_pass_mean': res.A_hat[:, :, 0, 0].mean(axis=0).tolist()}
+
+
+def _compare(kf, rs) -> dict:
+    dk = np.abs(kf.A_final[:, 0, 0] - A_TRUE)
+    dr = np.abs(rs.A_final[:, 0, 0] - A_TRUE)
+    return {'rs_closer_fraction': float(np.mean(dr < dk)),
+            'rs_lower_output_error_fraction': float(np.mean(
+                rs.output_error_final < kf.output_error_final)),
+            'rs_lower_prediction_error_fraction': float(np.mean(
+                rs.prediction_error[:, -1] < kf.prediction_error[:, -1]))}
+
+
+_CACHE: dict = {}
+
+
+def _cached(key, fn):
+    # The KF runs and existence bounds repeat across θ values of one C̄ and one record set.
+    if key not in _CACHE:
+        _CACHE[key] = fn()
+    return _CACHE[key]
+
+
+def _multi_pass_setting(Y, C_bar, theta, passes, a0=A0):
+    assumed = TRUE.replace(A=a0, C=C_bar)
+    tag = (id(Y), Y.shape, C_bar, passes, a0)
+    kf = _cached(('kf',) + tag, lambda: batch_multi_pass(assumed, Y, A0=a0, passes=passes,
+                                                         theta=0.0, P0=R0))
+    rs = batch_multi_pass(assumed, Y, A0=a0, passes=passes, theta=theta, P0=R0)
+    bound = _cached(('bound', C_bar, a0), lambda: existence_bound(assumed,
+                                                                  R0=np.array([[R0]])))
+    out = {'C_bar': C_bar, 'theta': theta,
+           'theta_uniform_bound': uniform_theta_bound(assumed),
+           'theta_bound_at_A0': bound,
+           'kf': _summary(kf), 'rs': _summary(rs)}
+    out.update(_compare(kf, rs))
+    return out, kf, rs
+
+
+def _online(Y, assumed, theta, warmup, a0):
+    run = batch_adaptive_filter(assumed, Y, theta=theta, P0=R0, estimate='A',
+                                statistics='plugin', warmup=warmup, feedback=True,
+                                A0=np.array([[a0]]))
+    return run
+
+
+def _online_summary(run, Y, C_bar) -> dict:
+    A = run.A_hat[:, -1, 0, 0]
+    e = Y[:, 1:, 0] - C_bar * run.x[:, 1:, 0]
+    oe = np.mean(e * e, axis=1)
+    return {'A_mean': float(A.mean()), 'A_std': float(A.std(ddof=1)) if A.size > 1 else 0.0,
+            'output_error_mean': float(oe.mean()), '_A': A, '_oe': oe}
+
+
+def _settling(A_hat, a, tol):
+    """First step after which |Â_k - A| < tol for the rest of the record; -1 if never."""
+    outside = np.abs(A_hat[..., 0, 0] - a) >= tol
+    T = outside.shape[-1]
+    last_out = T - 1 - np.argmax(outside[:, ::-1], axis=1)
+    settled = np.where(outside.any(axis=1), last_out + 1, 0)
+    return np.where(outside[:, -1], -1, settled)
+
+
+def _speed(run, tol) -> dict:
+    first = steps_to_converge(run.A_hat, A_TRUE, tol)
+    settle = _settling(run.A_hat, A_TRUE, tol)
+    err = np.abs(run.A_hat[:, :, 0, 0] - A_TRUE)
+    T = err.shape[1]
+    at = {str(k): float(err[:, k].mean()) for k in (50, 100, 300, T - 1) if k < T}
+
+    def med(v):
+        ok = v >= 0
+        return float(np.median(v[ok])) if np.any(ok) else None
+
+    return {'first_within_median': med(first), 'first_within_never': int(np.sum(first < 0)),
+            'settled_median': med(settle), 'settled_never': int(np.sum(settle < 0)),
+            'mean_abs_error_at_step': at, 'A_final_mean': float(run.A_hat[:, -1, 0, 0].mean()),
+            '_settle': settle}
+
+
+def compute(seeds=200, length=1000, passes=10, theta=35.0, seed_base=0):
+    """All Example 2 numbers; returns (summary dict, traces for plotting)."""
+    t0 = time.perf_counter()
+    Y = np.stack([simulate(TRUE, length, seed=seed_base + s).y for s in range(seeds)])
+    main, kf, rs = _multi_pass_setting(Y, 0.6, theta, passes)
+    out = dict(main)
+    out['setting'] = {'A': A_TRUE, 'C': 1.0, 'B': 0.1, 'D': 0.1, 'C_bar': 0.6, 'B_bar': 0.1,
+                      'D_bar': 0.1, 'A0': A0, 'length': length, 'passes': passes,
+                      'theta': theta, 'Q': 1.0, 'R0': R0, 'seeds': seeds,
+                      'seed_base': seed_base, 'statistics': 'plugin'}
+    out['paper'] = PAPER
+    others = []
+    for C_bar in (0.8, 0.9):
+        bound = uniform_theta_bound(TRUE.replace(C=C_bar))
+        for th in (theta, round(PAPER_MARGIN * bound, 2)):
+            o, _, _ = _multi_pass_setting(Y, C_bar, th, passes)
+            others.append(o)
+    out['other_settings'] = others
+    out['initial_guesses'] = []
+    for a0 in (0.3, 0.95):
+        o, _, _ = _multi_pass_setting(Y, 0.6, theta, passes, a0=a0)
+        out['initial_guesses'].append({'A0': a0, 'kf_A_mean': o['kf']['A_mean'],
+                                       'rs_A_mean': o['rs']['A_mean']})
+
+    # The online estimator (3.3)/(3.6) on the same data: Â_k fed back into the filter.
+    assumed = TRUE.replace(A=A0, C=0.6)
+    warmup = 20
+    on_kf = _online(Y, assumed, 0.0, warmup, A0)
+    on_rs = _online(Y, assumed, theta, warmup, A0)
+    skf, srs = _online_summary(on_kf, Y, 0.6), _online_summary(on_rs, Y, 0.6)
+    online = {'setting': {'C_bar': 0.6, 'A0': A0, 'theta': theta, 'warmup': warmup,
+                          'forgetting': 1.0, 'statistics': 'plugin', 'feedback': True},
+              'kf': {k: v for k, v in skf.items() if not k.startswith('_')},
+              'rs': {k: v for k, v in srs.items() if not k.startswith('_')},
+              'rs_closer_fraction': float(np.mean(np.abs(srs['_A'] - A_TRUE)
+                                                  < np.abs(skf['_A'] - A_TRUE))),
+              'rs_lower_output_error_fraction': float(np.mean(srs['_oe'] < skf['_oe']))}
+    out['online'] = online
+
+    # Convergence from a poor guess with the true model in the set (C̄ = C = 1).
+    in_set = TRUE.replace(A=CONVERGENCE_A0)
+    conv = {'setting': {'C_bar': 1.0, 'A0': CONVERGENCE_A0, 'tol': CONVERGENCE_TOL,
+                        'warmup': 10, 'forgetting': 1.0, 'statistics': 'plugin',
+                        'feedback': True, 'theta_uniform_bound': uniform_theta_bound(TRUE)}}
+    cv_runs = {}
+    for name, th in (('kf', 0.0), ('rs', theta), ('rs_theta10', 10.0)):
+        run = _online(Y, in_set, th, 10, CONVERGENCE_A0)
+        sp = _speed(run, CONVERGENCE_TOL)
+        cv_runs[name] = (run, sp)
+        conv[name] = {k: v for k, v in sp.items() if not k.startswith('_')}
+        conv[name]['theta'] = th
+    sk, sr = cv_runs['kf'][1]['_settle'], cv_runs['rs'][1]['_settle']
+    both = (sk >= 0) & (sr >= 0)
+    conv['rs_settles_sooner_fraction'] = float(np.mean(sr[both] < sk[both])) if np.any(
+        both) else None
+    out['convergence'] = conv
+    _CACHE.clear()
+    out['elapsed_s'] = round(time.perf_counter() - t0, 2)
+    traces = {'kf_passes': kf.A_hat[:, :, 0, 0], 'rs_passes': rs.A_hat[:, :, 0, 0],
+              'online_kf': on_kf.A_hat[:, :, 0, 0], 'online_rs': on_rs.A_hat[:, :, 0, 0],
+              'conv_kf': cv_runs['kf'][0].A_hat[:, :, 0, 0],
+              'conv_rs': cv_runs['rs'][0].A_hat[:, :, 0, 0]}
+    return out, traces
+
+
+def _fmt_row(name, d):
+    return (f'  {name:<4} Â = {d["A_mean"]:.4f} ± {d["A_std"]:.4f}   output error '
+            f'{d["output_error_mean"]:.6f}')
+
+
+def format_text(out) -> str:
+    s = out['setting']
+    lines = [f'Example 2: multi-pass estimation of A (true A = {A_TRUE}), {s["seeds"]} seeds '
+             f'x {s["length"]} points, {s["passes"]} passes, Â^0 = {s["A0"]}, R0 = {s["R0"]}',
+             f'C̄ = 0.6, θ = {out["theta"]:g} (uniform bound {out["theta_uniform_bound"]:.4g}, '
+             f'bound at Â^0 {out["theta_bound_at_A0"]:.4g})',
+             _fmt_row('KF', out['kf']) + f'   (paper: Â = {PAPER["kf_A"]}, '
+             f'{PAPER["kf_output_error"]})',
+             _fmt_row('RS', out['rs']) + f'   (paper: Â = {PAPER["rs_A"]}, '
+             f'{PAPER["rs_output_error"]})',
+             f'  RS closer to A in {out["rs_closer_fraction"]:.1%} of seeds; lower output '
+             f'error in {out["rs_lower_output_error_fraction"]:.1%}; lower prediction error '
+             f'|y - C̄Âx̂_k-1|² in {out["rs_lower_prediction_error_fraction"]:.1%}',
+             f'  largest |Â^{s["passes"]} - Â^{s["passes"] - 1}|: KF '
+             f'{out["kf"]["last_pass_change_max"]:.2e}, '
+             f'RS {out["rs"]["last_pass_change_max"]:.2e}',
+             'Other assumed C̄:']
+    for o in out['other_settings']:
+        lines.append(f'  C̄ = {o["C_bar"]}, θ = {o["theta"]:g} (uniform bound '
+                     f'{o["theta_uniform_bound"]:.4g}): KF Â = {o["kf"]["A_mean"]:.4f}, oe '
+                     f'{o["kf"]["output_error_mean"]:.6f}; RS Â = {o["rs"]["A_mean"]:.4f}, oe '
+                     f'{o["rs"]["output_error_mean"]:.6f}; RS closer {o["rs_closer_fraction"]:.1%}'
+                     f', lower oe {o["rs_lower_output_error_fraction"]:.1%}')
+    lines.append('Other initial guesses (C̄ = 0.6): ' + '; '.join(
+        f'Â^0 = {g["A0"]}: KF {g["kf_A_mean"]:.4f}, RS {g["rs_A_mean"]:.4f}'
+        for g in out['initial_guesses']))
+    on = out['online']
+    lines += ['Online estimator (3.3)/(3.6), Â_k fed back, plug-in statistics, warm-up '
+              f'{on["setting"]["warmup"]}:',
+              _fmt_row('KF', on['kf']), _fmt_row('RS', on['rs']),
+              f'  RS closer in {on["rs_closer_fraction"]:.1%}, lower output error in '
+              f'{on["rs_lower_output_error_fraction"]:.1%}']
+    cv = out['convergence']
+    lines.append(f'Convergence from Â_0 = {cv["setting"]["A0"]} with the true model in the set '
+                 f'(C̄ = 1), |Â_k - A| < {cv["setting"]["tol"]}:')
+    for name in ('kf', 'rs', 'rs_theta10'):
+        c = cv[name]
+        lines.append(f'  {name:<10} θ={c["theta"]:<5g} first within: median '
+                     f'{c["first_within_median"]} (never {c["first_within_never"]}); settled: '
+                     f'median {c["settled_median"]} (never {c["settled_never"]}); mean |err| '
+                     + ', '.join(f'k={k}: {v:.4f}' for k, v in c['mean_abs_error_at_step'].items())
+                     + f'; final Â {c["A_final_mean"]:.4f}')
+    if cv['rs_settles_sooner_fraction'] is not None:
+        lines.append(f'  RS settles sooner than KF in {cv["rs_settles_sooner_fraction"]:.1%} of '
+                     'seeds where both settle')
+    lines.append(f'({out["elapsed_s"]} s)')
+    return '\n'.join(lines)
+
+
+def plot(path, out, traces):
+    from rs_estimator.experiments.plotting import Line, Panel, mean_band, save_panels
+    passes = np.arange(traces['kf_passes'].shape[1])
+    p1 = Panel('Multi-pass Â^l (C̄ = 0.6), mean ± std over seeds', 'pass l', 'Â^l')
+    for key, label in (('kf_passes', 'KF states'), ('rs_passes', f'RS states θ={out["theta"]:g}')):
+        m, band = mean_band(traces[key])
+        p1.lines.append(Line(passes, m, label, band=band, style='o-'))
+    p1.hlines += [(A_TRUE, 'true A', '-'), (PAPER['kf_A'], 'paper KF', '--'),
+                  (PAPER['rs_A'], 'paper RS', ':')]
+    k = np.arange(traces['online_kf'].shape[1])
+    p2 = Panel('Online Â_k (C̄ = 0.6, fed back), mean ± std', 'step k', 'Â_k')
+    p3 = Panel(f'Online Â_k from Â_0 = {CONVERGENCE_A0}, true model in set (C̄ = 1)', 'step k',
+               'Â_k')
+    for panel, kk, rr in ((p2, 'online_kf', 'online_rs'), (p3, 'conv_kf', 'conv_rs')):
+        for key, label in ((kk, 'KF-driven'), (rr, 'RS-driven')):
+            m, band = mean_band(traces[key])
+            panel.lines.append(Line(k, m, label, band=band))
+        panel.hlines.append((A_TRUE, 'true A', '-'))
+    save_panels(path, [p1, p2, p3], title='Example 2 (DSTO-TR-0764): KF vs RS states for '
+                'estimating A', columns=3)
+    return path
+
+
+def run(args) -> int:
+    if args.seeds < 2 or args.length < 20 or args.passes < 1:
+        print('example2: need --seeds >= 2, --length >= 20, --passes >= 1', file=sys.stderr)
+        return 2
+    out, traces = compute(seeds=args.seeds, length=args.length, passes=args.passes,
+                          theta=args.theta, seed_base=args.seed_base)
+    if args.plot:
+        out['plot'] = plot(args.plot, out, traces)
+    if args.json:
+        print(json.dumps(out, indent=None, sort_keys=True))
+    else:
+        print(format_text(out))
+        if args.plot:
+            print(f'plot written to {args.plot}')
+    return 0
+
+
+if __name__ == '__main__':
+    import argparse
+    p = argparse.ArgumentParser(prog='example2')
+    add_arguments(p)
+    sys.exit(run(p.parse_args()))
