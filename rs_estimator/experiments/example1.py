@@ -253,14 +253,14 @@ def plot_figure1(path: str, seed: int, T: int, theta: float = THETA, shown: int 
     n = min(shown, T + 1)
     k = np.arange(n)
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    ax.plot(k, x[0, :n], 'k-', lw=1.6, label='true state x_k')
+    ax.plot(k, x[0, :n], 'k-', lw=1.6, label='true state $x_k$')
     ax.plot(k, x_hat[0, :n], '--', color='tab:blue', lw=1.2, label=f'Kalman filter '
             f'($W^m$ = {w[0]:.4f})')
     ax.plot(k, x_hat[1, :n], '-', color='tab:red', lw=1.0, label=f'risk-sensitive θ = '
             f'{theta:g}, Q = 1 ($W^m$ = {w[1]:.4f})')
     ax.set_xlabel('k')
     ax.set_ylabel('x')
-    ax.set_title(f'Example 1: assumed Â = 0.9, D̂ = 1.2, true A = B = C = D = 1 '
+    ax.set_title(r'Example 1: assumed $\hat A$ = 0.9, $\hat D$ = 1.2, true A = B = C = D = 1 '
                  f'(seed {seed}; $W^m$ over k = 1..{T})', fontsize=10)
     ax.grid(True, alpha=0.3)
     ax.legend(loc='best', fontsize=9)
