@@ -285,8 +285,9 @@ def write_plot(result: TuneResult, path: str):
 
 
 class _Progress:
-    def __init__(self, stream=sys.stderr, width: int = 30):
-        self.stream, self.width = stream, width
+    def __init__(self, stream=None, width: int = 30):
+        self.stream = sys.stderr if stream is None else stream
+        self.width = width
 
     def __call__(self, done: int, total: int):
         filled = int(self.width * done / max(1, total))
@@ -297,7 +298,8 @@ class _Progress:
         self.stream.flush()
 
 
-def report(result: TuneResult, out=sys.stdout):
+def report(result: TuneResult, out=None):
+    out = sys.stdout if out is None else out
     print(f'{"theta":>12} {"W(phi)":>12} {"95% CI":>27} {"P(RS<KF)":>9}', file=out)
     for i, th in enumerate(result.thetas):
         if not result.sweep.admissible[0, i]:

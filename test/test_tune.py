@@ -1,0 +1,101 @@
+"""rs-tune: the θ it picks equals a brute-force serial computation of W(φ) (2.5)."""
+
+import numpy as np
+import pytest
+import yaml
+
+from rs_estimator.filters import RiskSensitiveFilter, existence_bound
+from rs_estimator.metrics import expected_cost
+from rs_estimator.model import LinearGaussianModel
+from rs_estimator.tune import TuneError, load_problem, main, theta_grid, tune
+
+SMALL = {
+    'assumed': {'A': 0.9, 'B': 1.0, 'C': 1.0, 'D': 1.2},
+    'models': [{'name': 'slow', 'probability': 2, 'A': 0.7, 'B': 1, 'C': 1, 'D': 1},
+               {'name': 'fast', 'probability': 1, 'A': 0.99, 'B': 1, 'C': 1, 'D': 1}],
+    'Q': 1.0, 'T': 60, 'seeds': 12, 'theta': {'points': 6, 'margin': 0.9},
+}
+
+
+def brute_force_theta(problem, thetas):
+    costs = []
+    for theta in thetas:
+        ec = expected_cost(lambda: RiskSensitiveFilter(problem.assumed, theta=theta,
+                                                       Q=problem.Q), problem.models,
+                           problem.T, range(*problem.seeds), x0=problem.plant_x0)
+        costs.append(ec.mean)
+    return int(np.argmin(costs)), np.array(costs)
+
+
+def test_tune_picks_the_brute_force_minimiser():
+    problem = load_problem(SMALL)
+    np.testing.assert_allclose(problem.models.probabilities, [2 / 3, 1 / 3])
+    thetas = theta_grid(problem)
+    bound = existence_bound(problem.assumed, problem.Q, problem.filter_P0)
+    assert thetas[0] == 0.0 and thetas[-1] == pytest.approx(0.9 * bound)
+    result = tune(problem)
+    best, costs = brute_force_theta(problem, thetas)
+    assert result.best == best
+    np.testing.assert_allclose(result.W, costs, rtol=1e-12)
+    assert result.W_kf == pytest.approx(costs[0], rel=1e-12)
+
+
+def test_uncertain_intervals_are_sampled_inside_them():
+    doc = dict(SMALL)
+    del doc['models']
+    doc['uncertain'] = {'base': {'A': 0.9, 'B': 1, 'C': 1, 'D': 1},
+                        'A': {'low': 0.8, 'high': 1.0}, 'D': {'low': 0.5, 'high': 2.0},
+                        'count': 7, 'seed': 3}
+    problem = load_problem(doc)
+    assert len(problem.models) == 7
+    A = np.array([m.A[0, 0] for m in problem.models.models])
+    D = np.array([m.D[0, 0] for m in problem.models.models])
+    assert np.all((A >= 0.8) & (A <= 1.0)) and np.all((D >= 0.5) & (D <= 2.0))
+    assert len(set(A)) == 7
+    assert load_problem(doc).models.models[3] == problem.models.models[3]     # seeded
+
+
+@pytest.mark.parametrize('change,match', [
+    ({'assumed': {'A': 0.9}}, 'missing'),
+    ({'seeds': -3}, 'seeds'),
+    ({'theta': {'points': 1}}, 'points'),
+    ({'models': []}, 'models'),
+])
+def test_bad_configuration_names_the_key(change, match):
+    with pytest.raises(TuneError, match=match):
+        load_problem({**SMALL, **change})
+
+
+def test_command_writes_report_plot_and_node_yaml(tmp_path, capsys):
+    cfg = tmp_path / 'tune.yaml'
+    cfg.write_text(yaml.safe_dump(SMALL))
+    out, png = tmp_path / 'params.yaml', tmp_path / 'w.png'
+    assert main([str(cfg), '-o', str(out), '--plot', str(png)]) == 0
+    text = capsys.readouterr()
+    assert 'best theta' in text.out and 'Kalman filter' in text.out
+    assert 'rs-tune [' in text.err                            # progress bar on stderr
+    assert png.read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    params = yaml.safe_load(out.read_text())['rs_estimator']['ros__parameters']
+    problem = load_problem(SMALL)
+    best, _ = brute_force_theta(problem, theta_grid(problem))
+    assert params['filter.theta'] == pytest.approx(theta_grid(problem)[best])
+    assert params['filter.mode'] == 'rs' and params['filter.Q'] == [1.0]
+    config = pytest.importorskip('rs_estimator.config')
+    loaded = config.load_config(str(out))
+    assert loaded.filter.theta == pytest.approx(params['filter.theta'])
+    assert loaded.model == LinearGaussianModel(0.9, 1.0, 1.0, 1.2)
+
+
+def test_split_sweeps_merge_to_the_same_choice(tmp_path, capsys):
+    cfg = tmp_path / 'tune.yaml'
+    cfg.write_text(yaml.safe_dump(SMALL))
+    parts = []
+    for i, rng in enumerate(('0:5', '5:12')):
+        parts.append(str(tmp_path / f'p{i}.npz'))
+        assert main([str(cfg), '--seeds', rng, '--save-sweep', parts[-1], '--quiet',
+                     '--plot', '', '-o', '']) == 0
+    capsys.readouterr()
+    assert main([str(cfg), '--merge', *parts, '--plot', '', '-o', str(tmp_path / 'm.yaml')]) == 0
+    merged = yaml.safe_load((tmp_path / 'm.yaml').read_text())
+    whole = tune(load_problem(SMALL))
+    assert merged['rs_estimator']['ros__parameters']['filter.theta'] == whole.theta
