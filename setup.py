@@ -29,6 +29,7 @@ setup(
         'console_scripts': [
             'rs-experiment = rs_estimator.experiments:main',
             'rs-tune = rs_estimator.tune:main',
+            'rs-bag = rs_estimator.bag.cli:main',
         ],
     },
 )

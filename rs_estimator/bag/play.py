@@ -1,0 +1,118 @@
+"""``rs-bag play``: publish a bag into a live graph with its recorded timing and /clock.
+
+Every message goes out as its recorded serialized bytes (no decode) on a publisher of its
+type, at wall time ``start + (t - t_first) / rate``; before it, /clock
+(``rosgraph_msgs/Clock``) is set to the message's log time, so nodes with use_sim_time see
+the bag's time. ``--loop`` starts over, and the clock jumps back to the first stamp: the
+estimator's time-jump reset (``time.jump_threshold``) is what handles that.
+Publishers are reliable (they match reliable and best-effort subscribers) with a deep queue,
+and playback can wait until every topic has a subscriber, since anything published before
+discovery completes is lost.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from rs_estimator.bag.bag import BagReader
+from rs_estimator.bag.mcap_io import BagError
+
+
+def load_messages(bag: str, topics: Optional[Sequence[str]] = None
+                  ) -> Tuple[List[Tuple[int, str, bytes]], dict, Optional[BagError]]:
+    """(log_time, topic, payload) in bag order, the topic types, and a read error if any."""
+    reader = BagReader(bag)
+    info = reader.topics()
+    out = []
+    error = None
+    try:
+        for names, types, blk in reader.blocks(topics):
+            payloads = blk.payloads()
+            for c, lt, p in zip(blk.channel.tolist(), blk.log_time.tolist(), payloads):
+                out.append((int(lt), names[c], p))
+    except BagError as exc:
+        error = exc
+    types = {t: i.type for t, i in info.items() if topics is None or t in topics}
+    return out, types, error
+
+
+def play(bag: str, rate: float = 1.0, loop: bool = False, start_offset: float = 0.0,
+         topics: Optional[Sequence[str]] = None, clock: bool = True,
+         wait_for_subscribers: float = 0.0, max_loops: Optional[int] = None,
+         log=print) -> int:
+    """Play the bag; returns the number of messages published. Ctrl-C stops cleanly."""
+    import rclpy
+    import rclpy.duration
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+    from rosidl_runtime_py.utilities import get_message
+
+    if rate <= 0:
+        raise ValueError(f'rate must be > 0, got {rate}')
+    msgs, types, error = load_messages(bag, topics)
+    if error is not None:
+        log(f'warning: {error}; playing the {len(msgs)} messages before it', file=sys.stderr)
+    if not msgs:
+        raise BagError(f'{bag}: nothing to play')
+    t_first = msgs[0][0]
+    t0 = t_first + int(round(start_offset * 1e9))
+    msgs = [m for m in msgs if m[0] >= t0]
+    if not msgs:
+        raise BagError(f'{bag}: start offset {start_offset} s is past the end of the bag')
+    t0 = msgs[0][0]
+
+    rclpy.init(args=None)
+    node = rclpy.create_node('rs_bag_player')
+    published = 0
+    try:
+        qos = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        pubs = {t: node.create_publisher(get_message(ty), t, qos) for t, ty in types.items()
+                if t != '/clock'}
+        clock_pub = node.create_publisher(Clock, '/clock', QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE)) if clock else None
+        if wait_for_subscribers > 0:
+            deadline = time.monotonic() + wait_for_subscribers
+            while time.monotonic() < deadline and \
+                    any(p.get_subscription_count() == 0 for p in pubs.values()):
+                rclpy.spin_once(node, timeout_sec=0.05)
+            missing = [t for t, p in pubs.items() if p.get_subscription_count() == 0]
+            if missing:
+                log(f'warning: no subscriber on {missing} after {wait_for_subscribers} s',
+                    file=sys.stderr)
+        stamps = np.array([m[0] for m in msgs], dtype=np.int64)
+        loops = 0
+        clock_msg = Clock()
+        while True:
+            start = time.monotonic()
+            last_clock = None
+            for i, (lt, topic, data) in enumerate(msgs):
+                due = start + (stamps[i] - t0) / 1e9 / rate
+                delay = due - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                if clock_pub is not None and lt != last_clock:
+                    clock_msg.clock.sec = int(lt // 1_000_000_000)
+                    clock_msg.clock.nanosec = int(lt % 1_000_000_000)
+                    clock_pub.publish(clock_msg)
+                    last_clock = lt
+                if topic in pubs:
+                    pubs[topic].publish(data)
+                    published += 1
+            loops += 1
+            if not loop or (max_loops is not None and loops >= max_loops):
+                break
+        for p in pubs.values():     # reliable: let the last samples be acknowledged
+            p.wait_for_all_acked(rclpy.duration.Duration(seconds=2.0))
+    except KeyboardInterrupt:
+        log('interrupted', file=sys.stderr)
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return published

@@ -1,0 +1,203 @@
+"""``rs-bag record``: bags from the simulator run offline, or from live topics of a graph.
+
+Offline, the plant (2.1) is stepped by :class:`~rs_estimator.plant.PlantSimulator` from the
+seed, exactly as the simulator node steps it, and every sample k is written at the stamp
+``start + k·round(10⁹/rate)`` ns (header stamp = log time): the measurement y_k first, then
+the ground truth x_k (``sensor_msgs/JointState``, names = state names), then the known input
+u_k if there is one -- so a reader applies u_k only from step k+1, as (2.1) does. Nothing
+depends on the wall clock: equal config and seed give byte-equal bags.
+
+Live recording (rclpy imported only then) subscribes to the named topics with their
+publishers' type, waits for the publishers, and writes every serialized message as received
+(log time = receive time of the node's clock, so use_sim_time records sim time).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Dict, Optional, Sequence
+
+import numpy as np
+
+from rs_estimator.bag.bag import BagWriter, QosProfile
+from rs_estimator.plant import PlantSimulator
+
+GROUND_TRUTH_TYPE = 'sensor_msgs/msg/JointState'
+
+
+def stamps_ns(start_ns: int, rate: float, k: np.ndarray) -> np.ndarray:
+    """Sample stamps start + k·round(10⁹/rate) ns, as the simulator node stamps them."""
+    return start_ns + np.asarray(k, dtype=np.int64) * int(round(1e9 / rate))
+
+
+def spec_columns(type_name: str, fields: Sequence[str], values: np.ndarray, topic: str = '?'
+                 ) -> Dict[str, np.ndarray]:
+    """Columns (see :mod:`cdr`) that put values (T, n) into the field specs, like
+    :func:`msg_adapters.compile_writer` does for one message."""
+    from msg_adapters import parse_spec
+    cols: Dict[str, np.ndarray] = {}
+    pos = 0
+    T = values.shape[0]
+    for text in fields:
+        s = parse_spec(text, type_name, topic)
+        if not s.is_array:
+            cols[s.path] = values[:, pos]
+            pos += 1
+            continue
+        n = s.size if s.size is not None else values.shape[1] - pos
+        end = s.start + n
+        arr = cols.get(s.path)
+        if arr is None:
+            arr = np.zeros((T, end))
+        elif arr.shape[1] < end:
+            arr = np.concatenate([arr, np.zeros((T, end - arr.shape[1]))], axis=1)
+        arr[:, s.start:end] = values[:, pos:pos + n]
+        cols[s.path] = arr
+        pos += n
+    return cols
+
+
+def stamp_columns(stamps: np.ndarray, frame_id: str) -> Dict[str, object]:
+    return {'header.stamp.sec': stamps // 1_000_000_000,
+            'header.stamp.nanosec': stamps % 1_000_000_000, 'header.frame_id': frame_id}
+
+
+def simulate_arrays(sim_config, steps: int, seed: Optional[int] = None):
+    """(X (T, N), Y (T, P), U (T, U) or None) of the simulator config, streamed like the node."""
+    seed = sim_config.seed if seed is None else seed
+    plant = PlantSimulator(sim_config.schedule, seed=seed, x0=sim_config.x0)
+    m0 = sim_config.model
+    X = np.empty((steps, m0.n_states))
+    Y = np.empty((steps, m0.n_outputs))
+    U = None
+    if sim_config.control_at(0) is not None:
+        U = np.empty((steps, m0.n_inputs))
+    for k in range(steps):
+        u = sim_config.control_at(k)
+        if U is not None:
+            U[k] = u
+        X[k], Y[k] = plant.step(u)
+    return X, Y, U
+
+
+def record_simulation(sim_config, out: str, steps: int, seed: Optional[int] = None,
+                      start_time: Optional[float] = None, overwrite: bool = False,
+                      compression: str = 'zstd') -> dict:
+    """Write the simulator's run of ``steps`` samples to the bag ``out``; returns metadata."""
+    from msg_adapters import has_header
+    if steps < 1:
+        raise ValueError(f'steps must be >= 1, got {steps}')
+    X, Y, U = simulate_arrays(sim_config, steps, seed)
+    start_ns = sim_config.start_time_ns if start_time is None else int(round(start_time * 1e9))
+    if start_ns <= 0:
+        start_ns = 1_000_000_000   # a zero header stamp is rejected by the estimator
+    st = stamps_ns(start_ns, sim_config.rate, np.arange(steps))
+    mc = sim_config.measurement
+    qos_meas = QosProfile(reliability='best_effort' if mc.qos.profile != 'reliable' else
+                          'reliable', depth=mc.qos.depth)
+    with BagWriter(out, overwrite=overwrite, compression=compression) as w:
+        w.add_topic(mc.topic, mc.type, (qos_meas,))
+        w.add_topic(sim_config.ground_truth_topic, GROUND_TRUTH_TYPE)
+        if U is not None and sim_config.control_topic:
+            w.add_topic(sim_config.control_topic, sim_config.control_type)
+        # Blocks of ~64k samples keep memory flat for long runs; each block is flushed in
+        # stamp order (measurement, truth, control at equal stamps).
+        for a in range(0, steps, 65536):
+            b = min(steps, a + 65536)
+            s = st[a:b]
+            cols = spec_columns(mc.type, mc.fields, Y[a:b], mc.topic)
+            if has_header(mc.type):
+                cols.update(stamp_columns(s, sim_config.frame_id))
+            w.write_columns(mc.topic, s, cols)
+            gt = stamp_columns(s, sim_config.frame_id)
+            gt['name'] = list(sim_config.state_names)
+            gt['position'] = X[a:b]
+            w.write_columns(sim_config.ground_truth_topic, s, gt)
+            if U is not None and sim_config.control_topic:
+                cc = spec_columns(sim_config.control_type, sim_config.control_fields, U[a:b],
+                                  sim_config.control_topic)
+                if has_header(sim_config.control_type):
+                    cc.update(stamp_columns(s, sim_config.frame_id))
+                w.write_columns(sim_config.control_topic, s, cc)
+            w.flush()
+    from rs_estimator.bag.bag import BagReader
+    return BagReader(out).metadata
+
+
+# ----------------------------------------------------------------------------- live
+
+def _qos_name(value) -> str:
+    return str(getattr(value, 'name', value)).lower().replace('system_default', 'keep_last')
+
+
+def record_live(out: str, topics: Sequence[str], duration: Optional[float] = None,
+                count: Optional[int] = None, wait: float = 10.0, overwrite: bool = False,
+                log=print) -> dict:
+    """Record ``topics`` of the running graph until ``duration`` s or ``count`` messages
+    (total), or Ctrl-C; the bag is closed properly in every case."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPolicy
+    from rosidl_runtime_py.utilities import get_message
+
+    rclpy.init(args=None)
+    node = rclpy.create_node('rs_bag_recorder')
+    writer = BagWriter(out, overwrite=overwrite)
+    received = {'n': 0}
+    try:
+        deadline = time.monotonic() + wait
+        types: Dict[str, str] = {}
+        while time.monotonic() < deadline and len(types) < len(topics):
+            for name, tl in node.get_topic_names_and_types():
+                if name in topics and tl:
+                    types[name] = tl[0]
+            if len(types) < len(topics):
+                rclpy.spin_once(node, timeout_sec=0.1)
+        missing = [t for t in topics if t not in types]
+        if missing:
+            raise RuntimeError(f'no publisher for {missing} within {wait} s; the graph has: '
+                               f'{sorted(n for n, _ in node.get_topic_names_and_types())}')
+        subs = []
+        for topic in topics:
+            infos = node.get_publishers_info_by_topic(topic)
+            profiles = []
+            reliable = True
+            for info in infos:
+                q = info.qos_profile
+                profiles.append(QosProfile(
+                    history='keep_last', depth=int(q.depth) or 10,
+                    reliability=_qos_name(q.reliability),
+                    durability=_qos_name(q.durability)))
+                reliable = reliable and q.reliability == ReliabilityPolicy.RELIABLE
+            writer.add_topic(topic, types[topic], tuple(profiles) or (QosProfile(),))
+            sub_qos = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
+                                 reliability=ReliabilityPolicy.RELIABLE if reliable
+                                 else ReliabilityPolicy.BEST_EFFORT,
+                                 durability=DurabilityPolicy.VOLATILE)
+
+            def cb(data, topic=topic):
+                writer.write(topic, node.get_clock().now().nanoseconds, data)
+                received['n'] += 1
+
+            subs.append(node.create_subscription(get_message(types[topic]), topic, cb,
+                                                 sub_qos, raw=True))
+        log(f'recording {list(topics)} to {out}', file=sys.stderr)
+        ex = SingleThreadedExecutor()
+        ex.add_node(node)
+        t_end = None if duration is None else time.monotonic() + duration
+        try:
+            while True:
+                if t_end is not None and time.monotonic() >= t_end:
+                    break
+                if count is not None and received['n'] >= count:
+                    break
+                ex.spin_once(timeout_sec=0.05)
+        except KeyboardInterrupt:
+            log('interrupted; closing the bag', file=sys.stderr)
+    finally:
+        meta = writer.close()
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return meta

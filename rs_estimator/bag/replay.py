@@ -1,0 +1,578 @@
+"""``rs-bag replay``: run the estimator over a bag as fast as possible, write the estimates.
+
+Two engines give the same estimates:
+
+* ``step`` drives :class:`rs_estimator.pipeline.Pipeline` message by message, in the bag's
+  order -- the node's own code path, so an estimate replayed here equals what the node
+  publishes for the same messages (bit for bit against the core filters, see the tests).
+* ``batch`` is for the long bags of θ tuning: when the configuration is a plain filter (no
+  adaptation, gating or consistency action, one sensor, no control) and every measurement
+  is one the pipeline accepts (finite, in range, header stamps > 0 and increasing), the
+  Riccati recursion (2.15) does not depend on the data, so the gain sequence is computed once
+  (:func:`rs_estimator.fast.gain_sequence`) and the state recursion (2.14) -- and for the
+  risk-sensitive filter Banavar-Speyer's predictor (Remark 3) -- run as linear recursions
+  over arrays. Results agree with ``step`` to ~1e-13 relative (the frozen steady gain).
+  ``auto`` picks ``batch`` when it applies.
+
+The output bag holds every input message unchanged plus, per filter, ``/<label>/state``,
+``/<label>/prediction`` and ``/<label>/model`` (``sensor_msgs/JointState``, the layouts of
+:mod:`msg_adapters.outputs`), stamped -- and logged -- at the stamp of the measurement each
+estimate incorporates. With ground truth in the bag (the simulator's ``/ground_truth``), the
+measured cost W^m (2.7) and the output error are reported per filter.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+from rs_estimator.bag import cdr
+from rs_estimator.bag.bag import BagReader, BagTopicError, BagWriter, decode_block_objects
+from rs_estimator.bag.mcap_io import BagError
+from rs_estimator.bag.record import stamp_columns
+
+OUTPUT_TYPE = 'sensor_msgs/msg/JointState'
+GROUND_TRUTH = '/ground_truth'
+
+
+@dataclass
+class Variant:
+    """One filter run over the bag: a label (output namespace) and its configuration."""
+
+    label: str
+    config: object
+
+
+@dataclass
+class FilterResult:
+    label: str
+    mode: str
+    theta: float
+    stamps: np.ndarray
+    x: np.ndarray
+    P: np.ndarray
+    x_pred: np.ndarray
+    P_pred: np.ndarray
+    A_hat: np.ndarray
+    C_hat: np.ndarray
+    y: np.ndarray
+    diagnostics: Dict[str, object] = field(default_factory=dict)
+    cost: Optional[float] = None
+    output_error: Optional[float] = None
+
+
+def variants(config_path, compare: Optional[Sequence[str]] = None,
+             thetas: Optional[Sequence[float]] = None, node_name: str = 'rs_estimator'
+             ) -> List[Variant]:
+    """The filters to run: the config as is, or one per ``--compare`` mode / ``--theta``."""
+    from rs_estimator.config import load_config
+    base = load_config(config_path, node_name)
+    if not compare and not thetas:
+        return [Variant(node_name, base)]
+    out = []
+    params = dict(base.params)
+    for mode in compare or ():
+        mode = mode.strip()
+        out.append(Variant(mode, load_config({**params, 'filter.mode': mode}, node_name)))
+    for th in thetas or ():
+        th = float(th)
+        mode = 'rs' if th > 0 else 'kf'
+        label = f'theta_{th:g}'.replace('.', '_').replace('-', 'm')
+        out.append(Variant(label, load_config({**params, 'filter.mode': mode,
+                                               'filter.theta': th}, node_name)))
+    return out
+
+
+def check_topics(reader: BagReader, config) -> None:
+    """Fail before any work if a configured topic is missing or has another type."""
+    for mc in config.measurements:
+        reader.require(mc.topic, mc.type)
+    if config.control.enabled:
+        reader.require(config.control.topic, config.control.type)
+
+
+# ----------------------------------------------------------------------------- outputs
+
+def output_columns(state_names, frame_id, stamps, x, P):
+    from msg_adapters import matrix_names
+    n = x.shape[1]
+    cols = stamp_columns(np.asarray(stamps, dtype=np.int64), frame_id)
+    cols['name'] = list(state_names) + matrix_names('P', n, n)
+    cols['position'] = np.concatenate([x, P.reshape(P.shape[0], -1)], axis=1)
+    return cols
+
+
+def model_columns(frame_id, stamps, A, C):
+    from msg_adapters import matrix_names
+    n = A.shape[-1]
+    p = C.shape[-2]
+    cols = stamp_columns(np.asarray(stamps, dtype=np.int64), frame_id)
+    cols['name'] = matrix_names('A', n, n) + matrix_names('C', p, n)
+    T = len(stamps)
+    cols['position'] = np.concatenate([np.broadcast_to(A, (T, n, n)).reshape(T, -1),
+                                       np.broadcast_to(C, (T, p, n)).reshape(T, -1)], axis=1)
+    return cols
+
+
+def _topics_for(label):
+    return {k: f'/{label}/{k}' for k in ('state', 'prediction', 'model')}
+
+
+# ----------------------------------------------------------------------------- batch engine
+
+def batch_eligible(config) -> Optional[str]:
+    """None if the batch engine applies to the config, else the reason it does not."""
+    if config.adaptation.enabled:
+        return 'adaptation is enabled'
+    if config.gating.enabled:
+        return 'gating is enabled'
+    if config.consistency.action != 'none':
+        return f'consistency.action is {config.consistency.action}'
+    if len(config.measurements) != 1:
+        return 'more than one sensor'
+    if config.control.enabled:
+        return 'a control topic is configured'
+    return None
+
+
+def _data_eligible(config, stamps: np.ndarray, Y: np.ndarray) -> Optional[str]:
+    from rs_estimator.pipeline import MAX_ABS
+    if Y.shape[0] == 0:
+        return 'no measurements'
+    if not np.all(np.isfinite(Y)):
+        return 'non-finite measurements'
+    if np.any(np.abs(Y) > MAX_ABS):
+        return 'out-of-range measurements'
+    if np.any(stamps <= 0):
+        return 'zero stamps'
+    if Y.shape[0] > 1 and np.any(np.diff(stamps) <= 0):
+        return 'stamps do not increase'
+    return None
+
+
+def _stamps_from(cols, log_time, config, type_name):
+    from msg_adapters import has_header
+    if has_header(type_name) and config.time.use_header_stamp:
+        return cols['header.stamp.sec'].astype(np.int64) * 1_000_000_000 + \
+            cols['header.stamp.nanosec'].astype(np.int64)
+    return np.asarray(log_time, dtype=np.int64)
+
+
+def _y_from(cols, mc) -> np.ndarray:
+    from msg_adapters import parse_spec
+    parts = []
+    for text in mc.fields:
+        s = parse_spec(text, mc.type, mc.topic)
+        col = cols[s.path]
+        if not s.is_array:
+            parts.append(np.asarray(col, dtype=float).reshape(-1, 1))
+        else:
+            parts.append(np.asarray(col, dtype=float)[:, s.start:s.stop])
+    return np.concatenate(parts, axis=1)
+
+
+def _tv_then_steady(F_tv, V, x_init, F_steady):
+    """x_k = F_k x_k-1 + V_k: own F for the first len(F_tv) steps, then F_steady."""
+    from rs_estimator.fast import linear_recursion
+    T, N = V.shape
+    out = np.empty((T, N))
+    x = np.asarray(x_init, dtype=float)
+    n_tv = min(T, F_tv.shape[0])
+    for k in range(n_tv):
+        x = F_tv[k] @ x + V[k]
+        out[k] = x
+    if n_tv < T:
+        out[n_tv:] = linear_recursion(F_steady, V[n_tv:, None, :], x[None, :])[:, 0, :]
+    return out
+
+
+def batch_filter_run(config, Y: np.ndarray):
+    """(x, P, x_pred, P_pred, nis) of the pipeline's filter over Y (T, P), as arrays."""
+    from rs_estimator.fast import filter_time_major, gain_sequence
+    fc = config.filter
+    m = config.model
+    rs = fc.mode == 'rs'
+    theta = fc.theta if rs else 0.0
+    T = Y.shape[0]
+    seq = gain_sequence(m, theta, fc.Q, fc.P0, max_steps=max(T + 1, 2))
+    if seq.error is not None and seq.n <= T:
+        raise seq.error
+    X = filter_time_major(m, Y[:, None, :], seq, fc.x0[None, :])[:, 0, :]
+    idx = np.minimum(np.arange(T), seq.n - 1)
+    nxt = np.minimum(np.arange(T) + 1, seq.n - 1)
+    P = seq.Sigma[idx]
+    P_pred = seq.P_pred[nxt]
+    A, C = m.A, m.C
+    if rs:
+        # Banavar-Speyer: z_k = A (I - M_k C) z_k-1 + A M_k y_k, M_k = P_prop_k C'(DD')^-1
+        Dinv = np.linalg.inv(m.DDt)
+        M = seq.P_prop @ C.T @ Dinv
+        eye = np.eye(m.n_states)
+        F = A @ (eye - M @ C)
+        G_y = A @ M
+        n_tv = min(T, seq.n - 1 if seq.steady else seq.n)
+        V = np.einsum('kij,kj->ki', G_y[idx], Y)
+        # step 0 starts from z = x0 without a prediction: z_0 = A (x0 + M_0 (y_0 - C x0))
+        Z = _tv_then_steady(F[:n_tv], V, fc.x0, F[-1])
+        x_pred = Z
+    else:
+        x_pred = X @ A.T
+    prior = np.concatenate([fc.x0[None, :], X[:-1] @ A.T], axis=0)
+    nu = Y - prior @ C.T
+    S = seq.S[idx]
+    nis = np.einsum('ki,ki->k', nu, np.linalg.solve(S, nu[:, :, None])[:, :, 0])
+    return X, P, x_pred, P_pred, nis
+
+
+# ----------------------------------------------------------------------------- driver
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool, stream=sys.stderr):
+        self.total = max(int(total), 1)
+        self.enabled = enabled and total >= 20000
+        self.stream = stream
+        self.last = 0.0
+        self.t0 = time.monotonic()
+
+    def update(self, done: int):
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now - self.last < 0.2 and done < self.total:
+            return
+        self.last = now
+        frac = min(done / self.total, 1.0)
+        bar = '#' * int(30 * frac)
+        rate = done / max(now - self.t0, 1e-9)
+        self.stream.write(f'\r[{bar:<30}] {100 * frac:5.1f}% {done}/{self.total} '
+                          f'{rate:,.0f} msg/s')
+        self.stream.flush()
+
+    def close(self):
+        if self.enabled:
+            self.stream.write('\n')
+            self.stream.flush()
+
+
+@dataclass
+class ReplayResult:
+    results: List[FilterResult]
+    input_messages: int
+    engine: str
+    seconds: float
+    error: Optional[BagError] = None
+    truth_steps: int = 0
+
+
+def _copy_block(writer: BagWriter, names, types, blk, topic_ids):
+    for cid in np.unique(blk.channel).tolist():
+        idx = np.nonzero(blk.channel == cid)[0]
+        topic = names[cid]
+        if topic not in topic_ids:
+            continue
+        out_cid = topic_ids[topic]
+        ln = blk.length[idx]
+        for L in np.unique(ln).tolist():
+            sel = idx[ln == L]
+            rows = blk.buf[blk.offset[sel][:, None] + np.arange(L)] if L else \
+                np.zeros((sel.shape[0], 0), np.uint8)
+            writer.mcap.write_block(out_cid, blk.log_time[sel], rows,
+                                    publish_time=blk.publish_time[sel])
+
+
+def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None,
+           engine: str = 'auto', progress: bool = True, truth_topic: str = GROUND_TRUTH,
+           overwrite: bool = False) -> ReplayResult:
+    """Replay the bag through every variant in one pass over the data; see the module doc."""
+    if engine not in ('auto', 'step', 'batch'):
+        raise ValueError(f"engine must be auto, step or batch, got {engine!r}")
+    t0 = time.monotonic()
+    reader = BagReader(bag_path)
+    for v in variants_:
+        check_topics(reader, v.config)
+    cfg0 = variants_[0].config
+    topics_info = reader.topics()
+    total = sum(t.count for t in topics_info.values())
+    want_engine = engine
+    reasons = [batch_eligible(v.config) for v in variants_]
+    if engine == 'batch' and any(reasons):
+        raise ValueError(f'the batch engine does not apply: {next(r for r in reasons if r)}')
+    if engine == 'auto':
+        want_engine = 'batch' if not any(reasons) else 'step'
+    has_truth = truth_topic in topics_info
+    writer = None
+    topic_ids: Dict[str, int] = {}
+    if output:
+        writer = BagWriter(output, overwrite=overwrite)
+        for t in topics_info.values():
+            topic_ids[t.name] = writer.add_topic(t.name, t.type)
+        for v in variants_:
+            for t in _topics_for(v.label).values():
+                writer.add_topic(t, OUTPUT_TYPE)
+    if want_engine == 'batch':
+        result = _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth,
+                            total, progress)
+        if result is None:        # the data disqualified it: the step engine is exact
+            if writer is not None:
+                writer.mcap.abort()
+                writer = BagWriter(output, overwrite=True)
+                for t in topics_info.values():
+                    topic_ids[t.name] = writer.add_topic(t.name, t.type)
+                for v in variants_:
+                    for t in _topics_for(v.label).values():
+                        writer.add_topic(t, OUTPUT_TYPE)
+            want_engine = 'step'
+    if want_engine == 'step':
+        result = _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth,
+                           total, progress)
+    results, n_in, truth, error = result
+    if writer is not None:
+        writer.close()
+    steps = 0
+    if truth is not None:
+        steps = _score(results, truth, cfg0)
+    return ReplayResult(results, n_in, want_engine, time.monotonic() - t0, error, steps)
+
+
+def _truth_from(names, types, blk, truth_topic, store):
+    ids = [c for c, t in names.items() if t == truth_topic]
+    if not ids:
+        return
+    idx = np.nonzero(np.isin(blk.channel, ids))[0]
+    if idx.shape[0] == 0:
+        return
+    try:
+        cols = cdr.decode_block(types[ids[0]], blk, idx)
+        st = cols['header.stamp.sec'].astype(np.int64) * 1_000_000_000 + \
+            cols['header.stamp.nanosec'].astype(np.int64)
+        store.append((st, np.asarray(cols['position'], dtype=float)))
+    except (cdr.Unsupported, cdr.CdrError, KeyError):
+        pass
+
+
+def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, total, progress):
+    cfg0 = variants_[0].config
+    mc = cfg0.primary
+    Ys, Ss, truth_parts = [], [], []
+    error = None
+    n_in = 0
+    bar = _Progress(total, progress)
+    try:
+        for names, types, blk in reader.blocks():
+            n_in += len(blk)
+            ids = [c for c, t in names.items() if t == mc.topic]
+            idx = np.nonzero(np.isin(blk.channel, ids))[0]
+            if idx.shape[0]:
+                try:
+                    cols = cdr.decode_block(mc.type, blk, idx)
+                except (cdr.Unsupported, cdr.CdrError):
+                    return None
+                Ss.append(_stamps_from(cols, blk.log_time[idx], cfg0, mc.type))
+                Ys.append(_y_from(cols, mc))
+            if has_truth:
+                _truth_from(names, types, blk, truth_topic, truth_parts)
+            bar.update(n_in // 2)
+    except BagError as exc:
+        error = exc
+    stamps = np.concatenate(Ss) if Ss else np.zeros(0, np.int64)
+    Y = np.concatenate(Ys) if Ys else np.zeros((0, cfg0.model.n_outputs))
+    if Y.shape[1:] != (cfg0.model.n_outputs,) or _data_eligible(cfg0, stamps, Y) is not None:
+        return None
+    results = []
+    for v in variants_:
+        c = v.config
+        x, P, x_pred, P_pred, nis = batch_filter_run(c, Y)
+        results.append(FilterResult(
+            v.label, c.filter.mode, float(c.filter.theta if c.filter.mode == 'rs' else 0.0),
+            stamps, x, P, x_pred, P_pred, c.model.A, c.model.C, Y,
+            diagnostics={'steps': int(Y.shape[0]), 'rejected_total': 0,
+                         'nis_mean': float(np.mean(nis)) if nis.size else None,
+                         'state_names': list(c.state_names),
+                         'frame_id': c.output.frame_id}))
+    if writer is not None:
+        _write_outputs_interleaved(reader, writer, topic_ids, results, error, bar, n_in)
+    bar.close()
+    truth = _join_truth(truth_parts) if has_truth else None
+    return results, n_in, truth, error
+
+
+def _write_outputs_interleaved(reader, writer, topic_ids, results, error, bar, n_in):
+    """Second pass: each input chunk with the estimates stamped inside its time span."""
+    pos = [0] * len(results)
+    done = 0
+    try:
+        for names, types, blk in reader.blocks():
+            _copy_block(writer, names, types, blk, topic_ids)
+            t_hi = int(blk.log_time.max())
+            for i, r in enumerate(results):
+                j = int(np.searchsorted(r.stamps, t_hi, side='right'))
+                if j > pos[i]:
+                    _write_result_slice(writer, r, pos[i], j)
+                    pos[i] = j
+            writer.flush()
+            done += len(blk)
+            bar.update(n_in // 2 + done // 2)
+    except BagError:
+        pass
+    for i, r in enumerate(results):
+        if pos[i] < r.stamps.shape[0]:
+            _write_result_slice(writer, r, pos[i], r.stamps.shape[0])
+    writer.flush()
+
+
+def _write_result_slice(writer, r: FilterResult, a: int, b: int):
+    cfg_frame = r.diagnostics['frame_id']
+    st = r.stamps[a:b]
+    t = _topics_for(r.label)
+    names = r.diagnostics.get('state_names')
+    writer.write_columns(t['state'], st, output_columns(names, cfg_frame, st, r.x[a:b],
+                                                        r.P[a:b]))
+    writer.write_columns(t['prediction'], st, output_columns(names, cfg_frame, st,
+                                                             r.x_pred[a:b], r.P_pred[a:b]))
+    A = r.A_hat if r.A_hat.ndim == 2 else r.A_hat[a:b]
+    C = r.C_hat if r.C_hat.ndim == 2 else r.C_hat[a:b]
+    writer.write_columns(t['model'], st, model_columns(cfg_frame, st, A, C))
+
+
+def _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth, total, progress):
+    from rs_estimator.pipeline import Pipeline
+    pipes = [Pipeline(v.config) for v in variants_]
+    sensors = {mc.topic for mc in variants_[0].config.measurements}
+    control = variants_[0].config.control.topic if variants_[0].config.control.enabled \
+        else None
+    wanted = sensors | ({control} if control else set())
+    acc = [[] for _ in variants_]
+    truth_parts = []
+    error = None
+    n_in = 0
+    bar = _Progress(total, progress)
+    schemas = None
+    try:
+        for names, types, blk in reader.blocks():
+            n_in += len(blk)
+            ids = [c for c, t in names.items() if t in wanted]
+            idx = np.nonzero(np.isin(blk.channel, ids))[0]
+            new = [[] for _ in variants_]
+            if idx.shape[0]:
+                if schemas is None:
+                    schemas = reader._schema_texts()
+                sub = blk.select(idx)
+                objs = decode_block_objects(types, sub, schemas)
+                chans = sub.channel.tolist()
+                lts = sub.log_time.tolist()
+                for o, c, lt in zip(objs, chans, lts):
+                    topic = names[c]
+                    for i, p in enumerate(pipes):
+                        if topic == control:
+                            p.on_control(topic, o, lt)
+                        else:
+                            new[i].extend(p.on_measurement(topic, o, lt))
+            if has_truth:
+                _truth_from(names, types, blk, truth_topic, truth_parts)
+            if writer is not None:
+                _copy_block(writer, names, types, blk, topic_ids)
+                for i, v in enumerate(variants_):
+                    if new[i]:
+                        _write_estimates(writer, v, new[i])
+                writer.flush()
+            for i in range(len(variants_)):
+                acc[i].extend(new[i])
+            bar.update(n_in)
+    except BagError as exc:
+        error = exc
+    bar.close()
+    results = []
+    for v, p, ests in zip(variants_, pipes, acc):
+        results.append(_result_from_estimates(v, ests, p.diagnostics()))
+    truth = _join_truth(truth_parts) if has_truth else None
+    return results, n_in, truth, error
+
+
+def _stack(ests, name, shape):
+    if not ests:
+        return np.zeros((0,) + shape)
+    return np.stack([getattr(e, name) for e in ests])
+
+
+def _result_from_estimates(v: Variant, ests, diag) -> FilterResult:
+    c = v.config
+    n, p = c.model.n_states, c.model.n_outputs
+    r = FilterResult(
+        v.label, c.filter.mode, float(c.filter.theta if c.filter.mode == 'rs' else 0.0),
+        np.array([e.stamp_ns for e in ests], dtype=np.int64),
+        _stack(ests, 'x', (n,)), _stack(ests, 'P', (n, n)), _stack(ests, 'x_pred', (n,)),
+        _stack(ests, 'P_pred', (n, n)), _stack(ests, 'A_hat', (n, n)),
+        _stack(ests, 'C_hat', (p, n)), _stack(ests, 'y', (p,)), diagnostics=dict(diag))
+    r.diagnostics['state_names'] = list(c.state_names)
+    r.diagnostics['frame_id'] = c.output.frame_id
+    return r
+
+
+def _write_estimates(writer, v: Variant, ests):
+    c = v.config
+    st = np.array([e.stamp_ns for e in ests], dtype=np.int64)
+    t = _topics_for(v.label)
+    frame = c.output.frame_id
+    x = np.stack([e.x for e in ests])
+    P = np.stack([e.P for e in ests])
+    writer.write_columns(t['state'], st, output_columns(c.state_names, frame, st, x, P))
+    writer.write_columns(t['prediction'], st, output_columns(
+        c.state_names, frame, st, np.stack([e.x_pred for e in ests]),
+        np.stack([e.P_pred for e in ests])))
+    writer.write_columns(t['model'], st, model_columns(
+        frame, st, np.stack([e.A_hat for e in ests]), np.stack([e.C_hat for e in ests])))
+
+
+def _join_truth(parts):
+    if not parts:
+        return None
+    st = np.concatenate([p[0] for p in parts])
+    X = np.concatenate([p[1] for p in parts])
+    return st, X
+
+
+def _score(results: List[FilterResult], truth, config) -> int:
+    """W^m (2.7) and output error per filter over the steps that have a true state."""
+    from rs_estimator.metrics import measured_cost, output_error
+    st_true, X_true = truth
+    order = np.argsort(st_true, kind='stable')
+    st_true, X_true = st_true[order], X_true[order]
+    steps = 0
+    for r in results:
+        pos = np.searchsorted(st_true, r.stamps)
+        pos = np.minimum(pos, max(st_true.shape[0] - 1, 0))
+        ok = st_true[pos] == r.stamps if st_true.shape[0] else np.zeros(0, bool)
+        if np.count_nonzero(ok) < 2 or X_true.shape[1] != r.x.shape[1]:
+            continue
+        x_true = X_true[pos[ok]]
+        r.cost = measured_cost(x_true, r.x[ok])
+        r.output_error = output_error(r.y[ok], r.x[ok], config.model.C)
+        steps = int(np.count_nonzero(ok))
+    return steps
+
+
+def format_report(res: ReplayResult) -> str:
+    lines = [f'replayed {res.input_messages} messages in {res.seconds:.3f} s '
+             f'({res.input_messages / max(res.seconds, 1e-9):,.0f} msg/s, engine {res.engine})']
+    head = f'{"filter":<16} {"mode":<4} {"theta":>10} {"steps":>8} {"W^m (2.7)":>14} ' \
+           f'{"output err":>14} {"rejected":>8}'
+    lines.append(head)
+    for r in res.results:
+        lines.append(
+            f'{r.label:<16} {r.mode:<4} {r.theta:>10.4g} {r.stamps.shape[0]:>8d} '
+            f'{"-" if r.cost is None else format(r.cost, ".6g"):>14} '
+            f'{"-" if r.output_error is None else format(r.output_error, ".6g"):>14} '
+            f'{r.diagnostics.get("rejected_total", 0):>8}')
+    if res.truth_steps == 0:
+        lines.append('(no ground truth in the bag: W^m not computed)')
+    if res.error is not None:
+        lines.append(f'ERROR: {res.error}')
+    return '\n'.join(lines)
+
+
+__all__ = ['BagTopicError', 'FilterResult', 'ReplayResult', 'Variant', 'batch_eligible',
+           'batch_filter_run', 'format_report', 'replay', 'variants']
