@@ -411,7 +411,10 @@ class RiskSensitiveFilter(KalmanFilter):
 
     def _predictor(self, x, xp, y, P_prop):
         # Banavar & Speyer's predictor: θ in the gain (Σ^-1 - θQ)^-1 C'D^-1, its own recursion.
+        # At θ = 0 it is A x̂_k exactly; the KF's expression keeps the two filters bit-equal.
         m = self._model
+        if self._theta == 0.0:
+            return m.A @ x
         if y is None:
             return m.A @ xp
         return m.A @ (xp + P_prop @ m.C.T @ np.linalg.solve(m.DDt, y - m.C @ xp))

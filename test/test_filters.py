@@ -315,8 +315,6 @@ def test_rs_at_theta_zero_is_bit_equal_to_the_kf():
     np.testing.assert_allclose(a.prediction, b.prediction, rtol=1e-13, atol=1e-15)
 
 
-@pytest.mark.xfail(strict=True, reason='the RS predictor at θ = 0 computes A(x + R C\'D^-1 ν) '
-                   'and the KF A x̂_k: equal to round-off, not bit for bit (reported)')
 def test_rs_prediction_at_theta_zero_is_bit_equal_to_the_kf():
     sim = simulate(TWO_STATE, 50, seed=5)
     a = KalmanFilter(TWO_STATE).run(sim.y)
