@@ -44,6 +44,7 @@ def test_json_has_the_documented_keys(capsys):
     for o in out['other_settings']:
         assert o['theta'] < o['theta_uniform_bound']
     assert {'kf', 'rs'} <= set(out['online'])
+    assert {'kf', 'rs'} <= set(out['online_covariance'])
     assert {'kf', 'rs'} <= set(out['convergence'])
     assert out['paper']['rs_A'] == 0.9049
 

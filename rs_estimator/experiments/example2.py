@@ -109,9 +109,9 @@ def _multi_pass_setting(Y, C_bar, theta, passes, a0=A0):
     return out, kf, rs
 
 
-def _online(Y, assumed, theta, warmup, a0):
+def _online(Y, assumed, theta, warmup, a0, statistics='plugin'):
     run = batch_adaptive_filter(assumed, Y, theta=theta, P0=R0, estimate='A',
-                                statistics='plugin', warmup=warmup, feedback=True,
+                                statistics=statistics, warmup=warmup, feedback=True,
                                 A0=np.array([[a0]]))
     return run
 
@@ -188,6 +188,17 @@ def compute(seeds=200, length=1000, passes=10, theta=35.0, seed_base=0):
                                                   < np.abs(skf['_A'] - A_TRUE))),
               'rs_lower_output_error_fraction': float(np.mean(srs['_oe'] < skf['_oe']))}
     out['online'] = online
+    # The same with the filter covariance added to the statistics (E[xx'|y] ≈ x̂x̂' + P).
+    cov = {'setting': dict(online['setting'], statistics='covariance')}
+    runs = {}
+    for name, th in (('kf', 0.0), ('rs', theta)):
+        runs[name] = _online_summary(_online(Y, assumed, th, warmup, A0, 'covariance'), Y, 0.6)
+        cov[name] = {k: v for k, v in runs[name].items() if not k.startswith('_')}
+    cov['rs_closer_fraction'] = float(np.mean(np.abs(runs['rs']['_A'] - A_TRUE)
+                                              < np.abs(runs['kf']['_A'] - A_TRUE)))
+    cov['rs_lower_output_error_fraction'] = float(np.mean(runs['rs']['_oe']
+                                                          < runs['kf']['_oe']))
+    out['online_covariance'] = cov
 
     # Convergence from a poor guess with the true model in the set (C̄ = C = 1).
     in_set = TRUE.replace(A=CONVERGENCE_A0)
@@ -252,6 +263,11 @@ def format_text(out) -> str:
               _fmt_row('KF', on['kf']), _fmt_row('RS', on['rs']),
               f'  RS closer in {on["rs_closer_fraction"]:.1%}, lower output error in '
               f'{on["rs_lower_output_error_fraction"]:.1%}']
+    oc = out['online_covariance']
+    lines += ['Online estimator with covariance statistics (x̂x̂\' + P):',
+              _fmt_row('KF', oc['kf']), _fmt_row('RS', oc['rs']),
+              f'  RS closer in {oc["rs_closer_fraction"]:.1%}, lower output error in '
+              f'{oc["rs_lower_output_error_fraction"]:.1%}']
     cv = out['convergence']
     lines.append(f'Convergence from Â_0 = {cv["setting"]["A0"]} with the true model in the set '
                  f'(C̄ = 1), |Â_k - A| < {cv["setting"]["tol"]}:')
