@@ -36,7 +36,7 @@ from typing import Optional
 import numpy as np
 
 from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
-                                  RiskSensitiveFilter, _sym, posterior, risk_sensitive_cov)
+                                  RiskSensitiveFilter, posterior, risk_sensitive_cov)
 from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix
 
 DEFAULT_RTOL = 1e-14
@@ -118,33 +118,63 @@ def _scalar_riccati(model, theta, q, p0, rtol, max_steps):
 
 
 def _matrix_riccati(model, theta, Q_chol, P0, rtol, max_steps):
-    """(2.15) with the reference step functions, so the covariances equal the filter's."""
+    """(2.15) as posterior() / risk_sensitive_cov() compute it, with the per-call overhead
+    taken out (explicit small inverses instead of solves; same formulas, so the covariances
+    agree with the filter's to rounding). A step the lean Cholesky rejects is handed to
+    risk_sensitive_cov() so the ExistenceError is the reference's own."""
     A, C, DDt, BBt = model.A, model.C, model.DDt, model.BBt
-    eye = np.eye(model.n_states)
-    out = {name: [] for name in ('K', 'F', 'Sigma', 'P_pred', 'P_prop', 'S')}
-    P_pred = P0
+    At, Ct = A.T.copy(), C.T.copy()
+    n, p = model.n_states, model.n_outputs
+    eye = np.eye(n)
+    eye_q = np.eye(Q_chol.shape[1])
+    Lt = Q_chol.T.copy()
+    inv, chol, LinAlgError = np.linalg.inv, np.linalg.cholesky, np.linalg.LinAlgError
+    Ks, Fs, Sig, Pp, Pr, Ss = [], [], [], [], [], []
+    P_pred = np.array(P0, dtype=float)
     error = None
     steady = False
     for k in range(max_steps):
-        K, Sigma, S = posterior(P_pred, C, DDt)
-        try:
-            P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
-        except ExistenceError as exc:
-            error = exc
-            break
+        PCt = P_pred @ Ct
+        S = C @ PCt + DDt
+        S = 0.5 * (S + S.T)
+        K = PCt * (1.0 / S[0, 0]) if p == 1 else PCt @ inv(S)
         IKC = eye - K @ C
-        for name, value in (('K', K), ('F', IKC if k == 0 else IKC @ A), ('Sigma', Sigma),
-                            ('P_pred', P_pred), ('P_prop', P_prop), ('S', S)):
-            out[name].append(value)
-        if k >= 1 and _converged(P_pred, out['P_pred'][-2], rtol):
+        Sigma = IKC @ P_pred @ IKC.T + K @ DDt @ K.T
+        Sigma = 0.5 * (Sigma + Sigma.T)
+        if theta:
+            SL = Sigma @ Q_chol
+            M = eye_q - theta * (Lt @ SL)
+            M = 0.5 * (M + M.T)
+            try:
+                chol(M)
+                P_prop = Sigma + theta * (SL @ inv(M) @ SL.T)
+                P_prop = 0.5 * (P_prop + P_prop.T)
+            except LinAlgError:
+                try:
+                    risk_sensitive_cov(Sigma, theta, Q_chol, k)
+                except ExistenceError as exc:
+                    error = exc
+                    break
+                P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
+        else:
+            P_prop = Sigma
+        Ks.append(K)
+        Fs.append(IKC if k == 0 else IKC @ A)
+        Sig.append(Sigma)
+        Pp.append(P_pred)
+        Pr.append(P_prop)
+        Ss.append(S)
+        if k >= 1 and _converged(P_pred, Pp[-2], rtol):
             steady = True
             break
-        P_pred = _sym(A @ P_prop @ A.T + BBt)
-    n, p = model.n_states, model.n_outputs
-    shapes = {'K': (n, p), 'S': (p, p)}
-    arrays = {name: (np.array(v) if v else np.empty((0,) + shapes.get(name, (n, n))))
-              for name, v in out.items()}
-    return GainSequence(**arrays, steady=steady, error=error)
+        P_pred = A @ P_prop @ At + BBt
+        P_pred = 0.5 * (P_pred + P_pred.T)
+
+    def stack(v, shape):
+        return np.array(v) if v else np.empty((0,) + shape)
+    return GainSequence(K=stack(Ks, (n, p)), F=stack(Fs, (n, n)), Sigma=stack(Sig, (n, n)),
+                        P_pred=stack(Pp, (n, n)), P_prop=stack(Pr, (n, n)),
+                        S=stack(Ss, (p, p)), steady=steady, error=error)
 
 
 _CACHE: 'OrderedDict[bytes, GainSequence]' = OrderedDict()
@@ -340,7 +370,8 @@ class FastStepper:
                             f'got {type(filt).__name__}')
         self._ref = filt
         self._rtol = float(rtol)
-        self._rs = isinstance(filt, RiskSensitiveFilter)
+        self._is_rs = isinstance(filt, RiskSensitiveFilter)
+        self._rs = False        # tracking the Banavar-Speyer predictor (θ > 0)
         self._leave_fast()
 
     # -- mode switching ----------------------------------------------------------------
@@ -359,6 +390,8 @@ class FastStepper:
         F = IKC @ m.A
         H = None if m.G is None else IKC @ m.G
         self._ss = (Sigma, s.P_prop, s.P_pred, S)
+        # At θ = 0 the reference's predictor is A x̂_k itself (bit-equal to the KF's).
+        self._rs = self._is_rs and self._ref.theta != 0.0
         if self._rs:
             # Banavar-Speyer predictor (Remark 3): z_k = A(z_k-1 + Gu + M(y - C(z_k-1 + Gu))).
             Mg = s.P_prop @ m.C.T @ np.linalg.inv(m.DDt)
@@ -537,7 +570,7 @@ class FastStepper:
         """The batch fast path from the reference filter's prior (restarts, like ``filter``)."""
         ref = self._ref
         self.reset()
-        theta, Q = (ref.theta, ref.Q) if self._rs else (0.0, None)
+        theta, Q = (ref.theta, ref.Q) if self._is_rs else (0.0, None)
         return filter_records(ref.model, Y, theta, Q, ref._x0, ref._P0, U, rtol=self._rtol)
 
     def __getattr__(self, name):

@@ -94,17 +94,26 @@ def simulate_runs(model: LinearGaussianModel, T: int, seeds: Sequence[int], x0=N
         Gu = np.asarray(U, dtype=float).reshape(T, -1) @ model.G.T       # (T, N)
     # Stacked matrix-vector products (S, N, N) @ (S, N, 1) round like PlantSimulator's A @ x
     # one run at a time; a (S, N) @ (N, N) matrix product need not (BLAS sums differently).
-    A, B, C, D = (M[None] for M in (model.A, model.B, model.C, model.D))
+    A, B, C, D = (_matvec(M) for M in (model.A, model.B, model.C, model.D))
     X[0] = X0
     for k in range(T - 1):
-        x = (A @ X[k][..., None])[..., 0]
-        x += (B @ W[k][..., None])[..., 0]
+        x = A(X[k])
+        x += B(W[k])
         if Gu is not None:
             x += Gu[k]
         X[k + 1] = x
-    Y = (C @ X[..., None])[..., 0]
-    Y += (D @ V[..., None])[..., 0]
+    Y = C(X)
+    Y += D(V)
     return X, Y
+
+
+def _matvec(M):
+    """v -> M v over the leading axes of v, rounding as ``M @ v`` does for one vector."""
+    if M.shape == (1, 1):
+        m = float(M[0, 0])
+        return lambda v: v * m
+    Ms = M[None]
+    return lambda v: (Ms @ v[..., None])[..., 0]
 
 
 # -- statistics ---------------------------------------------------------------------------------
@@ -323,7 +332,8 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
               true_models: Union[ModelSet, LinearGaussianModel], thetas=(0.0,),
               seeds: Sequence[int] = range(100), T: int = 1000, prior=None, x0=None,
               Q=None, filter_x0=None, filter_P0=None, assumed_names=None,
-              keep_runs: bool = True, max_bytes: int = 256 << 20,
+              keep_runs: bool = True, output_error: bool = True,
+              max_bytes: int = 256 << 20,
               progress: Optional[Callable[[int, int], None]] = None) -> SweepResult:
     """W^m (2.7), W(φ) (2.5) and the output error of the filters over a Monte Carlo sweep.
 
@@ -332,8 +342,9 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     with every θ (θ = 0: the Kalman filter; Q the RS weight, ``filter_x0``/``filter_P0`` the
     filter's prior, default 0 and I) and the costs average over k = 1..T, as
     :func:`rs_estimator.metrics.expected_cost` does serially. The KF is always run too, for
-    ``kf_expected_cost`` and ``rs_better_fraction``. ``progress(done, total)`` is called per
-    chunk.
+    ``kf_expected_cost`` and ``rs_better_fraction``. ``output_error=False`` skips the output
+    error (its statistics stay 0, per-run values NaN). ``progress(done, total)`` is called
+    per chunk.
     """
     assumed_list = [assumed] if isinstance(assumed, LinearGaussianModel) else list(assumed)
     names = tuple(assumed_names) if assumed_names is not None else tuple(
@@ -383,7 +394,7 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
             R = X.shape[1]
             Xr = X[1:]
             for a, model in enumerate(assumed_list):
-                kf_cost, kf_out = _costs(model, Y, seqs[a, None], fx0, Xr)
+                kf_cost, kf_out = _costs(model, Y, seqs[a, None], fx0, Xr, output_error)
                 stats.kf_n[a, m] += R
                 stats.kf_wm1[a, m] += exact_sum(kf_cost)
                 stats.kf_wm2[a, m] += exact_sum(kf_cost * kf_cost)
@@ -396,17 +407,19 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
                     if thetas[t] == 0.0:
                         cost, out = kf_cost, kf_out
                     else:
-                        cost, out = _costs(model, Y, seqs[a, t], fx0, Xr)
+                        cost, out = _costs(model, Y, seqs[a, t], fx0, Xr, output_error)
                         run_steps += R * (T + 1)
                     stats.n[a, t, m] += R
                     stats.wm1[a, t, m] += exact_sum(cost)
                     stats.wm2[a, t, m] += exact_sum(cost * cost)
-                    stats.oe1[a, t, m] += exact_sum(out)
-                    stats.oe2[a, t, m] += exact_sum(out * out)
+                    if out is not None:
+                        stats.oe1[a, t, m] += exact_sum(out)
+                        stats.oe2[a, t, m] += exact_sum(out * out)
                     stats.better[a, t, m] += int(np.count_nonzero(cost < kf_cost))
                     if wm is not None:
                         wm[a, t, m, sl] = cost
-                        oe[a, t, m, sl] = out
+                        if out is not None:
+                            oe[a, t, m, sl] = out
             t_sim += t1 - t0
             t_filt += time.perf_counter() - t1
             done += 1
@@ -420,25 +433,31 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
                        wm=wm, oe=oe, wm_kf=wm_kf, timing=timing)
 
 
-def _costs(model, Y, seq, x0, Xr):
-    """Per-run W^m (2.7) and output error 1/T Σ |y_k - C x̂_k|², both over k = 1..T."""
+def _costs(model, Y, seq, x0, Xr, output_error=True):
+    """Per-run W^m (2.7) and output error 1/T Σ |y_k - C x̂_k|² (or None), over k = 1..T."""
     R = Y.shape[1]
     Xh = filter_time_major(model, Y, seq, np.broadcast_to(x0, (R, model.n_states)))[1:]
-    C = model.C
-    Eo = Xh * C[0, 0] if C.shape == (1, 1) else Xh @ C.T
-    np.subtract(Y[1:], Eo, out=Eo)
-    np.multiply(Eo, Eo, out=Eo)
+    oe = None
+    if output_error:
+        C = model.C
+        Eo = Xh * C[0, 0] if C.shape == (1, 1) else Xh @ C.T
+        np.subtract(Y[1:], Eo, out=Eo)
+        np.multiply(Eo, Eo, out=Eo)
+        oe = _time_mean(Eo)
     np.subtract(Xr, Xh, out=Xh)
     np.multiply(Xh, Xh, out=Xh)
-    return _time_mean(Xh), _time_mean(Eo)
+    return _time_mean(Xh), oe
 
 
 def _time_mean(E2):
-    """1/T Σ_k Σ_i E2[k, r, i] per run r, summed in the order measured_cost sums one run
-    (per step over the components, then a contiguous sum over k), so a run's cost does not
-    depend on how many runs share its chunk."""
-    per_step = E2.sum(axis=-1)                                  # (T, R)
-    return np.ascontiguousarray(per_step.T).sum(axis=1) / E2.shape[0]
+    """1/T Σ_k Σ_i E2[k, r, i] per run r, accumulated step after step, so that a run's cost
+    does not depend on how many runs share its chunk (numpy's own reductions switch to
+    pairwise summation when a chunk holds one run)."""
+    per_step = E2[..., 0] if E2.shape[-1] == 1 else E2.sum(axis=-1)      # (T, R)
+    acc = per_step[0].copy()
+    for k in range(1, per_step.shape[0]):
+        acc += per_step[k]
+    return acc / per_step.shape[0]
 
 
 __all__ = ['ExistenceError', 'SweepResult', 'SweepStats', 'exact_sum', 'merge_all',

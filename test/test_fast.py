@@ -166,8 +166,9 @@ def test_gain_sequence_matches_filter_covariances():
     assert seq.steady
     f = RiskSensitiveFilter(model, theta=0.05, Q=np.eye(3))
     run = f.run(simulate(model, seq.n, seed=0).y)
-    np.testing.assert_array_equal(seq.P_pred, run.P_pred)     # same step functions: bit-equal
-    np.testing.assert_array_equal(seq.Sigma, run.P)
+    # same formulas with less call overhead: equal to rounding
+    np.testing.assert_allclose(seq.P_pred, run.P_pred, rtol=1e-13, atol=0)
+    np.testing.assert_allclose(seq.Sigma, run.P, rtol=1e-13, atol=0)
 
 
 @pytest.mark.parametrize('R', [1, 3, 300])
@@ -182,3 +183,20 @@ def test_linear_recursion_against_a_plain_loop(R):
         x = x @ F.T + V[k]
         expected[k] = x
     np.testing.assert_allclose(linear_recursion(F, V, x_prev), expected, rtol=0, atol=1e-12)
+
+
+def test_rs_filter_at_theta_zero_and_after_set_risk():
+    model = random_model(2, 1, False, seed=4)
+    Y = simulate(model, 400, seed=9).y
+    ref = RiskSensitiveFilter(model, theta=0.0)
+    fast = FastStepper(RiskSensitiveFilter(model, theta=0.0))
+    for k, y in enumerate(Y):
+        if k == 200:                  # θ > 0 from here on: the predictor gets its own recursion
+            ref.set_risk(0.01)
+            fast.set_risk(0.01)
+        np.testing.assert_allclose(fast.step(y), ref.step(y), atol=TOL)
+        if k in (199, 399):
+            assert fast.steady
+            np.testing.assert_allclose(fast.state.z, ref.state.z, atol=TOL)
+            np.testing.assert_allclose(fast.prediction(), ref.prediction(), atol=TOL)
+    np.testing.assert_allclose(fast.filter(Y), ref.filter(Y), atol=TOL)

@@ -134,3 +134,10 @@ def test_inadmissible_theta_is_marked_not_raised():
     assert r.admissible.tolist() == [[True, True, False]]
     assert np.isnan(r.expected_cost()[0][0, 2])
     assert np.all(np.isnan(r.wm[0, 2]))
+
+
+def test_output_error_can_be_skipped_without_changing_wm():
+    a = run_sweep(ASSUMED, EXAMPLE1, [0.5], range(5), 80)
+    b = run_sweep(ASSUMED, EXAMPLE1, [0.5], range(5), 80, output_error=False)
+    np.testing.assert_array_equal(a.wm, b.wm)
+    assert np.all(np.isnan(b.oe)) and not np.any(np.isnan(a.oe))

@@ -1,0 +1,137 @@
+"""Monte Carlo throughput: the batched engine per run-step against a serial C loop (gcc -O2).
+
+The engine (rs_estimator.montecarlo.run_sweep) filters every run of a chunk at once with one
+shared Riccati per (assumed model, θ); the C loop filters the same records one run after the
+other (the full Kalman step with its Riccati each step, and the steady-gain loop), both
+accumulating W^m (2.7). Simulation time is reported separately. ``--json PATH`` for
+bench/run_all.py. Not a test: no timing asserts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))
+
+from bench_filters import bench_model, c64, c_library, timed  # noqa: E402
+from rs_estimator.fast import filter_time_major, gain_sequence  # noqa: E402
+from rs_estimator.filters import existence_bound  # noqa: E402
+from rs_estimator.model import LinearGaussianModel, ModelSet  # noqa: E402
+from rs_estimator.montecarlo import run_sweep, simulate_runs  # noqa: E402
+
+
+def example1():
+    base = LinearGaussianModel(1.0, 1.0, 1.0, 1.0)
+    true = ModelSet([base.replace(A=0.8), base.replace(A=0.9), base],
+                    names=['A=0.8', 'A=0.9', 'A=1.0'])
+    return LinearGaussianModel(0.9, 1.0, 1.0, 1.2), true, 0.5
+
+
+def six_state():
+    m = bench_model(6, 1)
+    return m, ModelSet([m, m.replace(A=0.97 * m.A)]), 0.5 * existence_bound(m)
+
+
+def c_per_run_step(model, true_model, T, runs):
+    """ns per run-step of the serial C loops (full KF, steady gain) on the same records."""
+    lib = c_library()
+    X, Y = simulate_runs(true_model, T, range(runs))
+    Xr, Yr = c64(X.transpose(1, 0, 2)), c64(Y.transpose(1, 0, 2))
+    N, P = model.n_states, model.n_outputs
+    work, wm = np.empty((T, N)), np.empty(runs)
+    args = [c64(model.A), c64(model.BBt), c64(model.C), c64(model.DDt), np.zeros(N),
+            c64(np.eye(N)), Yr, Xr, work, wm]
+    full = timed(lambda: lib.mc_full(runs, T, N, P, *args), 3)[0]
+    seq = gain_sequence(model, 0.0, None, None, max_steps=100000)
+    fargs = [c64(seq.F[-1]), c64(seq.K[-1]), np.zeros(N), Yr, Xr, work, wm]
+    fixed = timed(lambda: lib.mc_fixed(runs, T, N, P, *fargs), 3)[0]
+    scalar = None
+    if N == 1 and P == 1:
+        sargs = [float(model.A[0, 0]), float(model.BBt[0, 0]), float(model.C[0, 0]),
+                 float(model.DDt[0, 0]), 0.0, 1.0, Yr, Xr, work, wm]
+        scalar = timed(lambda: lib.mc_scalar(runs, T, *sargs), 3)[0] / (runs * T) * 1e9
+    return full / (runs * T) * 1e9, fixed / (runs * T) * 1e9, scalar
+
+
+def filter_only(model, true_model, T, runs, theta):
+    """ns per run-step of the engine's filtering alone (no costs), one chunk of ``runs``."""
+    _, Y = simulate_runs(true_model, T, range(runs))
+    seq = gain_sequence(model, theta, None, None, max_steps=T)
+    x0 = np.zeros((runs, model.n_states))
+    t = timed(lambda: filter_time_major(model, Y, seq, x0), 3)[0]
+    return t / (runs * T) * 1e9
+
+
+def sweep_numbers(assumed, true, theta, runs, T, output_error=False):
+    t0 = time.perf_counter()
+    r = run_sweep(assumed, true, [theta], range(runs), T, keep_runs=False,
+                  output_error=output_error)
+    wall = time.perf_counter() - t0
+    tm = r.timing
+    return {'runs': runs, 'T': T, 'models': len(r.model_names), 'wall_s': wall,
+            'filter_ns_per_run_step': tm['filter_s'] / tm['filter_run_steps'] * 1e9,
+            'simulate_ns_per_run_step': tm['simulate_s'] / tm['simulate_run_steps'] * 1e9,
+            'chunk_runs': tm['chunk_runs'],
+            'W_rs': float(r.expected_cost()[0][0, 0]), 'W_kf': float(r.kf_expected_cost()[0][0])}
+
+
+def run(quick=False):
+    out = {'cases': [], 'scaling': []}
+    for name, (assumed, true, theta), runs, T, c_runs in (
+            ('N=1 (Example 1)', example1(), 2000 if quick else 10000, 1000,
+             500 if quick else 2000),
+            ('N=6, P=1', six_state(), 500 if quick else 4000, 500, 200 if quick else 1000)):
+        s = sweep_numbers(assumed, true, theta, runs, T)
+        fo = filter_only(assumed, true.models[0], T, min(runs, s['chunk_runs']), theta)
+        c_full, c_fixed, c_scalar = c_per_run_step(assumed, true.models[0], T, c_runs)
+        if c_scalar is not None:        # the best serial C loop is the floor
+            c_full = min(c_full, c_scalar)
+        row = {'case': name, 'N': assumed.n_states, 'theta': theta, **s,
+               'filter_only_ns_per_run_step': fo, 'c_full_ns_per_run_step': c_full,
+               'c_fixed_ns_per_run_step': c_fixed,
+               'ratio_vs_c_full': c_full / s['filter_ns_per_run_step'],
+               'ratio_filter_only_vs_c_full': c_full / fo,
+               'ratio_vs_c_fixed': c_fixed / s['filter_ns_per_run_step']}
+        out['cases'].append(row)
+        print(f'{name}: {runs} runs x {len(true)} models x T={T}, KF + RS(θ={theta:.3g}): '
+              f'filter+W^m {row["filter_ns_per_run_step"]:.2f} ns/run-step (filter only '
+              f'{fo:.2f}), simulation {row["simulate_ns_per_run_step"]:.1f} ns/run-step; '
+              f'C serial full KF {c_full:.1f} ns, C steady gain {c_fixed:.1f} ns '
+              f'-> {row["ratio_vs_c_full"]:.1f}x the C full loop, '
+              f'{row["ratio_vs_c_fixed"]:.2f}x the C steady loop; wall {s["wall_s"]:.1f} s',
+              flush=True)
+    assumed, true, theta = example1()
+    for runs in ((100, 1000) if quick else (100, 1000, 10000)):
+        s = sweep_numbers(assumed, ModelSet([true.models[1]]), theta, runs, 1000)
+        out['scaling'].append({'N': 1, **s})
+        print(f'scaling N=1 runs={runs}: {s["filter_ns_per_run_step"]:.2f} ns/run-step')
+    for N in (1, 2, 6):
+        m = bench_model(N, 1)
+        th = 0.5 * existence_bound(m)
+        s = sweep_numbers(m, m, th, 500 if quick else 2000, 500)
+        out['scaling'].append({'N': N, **s})
+        print(f'scaling N={N} runs={s["runs"]}: {s["filter_ns_per_run_step"]:.2f} ns/run-step')
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--quick', action='store_true')
+    ap.add_argument('--json')
+    args = ap.parse_args()
+    res = run(args.quick)
+    if args.json:
+        with open(args.json, 'w') as fh:
+            json.dump(res, fh, indent=1)
+
+
+if __name__ == '__main__':
+    main()
