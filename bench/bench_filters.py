@@ -109,6 +109,8 @@ def run(quick=False):
     T_step = 1000 if quick else 3000
     T_pyk = 500 if quick else 2000
     lib = c_library()
+    m1 = bench_model(1, 1)                  # warm-up: imports and first calls are not timed
+    filter_records(m1, simulate(m1, 200, seed=0).y)
     for N, P in ((1, 1), (1, 3), (2, 1), (2, 3), (6, 1), (6, 3)):
         model = bench_model(N, P)
         Y = c64(simulate(model, T_batch, seed=1).y)
@@ -186,7 +188,7 @@ def run(quick=False):
                  'c_full': float(np.max(np.abs(Xc - ref_x)))}
         fp_batch = fp_step * T_batch
         row = {
-            'N': N, 'P': P, 'T_batch': T_batch,
+            'N': N, 'P': P, 'T_batch': T_batch, 'riccati_steps': seq.n,
             'filterpy_step_us': fp_step * 1e6, 'pykalman_step_us': pk_step * 1e6,
             'ref_step_us': rst[0] / T_step * 1e6,
             'fast_step_us': st[0] / T_step * 1e6, 'fast_step_med_us': st[1] / T_step * 1e6,

@@ -85,6 +85,10 @@ def sweep_numbers(assumed, true, theta, runs, T, output_error=False):
 
 def run(quick=False):
     out = {'cases': [], 'scaling': []}
+    # warm-up: imports (scipy.signal for few-run chunks) and first-call costs are not timed
+    a, t, th = example1()
+    for runs in (4, 200):
+        run_sweep(a, t, [th], range(runs), 100, keep_runs=False)
     for name, (assumed, true, theta), runs, T, c_runs in (
             ('N=1 (Example 1)', example1(), 2000 if quick else 10000, 1000,
              500 if quick else 2000),
