@@ -1,0 +1,290 @@
+"""Hazards in the configuration: malformed YAML, wrong types, shapes, modes, definiteness,
+existence at start, and configuration text that tries to be code.
+
+Every bad configuration must stop start-up with a :class:`ConfigError` whose message names
+the parameter and the offending value (checked with a regex on both). The same files given
+to the real ``estimator_node`` process make it exit non-zero with that message on stderr.
+"""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rs_estimator.config import ConfigError, load_config, load_simulator_config
+from rs_estimator.filters import existence_bound
+from rs_estimator.model import LinearGaussianModel
+from rs_estimator.pipeline import Pipeline
+
+from conftest import ros_environment
+
+BIN = os.path.dirname(sys.executable)
+
+GOOD = {
+    'model.A': [1.0, 0.01, 0.0, 1.0], 'model.B': [0.0005, 0.0, 0.0, 0.05],
+    'model.C': [1.0, 0.0], 'model.D': [0.5],
+    # θ = 0 keeps loading fast (no existence-bound bisection); tests of θ set it.
+    'filter.mode': 'rs', 'filter.theta': 0.0, 'filter.Q': [1.0, 0.0, 0.0, 0.01],
+    'measurements.names': ['position'],
+    'measurements.position.topic': '/target/position',
+    'measurements.position.type': 'geometry_msgs/msg/Vector3Stamped',
+    'measurements.position.fields': ['vector.x'],
+}
+
+
+def with_(**over):
+    values = dict(GOOD)
+    values.update({k.replace('__', '.'): v for k, v in over.items()})
+    return values
+
+
+def test_the_good_config_loads():
+    cfg = load_config(with_(filter__theta=1.0))
+    assert cfg.filter.theta == 1.0 and cfg.model.n_states == 2
+
+
+# -- YAML files ------------------------------------------------------------------------------
+
+def write(tmp_path, text, name='params.yaml'):
+    path = tmp_path / name
+    path.write_text(text)
+    return str(path)
+
+
+def test_malformed_yaml_names_the_file(tmp_path):
+    path = write(tmp_path, 'rs_estimator:\n  ros__parameters:\n    filter.mode: [rs\n')
+    with pytest.raises(ConfigError, match=r'params\.yaml is not valid YAML'):
+        load_config(path)
+
+
+def test_missing_file_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError, match=r'cannot read config .*nope\.yaml'):
+        load_config(str(tmp_path / 'nope.yaml'))
+
+
+@pytest.mark.parametrize('text, pattern', [
+    ('- 1\n- 2\n', r'expected a mapping of node names, got list'),
+    ('other_node:\n  ros__parameters:\n    filter.mode: rs\n',
+     r"no section for node 'rs_estimator'.*other_node"),
+    ('rs_estimator:\n  ros__parameters: 3\n', r"section 'rs_estimator' has no ros__parameters"),
+])
+def test_wrong_document_structure(tmp_path, text, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        load_config(write(tmp_path, text))
+
+
+def test_python_tags_are_rejected_not_constructed(tmp_path):
+    """yaml.safe_load refuses !!python/* tags: nothing is imported or called."""
+    marker = tmp_path / 'pwned'
+    text = ('rs_estimator:\n  ros__parameters:\n'
+            f'    filter.mode: !!python/object/apply:os.system ["touch {marker}"]\n')
+    with pytest.raises(ConfigError, match='not valid YAML'):
+        load_config(write(tmp_path, text))
+    assert not marker.exists()
+    # The protection is safe_load: the full loader would have run the command.
+    import yaml
+    yaml.load(text, Loader=yaml.UnsafeLoader)
+    assert marker.exists()
+
+
+def test_code_in_strings_is_data(tmp_path):
+    marker = tmp_path / 'pwned2'
+    code = f"__import__('pathlib').Path('{marker}').touch()"
+    with pytest.raises(ConfigError,
+                       match=r"filter\.mode must be one of kf, rs, got .*__import__"):
+        load_config(with_(filter__mode=code))
+    # Where a free string is allowed it stays a string: a state name.
+    cfg = load_config(with_(model__state_names=[code, 'velocity']))
+    assert cfg.state_names[0] == code
+    with pytest.raises(ConfigError, match=r'filter\.theta must be a number'):
+        load_config(with_(filter__theta='1.0 + __import__("os").getpid()'))
+    assert not marker.exists()
+
+
+# -- types ---------------------------------------------------
+
+@pytest.mark.parametrize('key, value, pattern', [
+    ('filter.theta', 'abc', r"filter\.theta must be a number, got 'abc'"),
+    ('filter.theta', True, r'filter\.theta must be a number, got True'),
+    ('filter.theta', float('nan'), r'filter\.theta must be finite, got nan'),
+    ('filter.theta', -0.5, r'filter\.theta=-0\.5 is below its minimum 0'),
+    ('model.A', '1.0, 0.01, 0.0, 1.0', r'model\.A must be a list of numbers'),
+    ('model.A', [1.0, 'x', 0.0, 1.0], r'model\.A must be a list of numbers'),
+    ('model.A', [1.0, float('inf'), 0.0, 1.0], r'model\.A must be a list of finite numbers'),
+    ('adaptation.warmup', 1.5, r'adaptation\.warmup must be an integer, got 1\.5'),
+    ('adaptation.enabled', 'yes', r"adaptation\.enabled must be a bool, got 'yes'"),
+    ('measurements.names', 'position', r"measurements\.names must be a list of strings"),
+    ('adaptation.forgetting', 1.5, r'adaptation\.forgetting=1\.5 is above its maximum 1'),
+    ('filter.thetta', 1.0, r"unknown estimator parameter 'filter\.thetta' \(value 1\.0\)"),
+])
+def test_wrong_types_name_parameter_and_value(key, value, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        load_config(with_(**{key.replace('.', '__'): value}))
+
+
+# -- shapes ---------------------------------------------------
+
+@pytest.mark.parametrize('over, pattern', [
+    (dict(model__A=[1.0, 0.01, 0.0]), r'model\.A has 3 entries, not N\^2'),
+    (dict(model__C=[1.0, 0.0, 0.0]), r'model\.C has 3 entries, not a multiple of 2'),
+    (dict(model__C=[1.0, 0.0, 0.0, 1.0]), r'model\.D has 1 entries, not a multiple of 2'),
+    (dict(filter__Q=[1.0, 0.0, 0.0]), r'filter\.Q has 3 entries, expected 2x2=4'),
+    (dict(filter__P0=[1.0]), r'filter\.P0 has 1 entries, expected 2x2=4'),
+    (dict(filter__x0=[0.0, 0.0, 0.0]), r'filter\.x0 has 3 entries, expected N=2'),
+    (dict(model__G=[1.0, 0.0, 0.0]), r'model\.G has 3 entries, not a multiple of 2'),
+    (dict(measurements__position__fields=['vector.x', 'vector.y']),
+     r'give 2 entries of y .*P=1'),
+    (dict(measurements__position__fields=['vector.w']),
+     r"'/target/position'.*Vector3Stamped.*no field 'w'"),
+    (dict(measurements__position__type='sensor_msgs/msg/Imu'),
+     r"'/target/position'.*sensor_msgs/Imu.*no field 'vector'"),
+    (dict(model__state_names=['a', 'a']), r'model\.state_names must hold 2 distinct names'),
+    (dict(control__topic='/u'), r"control\.topic='/u' is set but model\.G is empty"),
+])
+def test_shape_mismatches(over, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        load_config(with_(**over))
+
+
+def test_unknown_mode():
+    with pytest.raises(ConfigError, match=r"filter\.mode must be one of kf, rs, got 'ukf'"):
+        load_config(with_(filter__mode='ukf'))
+    with pytest.raises(ConfigError, match=r"consistency\.action must be one of .*got 'panic'"):
+        load_config(with_(consistency__action='panic'))
+
+
+# -- definiteness, stability ---------------------------------------------------
+
+@pytest.mark.parametrize('over, pattern', [
+    (dict(filter__Q=[1.0, 0.0, 0.0, -0.01]),
+     r'filter\.Q must be positive definite, smallest eigenvalue -0\.01'),
+    (dict(filter__Q=[1.0, 0.5, 0.0, 1.0]), r'filter\.Q must be symmetric'),
+    (dict(filter__P0=[1.0, 2.0, 2.0, 1.0]), r'filter\.P0 must be positive definite'),
+    (dict(filter__P0=[0.0, 0.0, 0.0, 0.0]), r'filter\.P0 must be positive definite'),
+    (dict(model__D=[0.0]), r"model parameters \(model\.\*\): DD' .* must be positive definite"),
+])
+def test_non_positive_definite_covariances(over, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        load_config(with_(**over))
+
+
+def test_run_time_change_is_validated_the_same_way():
+    p = Pipeline(load_config(with_(filter__theta=1.0)))
+    with pytest.raises(ConfigError, match=r'filter\.Q must be positive definite'):
+        p.apply({'filter.Q': [1.0, 0.0, 0.0, -1.0]})
+    with pytest.raises(ConfigError, match=r"filter\.mode must be kf or rs, got 'ukf'"):
+        p.apply({'filter.mode': 'ukf'})
+    with pytest.raises(ConfigError, match=r'filter\.theta must be a number'):
+        p.apply({'filter.theta': 'abc'})
+    with pytest.raises(ConfigError, match=r'filter\.x0 cannot change at run time'):
+        p.apply({'filter.x0': [1.0, 1.0]})
+    assert p.theta == 1.0 and p.mode == 'rs'
+
+
+def test_unstable_A_is_a_valid_estimator_model():
+    """The filters need no stable A (the demo's position is an integrator): an unstable,
+    observable plant is accepted and its KF covariance stays bounded."""
+    cfg = load_config(with_(model__A=[1.05, 0.01, 0.0, 1.02], filter__mode='kf'))
+    assert cfg.model.spectral_radius > 1.0
+    p = Pipeline(cfg)
+    from types import SimpleNamespace as NS
+    for k in range(2000):
+        p.on_measurement('/target/position', NS(
+            header=NS(stamp=NS(sec=1 + k // 100, nanosec=(k % 100) * 10_000_000)),
+            vector=NS(x=0.0)))
+    assert np.all(np.isfinite(p.filter.P)) and np.max(np.abs(p.filter.P)) < 1e3
+
+
+@pytest.mark.xfail(strict=True, reason='load_simulator_config accepts a plant with spectral '
+                   'radius > 1 and simulator.steps = 0 (unlimited): x_k overflows to inf after '
+                   'a few thousand samples and the simulator publishes non-finite measurements')
+def test_simulator_rejects_an_unbounded_unstable_plant():
+    with pytest.raises(ConfigError, match=r'model\.A.*spectral radius'):
+        load_simulator_config({'model.A': [1.5], 'model.B': [1.0], 'model.C': [1.0],
+                               'model.D': [0.5], 'simulator.steps': 0})
+
+
+# -- existence at start ---------------------------------------------------
+
+def test_theta_violating_existence_at_start_gives_the_bound():
+    model = LinearGaussianModel(A=np.array([[1.0, 0.01], [0.0, 1.0]]),
+                                B=np.diag([0.0005, 0.05]), C=np.array([[1.0, 0.0]]), D=[[0.5]])
+    bound = existence_bound(model, Q=np.diag([1.0, 0.01]), R0=np.eye(2))
+    with pytest.raises(ConfigError, match=rf'filter\.theta=10\.0 violates the existence '
+                       rf'condition.*largest admissible θ is {bound:.6g}'):
+        load_config(with_(filter__theta=10.0))
+    with pytest.raises(ConfigError, match=r'filter\.theta=.*violates'):
+        load_config(with_(filter__theta=1.0001 * bound))
+
+
+# -- the node process ---------------------------------------------------
+
+BAD_FILES = {
+    'type': ('    filter.theta: abc\n',
+             r"filter\.theta.*'abc'.*expecting type 'DOUBLE'"),
+    'mode': ('    filter.mode: ukf\n', r"filter\.mode must be one of kf, rs, got 'ukf'"),
+    'shape': ('    filter.Q: [1.0, 0.0, 0.0]\n', r'filter\.Q has 3 entries, expected 2x2=4'),
+    'definite': ('    filter.P0: [1.0, 2.0, 2.0, 1.0]\n', r'filter\.P0 must be positive '
+                 r'definite'),
+    'existence': ('    filter.theta: 10.0\n', r'filter\.theta=10\.0 violates the existence '
+                  r'condition.*largest admissible θ is 3\.3'),
+    'tag': ('    filter.mode: !!python/object/apply:os.system ["touch MARKER"]\n',
+            r'filter\.mode'),
+}
+
+MODEL_YAML = ('rs_estimator:\n  ros__parameters:\n    model.A: [1.0, 0.01, 0.0, 1.0]\n'
+              '    model.B: [0.0005, 0.0, 0.0, 0.05]\n    model.C: [1.0, 0.0]\n'
+              '    model.D: [0.5]\n    filter.Q: [1.0, 0.0, 0.0, 0.01]\n')
+
+
+def start_node(path, domain):
+    return subprocess.Popen(
+        [os.path.join(BIN, 'estimator_node'), '--ros-args', '--params-file', path],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ros_environment(domain))
+
+
+@pytest.mark.ros
+def test_node_exits_non_zero_on_each_bad_params_file(tmp_path, ros_domain):
+    marker = tmp_path / 'MARKER'
+    procs = {}
+    for name, (line, _) in BAD_FILES.items():
+        text = MODEL_YAML + line.replace('MARKER', str(marker))
+        procs[name] = start_node(write(tmp_path, text, f'{name}.yaml'), ros_domain)
+    try:
+        for name, proc in procs.items():
+            out, err = proc.communicate(timeout=60)
+            assert proc.returncode == 2, (name, proc.returncode, err[-2000:])
+            assert 'invalid configuration' in err, (name, err[-2000:])
+            import re
+            assert re.search(BAD_FILES[name][1], err), (name, err[-2000:])
+            assert 'Traceback' not in err, (name, err[-2000:])
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert not marker.exists()
+
+
+@pytest.mark.ros
+def test_node_exits_non_zero_on_malformed_yaml(tmp_path, ros_domain):
+    path = write(tmp_path, 'rs_estimator:\n  ros__parameters:\n    filter.mode: [rs\n')
+    proc = start_node(path, ros_domain)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    assert "Couldn't parse params file" in err and 'params.yaml' in err
+
+
+@pytest.mark.ros
+@pytest.mark.xfail(strict=True, reason='a params file rcl cannot parse raises '
+                   'RCLInvalidROSArgsError out of rclpy.utilities.remove_ros_args in '
+                   'rs_estimator.nodes.common.run: a Python traceback and exit 1 instead of '
+                   'one line and exit 2')
+def test_node_malformed_yaml_is_one_clear_line(tmp_path, ros_domain):
+    path = write(tmp_path, 'rs_estimator:\n  ros__parameters:\n    filter.mode: [rs\n')
+    proc = start_node(path, ros_domain)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2
+    assert 'Traceback' not in err and 'params.yaml' in err
