@@ -1,10 +1,10 @@
 """Monte Carlo throughput: the batched engine per run-step against a serial C loop (gcc -O2).
 
 The engine (rs_estimator.montecarlo.run_sweep) filters every run of a chunk at once with one
-shared Riccati per (assumed model, θ); the C loop filters the same records one run after the
-other (the full Kalman step with its Riccati each step, and the steady-gain loop), both
-accumulating W^m (2.7). Simulation time is reported separately. ``--json PATH`` for
-bench/run_all.py. Not a test: no timing asserts.
+shared Riccati per (assumed model, θ), W^m accumulated in the same pass; the C loop filters
+the same records one run after the other (the full Kalman step with its Riccati each step,
+and the steady-gain loop), both accumulating W^m (2.7). Simulation time is reported
+separately. ``--json PATH`` for bench/run_all.py. Not a test: no timing asserts.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.dirname(HERE))
 
 from bench_filters import bench_model, c64, c_library, timed  # noqa: E402
-from rs_estimator.fast import filter_time_major, gain_sequence  # noqa: E402
+from rs_estimator.fast import gain_sequence  # noqa: E402
 from rs_estimator.filters import existence_bound  # noqa: E402
 from rs_estimator.model import LinearGaussianModel, ModelSet  # noqa: E402
 from rs_estimator.montecarlo import run_sweep, simulate_runs  # noqa: E402
@@ -61,15 +61,6 @@ def c_per_run_step(model, true_model, T, runs):
     return full / (runs * T) * 1e9, fixed / (runs * T) * 1e9, scalar
 
 
-def filter_only(model, true_model, T, runs, theta):
-    """ns per run-step of the engine's filtering alone (no costs), one chunk of ``runs``."""
-    _, Y = simulate_runs(true_model, T, range(runs))
-    seq = gain_sequence(model, theta, None, None, max_steps=T)
-    x0 = np.zeros((runs, model.n_states))
-    t = timed(lambda: filter_time_major(model, Y, seq, x0), 3)[0]
-    return t / (runs * T) * 1e9
-
-
 def sweep_numbers(assumed, true, theta, runs, T, output_error=False):
     t0 = time.perf_counter()
     r = run_sweep(assumed, true, [theta], range(runs), T, keep_runs=False,
@@ -94,20 +85,20 @@ def run(quick=False):
              500 if quick else 2000),
             ('N=6, P=1', six_state(), 500 if quick else 4000, 500, 200 if quick else 1000)):
         s = sweep_numbers(assumed, true, theta, runs, T)
-        fo = filter_only(assumed, true.models[0], T, min(runs, s['chunk_runs']), theta)
+        s_oe = sweep_numbers(assumed, true, theta, runs, T, output_error=True)
+        fo = s_oe['filter_ns_per_run_step']
         c_full, c_fixed, c_scalar = c_per_run_step(assumed, true.models[0], T, c_runs)
         if c_scalar is not None:        # the best serial C loop is the floor
             c_full = min(c_full, c_scalar)
         row = {'case': name, 'N': assumed.n_states, 'theta': theta, **s,
-               'filter_only_ns_per_run_step': fo, 'c_full_ns_per_run_step': c_full,
+               'with_output_error_ns_per_run_step': fo, 'c_full_ns_per_run_step': c_full,
                'c_fixed_ns_per_run_step': c_fixed,
                'ratio_vs_c_full': c_full / s['filter_ns_per_run_step'],
-               'ratio_filter_only_vs_c_full': c_full / fo,
                'ratio_vs_c_fixed': c_fixed / s['filter_ns_per_run_step']}
         out['cases'].append(row)
         print(f'{name}: {runs} runs x {len(true)} models x T={T}, KF + RS(θ={theta:.3g}): '
-              f'filter+W^m {row["filter_ns_per_run_step"]:.2f} ns/run-step (filter only '
-              f'{fo:.2f}), simulation {row["simulate_ns_per_run_step"]:.1f} ns/run-step; '
+              f'filter+W^m {row["filter_ns_per_run_step"]:.2f} ns/run-step (with output '
+              f'error {fo:.2f}), simulation {row["simulate_ns_per_run_step"]:.1f} ns/run-step; '
               f'C serial full KF {c_full:.1f} ns, C steady gain {c_fixed:.1f} ns '
               f'-> {row["ratio_vs_c_full"]:.1f}x the C full loop, '
               f'{row["ratio_vs_c_fixed"]:.2f}x the C steady loop; wall {s["wall_s"]:.1f} s',

@@ -11,7 +11,8 @@
 #include <math.h>
 #include <string.h>
 
-static void matmul(int n, int m, int p, const double *a, const double *b, double *c)
+static inline __attribute__((always_inline))
+void matmul(int n, int m, int p, const double *a, const double *b, double *c)
 { /* c (n x p) = a (n x m) b (m x p) */
     for (int i = 0; i < n; i++)
         for (int j = 0; j < p; j++) {
@@ -21,7 +22,8 @@ static void matmul(int n, int m, int p, const double *a, const double *b, double
         }
 }
 
-static int chol_inv(int p, const double *s, double *inv)
+static inline __attribute__((always_inline))
+int chol_inv(int p, const double *s, double *inv)
 { /* inverse of a symmetric positive definite p x p matrix via Cholesky */
     double L[64], Li[64];
     if (p == 1) {
@@ -59,8 +61,10 @@ static int chol_inv(int p, const double *s, double *inv)
     return 0;
 }
 
-int kf_full(int T, int N, int P, const double *A, const double *BBt, const double *C,
-            const double *DDt, const double *x0, const double *P0, const double *Y, double *X)
+static inline __attribute__((always_inline))
+int kf_full_n(int T, int N, int P, const double *A, const double *BBt, const double *C,
+              const double *DDt, const double *x0, const double *P0, const double *Y,
+              double *X)
 {
     double x[64], Pm[512], xp[64], Pp[512], tmp[512], PCt[512], S[64], Si[64],
         K[512], nu[8], At[512];
@@ -112,7 +116,20 @@ int kf_full(int T, int N, int P, const double *A, const double *BBt, const doubl
     return 0;
 }
 
-void kf_fixed(int T, int N, int P, const double *F, const double *K, const double *x0,
+/* Specialised copies for the benched sizes (constant N, P: the compiler unrolls them), and
+ * the generic one for the rest. */
+int kf_full(int T, int N, int P, const double *A, const double *BBt, const double *C,
+            const double *DDt, const double *x0, const double *P0, const double *Y, double *X)
+{
+#define KF_CASE(n, p) \
+    if (N == n && P == p) return kf_full_n(T, n, p, A, BBt, C, DDt, x0, P0, Y, X);
+    KF_CASE(1, 1) KF_CASE(1, 3) KF_CASE(2, 1) KF_CASE(2, 3) KF_CASE(6, 1) KF_CASE(6, 3)
+#undef KF_CASE
+    return kf_full_n(T, N, P, A, BBt, C, DDt, x0, P0, Y, X);
+}
+
+static inline __attribute__((always_inline))
+void kf_fixed_n(int T, int N, int P, const double *F, const double *K, const double *x0,
               const double *Y, double *X)
 {
     double x[64], xn[64];
@@ -127,6 +144,16 @@ void kf_fixed(int T, int N, int P, const double *F, const double *K, const doubl
         memcpy(x, xn, N * sizeof(double));
         memcpy(X + (long)k * N, x, N * sizeof(double));
     }
+}
+
+void kf_fixed(int T, int N, int P, const double *F, const double *K, const double *x0,
+              const double *Y, double *X)
+{
+#define FX_CASE(n, p) \
+    if (N == n && P == p) { kf_fixed_n(T, n, p, F, K, x0, Y, X); return; }
+    FX_CASE(1, 1) FX_CASE(1, 3) FX_CASE(2, 1) FX_CASE(2, 3) FX_CASE(6, 1) FX_CASE(6, 3)
+#undef FX_CASE
+    kf_fixed_n(T, N, P, F, K, x0, Y, X);
 }
 
 static double wm_of(int T, int N, const double *Xt, const double *Xh)

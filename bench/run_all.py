@@ -122,19 +122,19 @@ def filters_section(d):
 
 def montecarlo_section(d):
     out = ['## Monte Carlo (many runs)', '',
-           'ns per run-step. Engine: `montecarlo.run_sweep` (KF and RS filter on every run, W^m '
-           'accumulated; the filter-only column is the state recursion alone). C: the same '
-           'records filtered one run after the other, full Kalman step (scalar code for N = 1) '
-           'or steady gain, W^m accumulated. Simulation is timed apart.', '']
+           'ns per run-step of filtering. Engine: `montecarlo.run_sweep` (the KF and the RS '
+           'filter on every run, one shared Riccati per filter, W^m (2.7) accumulated in the '
+           'same pass; the next column adds the output error). C: the same records filtered '
+           'one run after the other, the full Kalman step (specialised for the size) or the '
+           'steady-gain loop, W^m accumulated. The simulation is timed apart.', '']
     out.append(table(
-        ['case', 'runs × models × T', 'engine filter+W^m', 'engine filter only',
-         'C serial full KF', 'C serial steady gain', '× C full (filter+W^m)',
-         '× C full (filter only)', 'simulation', 'target'],
+        ['case', 'runs × models × T', 'engine filter+W^m', '+ output error',
+         'C serial full KF', 'C serial steady gain', '× C full', '× C steady', 'simulation',
+         'target (faster than C full)'],
         [[c['case'], f'{c["runs"]} × {c["models"]} × {c["T"]}', c['filter_ns_per_run_step'],
-          c['filter_only_ns_per_run_step'], c['c_full_ns_per_run_step'],
-          c['c_fixed_ns_per_run_step'], c['ratio_vs_c_full'], c['ratio_filter_only_vs_c_full'],
-          c['simulate_ns_per_run_step'],
-          'faster than C: ' + met(c['ratio_filter_only_vs_c_full'], 1.0)]
+          c['with_output_error_ns_per_run_step'], c['c_full_ns_per_run_step'],
+          c['c_fixed_ns_per_run_step'], c['ratio_vs_c_full'], c['ratio_vs_c_fixed'],
+          c['simulate_ns_per_run_step'], met(c['ratio_vs_c_full'], 1.0)]
          for c in d['cases']]))
     sc = d.get('scaling', [])
     if sc:
@@ -206,6 +206,7 @@ def main():
     ap.add_argument('--only', help='comma-separated subset: filters,montecarlo,node,replay')
     ap.add_argument('--output', default=os.path.join(HERE, 'results.md'))
     ap.add_argument('--timeout', type=float, default=1800.0, help='per bench, seconds')
+    ap.add_argument('--raw', help='also write every bench\'s JSON here')
     args = ap.parse_args()
     only = set(args.only.split(',')) if args.only else None
     sections = []
@@ -230,8 +231,9 @@ def main():
     text = '\n'.join(head) + '\n' + '\n'.join(sections) + '\n' + SCALING_TEXT
     with open(args.output, 'w') as fh:
         fh.write(text)
-    with open(os.path.splitext(args.output)[0] + '.json', 'w') as fh:
-        json.dump(raw, fh, indent=1)
+    if args.raw:
+        with open(args.raw, 'w') as fh:
+            json.dump(raw, fh, indent=1)
     print(f'wrote {args.output}')
 
 

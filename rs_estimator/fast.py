@@ -20,6 +20,13 @@ filter is a fixed linear system. Two fast paths follow:
   computed once (and cached) and the steady part runs as a linear recursion: a blocked
   scan for one record, a time loop vectorised over records for many.
 
+Adopting it in a node or pipeline: wrap the filter once and call the stepper instead::
+
+    stepper = FastStepper(RiskSensitiveFilter(model, theta=theta, Q=Q, x0=x0, R0=P0))
+    x = stepper.step(y, u)            # as filt.step; N = P = 1: stepper.step_scalar(float(y))
+    stepper.state, stepper.P, stepper.innovation, stepper.nis, stepper.prediction(u)
+    stepper.set_model(m); stepper.set_risk(theta, Q); stepper.state = other.state
+
 Tolerance: before the gain is frozen the results equal the reference step (the stepper runs
 the reference step itself; the batch path re-associates the same products, ~1e-16 relative).
 After it, the only difference is the frozen gain, off by about ``rtol`` relative, so the
@@ -301,11 +308,20 @@ def filter_time_major(model: LinearGaussianModel, Y: np.ndarray, seq: GainSequen
     n_tv = min(T, seq.n - 1 if seq.steady else seq.n)   # steps with their own gain
     X = np.empty((T, R, N))
     x = np.broadcast_to(np.asarray(x0, dtype=float), (R, N))
-    for k in range(n_tv):
-        x = x @ seq.F[k].T + Y[k] @ seq.K[k].T
-        if use_u and k > 0:
-            x = x + U[k - 1] @ ((eye - seq.K[k] @ C) @ model.G).T
-        X[k] = x
+    if n_tv:
+        # the data terms of every transient step in one call, then one product per step
+        Kt = seq.K[:n_tv]
+        Vt = Y[:n_tv] * Kt[:, None, :, 0] if Y.shape[-1] == 1 else np.matmul(
+            Y[:n_tv], Kt.transpose(0, 2, 1))
+        if use_u and n_tv > 1:
+            Ht = (eye - Kt[1:] @ C) @ model.G                            # (n_tv-1, N, U)
+            Vt[1:] += np.matmul(U[:n_tv - 1], Ht.transpose(0, 2, 1))
+        Ft = np.ascontiguousarray(seq.F[:n_tv].transpose(0, 2, 1))
+        for k in range(n_tv):
+            o = X[k]
+            np.matmul(x, Ft[k], out=o)
+            o += Vt[k]
+            x = o
     if n_tv < T:
         K, F = seq.K[-1], seq.F[-1]
         V = Y[n_tv:] * K[0, 0] if K.shape == (1, 1) else Y[n_tv:] @ K.T
@@ -566,8 +582,17 @@ class FastStepper:
         self._sync().set_risk(theta, Q)
         self._leave_fast()
 
+    def run(self, Y, U=None):
+        """The reference ``run`` (a FilterRun with every per-step quantity); ends, like it,
+        at the record's last state."""
+        self._leave_fast()
+        return self._ref.run(Y, U)
+
     def filter(self, Y, U=None) -> np.ndarray:
-        """The batch fast path from the reference filter's prior (restarts, like ``filter``)."""
+        """x̂ (T, N) of a record by the batch fast path, from the reference filter's prior.
+
+        Unlike ``KalmanFilter.filter``, which ends at the record's last state, this leaves
+        the stepper reset to the prior (the batch path computes no per-step state)."""
         ref = self._ref
         self.reset()
         theta, Q = (ref.theta, ref.Q) if self._is_rs else (0.0, None)

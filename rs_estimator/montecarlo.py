@@ -29,7 +29,7 @@ from typing import Callable, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
-from rs_estimator.fast import filter_time_major, gain_sequence
+from rs_estimator.fast import gain_sequence
 from rs_estimator.filters import ExistenceError
 from rs_estimator.model import LinearGaussianModel, ModelError, ModelSet, covariance_factor
 
@@ -379,7 +379,7 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     oe = np.full((A_, TH, M_, S), np.nan) if keep_runs else None
     wm_kf = np.full((A_, M_, S), np.nan) if keep_runs else None
 
-    per_run = 8 * (T + 1) * (4 * N + 3 * P + 2)
+    per_run = 8 * (T + 1) * (2 * N + 2 * P + 2)
     chunk = int(max(1, min(S, max_bytes // per_run)))
     t_sim = t_filt = 0.0
     run_steps = 0
@@ -392,9 +392,8 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
             X, Y = simulate_runs(true_model, T + 1, seeds[sl], x0=x0, prior=prior)
             t1 = time.perf_counter()
             R = X.shape[1]
-            Xr = X[1:]
             for a, model in enumerate(assumed_list):
-                kf_cost, kf_out = _costs(model, Y, seqs[a, None], fx0, Xr, output_error)
+                kf_cost, kf_out = _costs(model, Y, seqs[a, None], fx0, X, output_error)
                 stats.kf_n[a, m] += R
                 stats.kf_wm1[a, m] += exact_sum(kf_cost)
                 stats.kf_wm2[a, m] += exact_sum(kf_cost * kf_cost)
@@ -407,7 +406,7 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
                     if thetas[t] == 0.0:
                         cost, out = kf_cost, kf_out
                     else:
-                        cost, out = _costs(model, Y, seqs[a, t], fx0, Xr, output_error)
+                        cost, out = _costs(model, Y, seqs[a, t], fx0, X, output_error)
                         run_steps += R * (T + 1)
                     stats.n[a, t, m] += R
                     stats.wm1[a, t, m] += exact_sum(cost)
@@ -433,31 +432,53 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
                        wm=wm, oe=oe, wm_kf=wm_kf, timing=timing)
 
 
-def _costs(model, Y, seq, x0, Xr, output_error=True):
-    """Per-run W^m (2.7) and output error 1/T Σ |y_k - C x̂_k|² (or None), over k = 1..T."""
-    R = Y.shape[1]
-    Xh = filter_time_major(model, Y, seq, np.broadcast_to(x0, (R, model.n_states)))[1:]
-    oe = None
-    if output_error:
-        C = model.C
-        Eo = Xh * C[0, 0] if C.shape == (1, 1) else Xh @ C.T
-        np.subtract(Y[1:], Eo, out=Eo)
-        np.multiply(Eo, Eo, out=Eo)
-        oe = _time_mean(Eo)
-    np.subtract(Xr, Xh, out=Xh)
-    np.multiply(Xh, Xh, out=Xh)
-    return _time_mean(Xh), oe
+def _costs(model, Y, seq, x0, Xt, output_error=True):
+    """Per-run W^m (2.7) and output error 1/T Σ |y_k - C x̂_k|² (or None), over k = 1..T.
 
-
-def _time_mean(E2):
-    """1/T Σ_k Σ_i E2[k, r, i] per run r, accumulated step after step, so that a run's cost
-    does not depend on how many runs share its chunk (numpy's own reductions switch to
-    pairwise summation when a chunk holds one run)."""
-    per_step = E2[..., 0] if E2.shape[-1] == 1 else E2.sum(axis=-1)      # (T, R)
-    acc = per_step[0].copy()
-    for k in range(1, per_step.shape[0]):
-        acc += per_step[k]
-    return acc / per_step.shape[0]
+    The recursion (2.14) and the sums run together, step by step over (runs, N) buffers, so
+    x̂ is never stored: the work per step stays in cache and only y_k and x_k stream from
+    memory. Every operation is elementwise over the runs or a product per run, so a run's
+    cost does not depend on how many runs share the chunk. Xt: true x_0..x_T (T+1, R, N).
+    """
+    T1, R, P = Y.shape
+    N = model.n_states
+    if seq.error is not None and T1 > seq.n:
+        raise seq.error
+    n_tv = min(T1, seq.n - 1 if seq.steady else seq.n)
+    Ft = np.ascontiguousarray(seq.F.transpose(0, 2, 1))
+    Kt = np.ascontiguousarray(seq.K.transpose(0, 2, 1))               # (n, P, N)
+    Ct = np.ascontiguousarray(model.C.T)
+    scalar_y = P == 1
+    x = np.array(np.broadcast_to(np.asarray(x0, dtype=float), (R, N)))
+    nxt = np.empty((R, N))
+    tmp = np.empty((R, N))
+    acc = np.zeros((R, N))
+    acc_o = np.zeros((R, P)) if output_error else None
+    eo = np.empty((R, P))
+    for k in range(T1):
+        i = k if k < n_tv else seq.n - 1
+        np.matmul(x, Ft[i], out=nxt)
+        if scalar_y:
+            np.multiply(Y[k], Kt[i], out=tmp)
+        else:
+            np.matmul(Y[k], Kt[i], out=tmp)
+        nxt += tmp
+        x, nxt = nxt, x
+        if k == 0:
+            continue
+        np.subtract(Xt[k], x, out=tmp)
+        tmp *= tmp
+        acc += tmp
+        if output_error:
+            np.matmul(x, Ct, out=eo)
+            np.subtract(Y[k], eo, out=eo)
+            eo *= eo
+            acc_o += eo
+    T = T1 - 1
+    cost = (acc[:, 0] if N == 1 else acc.sum(axis=1)) / T
+    if not output_error:
+        return cost, None
+    return cost, (acc_o[:, 0] if P == 1 else acc_o.sum(axis=1)) / T
 
 
 __all__ = ['ExistenceError', 'SweepResult', 'SweepStats', 'exact_sum', 'merge_all',
