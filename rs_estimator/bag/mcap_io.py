@@ -129,8 +129,10 @@ class McapWriter:
     """
 
     def __init__(self, path, profile: str = 'ros2', library: str = 'rs_estimator',
-                 compression: str = 'zstd', chunk_size: int = 1 << 20):
+                 compression: str = 'zstd', chunk_size: int = 1 << 20,
+                 auto_flush: Optional[int] = None):
         _compress(b'', compression)
+        self._auto_flush = int(chunk_size if auto_flush is None else auto_flush)
         self.path = str(path)
         self._f = open(self.path, 'wb')
         self._compression = compression
@@ -188,7 +190,7 @@ class McapWriter:
 
     def write(self, channel_id: int, log_time: int, data: bytes,
               publish_time: Optional[int] = None):
-        """Buffer one message; chunks are cut once about ``chunk_size`` bytes are pending."""
+        """Buffer one message; everything pending is flushed once ``auto_flush`` bytes are."""
         if channel_id not in self.channels:
             raise ValueError(f'unknown channel id {channel_id}')
         self._single.setdefault((channel_id, len(data)), []).append(
@@ -196,7 +198,7 @@ class McapWriter:
              self._added, bytes(data)))
         self._added += 1
         self._pending_bytes += MESSAGE_HEAD + len(data)
-        if self._pending_bytes >= self._chunk_size:
+        if self._pending_bytes >= self._auto_flush:
             self.flush()
 
     def write_block(self, channel_id: int, log_time, payload: np.ndarray,
