@@ -285,6 +285,10 @@ class Pipeline:
     def topics(self) -> List[str]:
         return list(self._sensors)
 
+    def stamped(self, topic: str) -> bool:
+        """Whether the sensor on ``topic`` is stamped by its header (else by receive time)."""
+        return self._use_header and self._sensors[topic].stamped
+
     # -- rejection bookkeeping ---------------------------------------------------------------
     def _reject(self, reason: str, detail: str):
         self.rejected[reason] = self.rejected.get(reason, 0) + 1

@@ -1,0 +1,58 @@
+# The demo graph (rs-demo, make demo): a guidance-like tracking model at 100 Hz.
+# States: position [m], velocity [m/s]; known input: the commanded acceleration [m/s^2];
+# sensor: a position fix as geometry_msgs/Vector3Stamped (vector.x) with 0.5 m noise.
+# x[k+1] = A x[k] + G u[k] + B w[k+1],  y[k] = C x[k] + D v[k]   (eq. 2.1, dt = 0.01 s).
+# Matrices are flat row-major lists (ROS parameters cannot nest lists); write every number
+# as a float (1.0, not 1): ROS parameters are strictly typed.
+#
+# The simulated airframe responds to the command with only 80% of the nominal gain and its
+# velocity decays slightly (model error the estimator does not know about); the estimator
+# assumes the nominal model. Example 1 of the paper is the same situation in one state.
+gauss_markov_simulator:
+  ros__parameters:
+    model.A: [1.0, 0.01, 0.0, 0.998]
+    model.B: [0.0005, 0.0, 0.0, 0.05]
+    model.C: [1.0, 0.0]
+    model.D: [0.5]
+    model.G: [0.00004, 0.008]
+    model.state_names: [position, velocity]
+    simulator.seed: 1
+    simulator.rate: 100.0
+    simulator.measurement.topic: /target/position
+    simulator.measurement.type: geometry_msgs/msg/Vector3Stamped
+    simulator.measurement.fields: [vector.x]
+    simulator.ground_truth.topic: /target/ground_truth
+    simulator.control.topic: /target/accel_cmd
+    simulator.control.type: geometry_msgs/msg/Vector3Stamped
+    simulator.control.fields: [vector.x]
+    simulator.control.profile: sine
+    simulator.control.amplitude: 2.0
+    simulator.control.period: 4.0
+
+rs_estimator:
+  ros__parameters:
+    model.A: [1.0, 0.01, 0.0, 1.0]
+    model.B: [0.0005, 0.0, 0.0, 0.05]
+    model.C: [1.0, 0.0]
+    model.D: [0.5]
+    model.G: [0.00005, 0.01]
+    model.state_names: [position, velocity]
+    filter.mode: rs
+    filter.theta: 1.0
+    filter.Q: [1.0, 0.0, 0.0, 0.01]       # risk on the position error; bound θ < 3.35
+    filter.P0: [1.0, 0.0, 0.0, 1.0]
+    measurements.names: [position]
+    measurements.position.topic: /target/position
+    measurements.position.type: geometry_msgs/msg/Vector3Stamped
+    measurements.position.fields: [vector.x]
+    measurements.position.qos: sensor_data
+    control.topic: /target/accel_cmd
+    control.type: geometry_msgs/msg/Vector3Stamped
+    control.fields: [vector.x]
+    control.timeout: 0.1
+    adaptation.enabled: true
+    adaptation.driver: rs
+    adaptation.estimate: A
+    adaptation.forgetting: 0.999
+    adaptation.warmup: 50
+    output.frame_id: map

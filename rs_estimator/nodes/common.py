@@ -1,0 +1,166 @@
+"""Shared rclpy plumbing of the nodes: parameters from the config table, QoS, message classes,
+and a main loop that shuts down cleanly on SIGINT and SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Callable, Dict, Iterable, List, Optional, Sequence
+
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType)
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import (HistoryPolicy, QoSProfile, ReliabilityPolicy, DurabilityPolicy,
+                       qos_profile_sensor_data)
+
+from msg_adapters import normalize_type
+from rs_estimator.config import ConfigError, ParamSpec, QosConfig
+
+_TYPES = {
+    'double': (ParameterType.PARAMETER_DOUBLE, Parameter.Type.DOUBLE),
+    'integer': (ParameterType.PARAMETER_INTEGER, Parameter.Type.INTEGER),
+    'bool': (ParameterType.PARAMETER_BOOL, Parameter.Type.BOOL),
+    'string': (ParameterType.PARAMETER_STRING, Parameter.Type.STRING),
+    'double_array': (ParameterType.PARAMETER_DOUBLE_ARRAY, Parameter.Type.DOUBLE_ARRAY),
+    'string_array': (ParameterType.PARAMETER_STRING_ARRAY, Parameter.Type.STRING_ARRAY),
+}
+
+
+def descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    """A ParameterDescriptor with the description, unit, choices and range of ``spec``."""
+    text = spec.description
+    if spec.unit:
+        text += f' [{spec.unit}]'
+    if spec.choices:
+        text += f' (one of: {", ".join(spec.choices)})'
+    d = ParameterDescriptor(name=spec.name, type=_TYPES[spec.kind][0], description=text,
+                            read_only=not spec.dynamic)
+    if spec.choices:
+        d.additional_constraints = 'one of: ' + ', '.join(spec.choices)
+    if spec.kind == 'double' and (spec.min is not None or spec.max is not None):
+        d.floating_point_range = [FloatingPointRange(
+            from_value=float(spec.min if spec.min is not None else -1e308),
+            to_value=float(spec.max if spec.max is not None else 1e308), step=0.0)]
+    if spec.kind == 'integer' and (spec.min is not None or spec.max is not None):
+        d.integer_range = [IntegerRange(
+            from_value=int(spec.min if spec.min is not None else -2 ** 63),
+            to_value=int(min(spec.max if spec.max is not None else 2 ** 63 - 1,
+                             2 ** 63 - 1)), step=1)]
+    return d
+
+
+def declare(node, specs: Iterable[ParamSpec]) -> Dict[str, object]:
+    """Declare every parameter with its descriptor; return the values (overrides applied).
+
+    An empty-array default is declared by type only (rclpy would type ``[]`` as a byte array),
+    and reads back as the empty list when no override gave it a value.
+    """
+    values = {}
+    for spec in specs:
+        d = descriptor(spec)
+        empty_array = spec.kind.endswith('_array') and not spec.default
+        try:
+            if empty_array:
+                p = node.declare_parameter(spec.name, _TYPES[spec.kind][1], d)
+            else:
+                p = node.declare_parameter(spec.name, spec.default, d)
+        except Exception as exc:  # rclpy raises several unrelated types for a bad override
+            raise ConfigError(f'parameter {spec.name}: {type(exc).__name__}: {exc}') from exc
+        value = p.value
+        if value is None and empty_array:
+            value = []
+        if spec.kind.endswith('_array') and value is not None:
+            value = list(value)
+        values[spec.name] = value
+    return values
+
+
+def parameter_value(param: Parameter):
+    value = param.value
+    if param.type_ in (Parameter.Type.DOUBLE_ARRAY, Parameter.Type.INTEGER_ARRAY,
+                       Parameter.Type.STRING_ARRAY, Parameter.Type.BOOL_ARRAY,
+                       Parameter.Type.BYTE_ARRAY):
+        value = list(value)
+    return value
+
+
+def qos_profile(qos: QosConfig) -> QoSProfile:
+    """sensor_data: best effort, keep last; reliable / best_effort with the given depth."""
+    if qos.profile == 'sensor_data':
+        profile = QoSProfile(depth=qos.depth)
+        profile.reliability = qos_profile_sensor_data.reliability
+        profile.durability = qos_profile_sensor_data.durability
+        profile.history = HistoryPolicy.KEEP_LAST
+        return profile
+    return QoSProfile(
+        depth=qos.depth, history=HistoryPolicy.KEEP_LAST,
+        reliability=ReliabilityPolicy.RELIABLE if qos.profile == 'reliable'
+        else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.VOLATILE)
+
+
+def message_class(type_name: str):
+    """The rclpy class of 'pkg/msg/Name' (or 'pkg/Name'); ConfigError if it is not installed."""
+    pkg, name = normalize_type(type_name).split('/')
+    try:
+        return getattr(importlib.import_module(f'{pkg}.msg'), name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f'message type {type_name!r} is not installed: {exc}') from exc
+
+
+def make_executor(kind: str):
+    if kind == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    if kind == 'single':
+        return SingleThreadedExecutor()
+    raise ValueError(f'executor must be events or single, got {kind!r}')
+
+
+def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, description: str
+        ) -> int:
+    """rclpy.init, build the node, spin until SIGINT/SIGTERM or the node asks to stop.
+
+    Exit codes: 0 clean shutdown, 2 invalid configuration (the message names the parameter).
+    """
+    args = list(sys.argv if argv is None else argv)
+    ros_args_free = rclpy.utilities.remove_ros_args(args)
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    parser.add_argument('--executor', choices=('events', 'single'), default='events',
+                        help='rclpy executor (events: rclpy.experimental.EventsExecutor)')
+    opts = parser.parse_args(ros_args_free[1:])
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        try:
+            node = make_node()
+        except ConfigError as exc:
+            print(f'{prog}: invalid configuration: {exc}', file=sys.stderr, flush=True)
+            return 2
+        executor = make_executor(opts.executor)
+        executor.add_node(node)
+        try:
+            # spin_once in a loop: this build's EventsExecutor.spin() never runs timers. A
+            # node that finishes (the simulator after simulator.steps) shuts the context down,
+            # which ends the loop like SIGTERM does; SIGINT arrives as KeyboardInterrupt.
+            while rclpy.ok(context=node.context):
+                executor.spin_once(timeout_sec=0.5)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        code = int(getattr(node, 'exit_code', 0))
+    finally:
+        if node is not None:
+            try:
+                node.destroy_node()
+            except Exception:  # shutdown already tore the context down
+                pass
+        rclpy.try_shutdown()
+    return code
+
+
+def string_list(values) -> List[str]:
+    return [str(v) for v in values]

@@ -1,0 +1,172 @@
+"""``estimator_node``: the risk-sensitive estimator in a ROS 2 graph (default name rs_estimator).
+
+A thin layer: parameters (declared from :mod:`rs_estimator.config` with descriptors) build one
+:class:`~rs_estimator.pipeline.Pipeline`; subscriptions feed it, its estimates are published.
+No filter mathematics here.
+
+Topics: the configured sensors (``measurements.<name>.topic``) and optional control topic in;
+``~/state``, ``~/prediction``, ``~/model`` (sensor_msgs/JointState, layouts in
+:mod:`msg_adapters.outputs`) and ``/diagnostics`` out. Service ``~/reset`` (std_srvs/Trigger).
+Run-time parameters: ``filter.mode``, ``filter.theta``, ``filter.Q``, ``model.A/B/C/D/G``,
+``consistency.action``; an inadmissible change is rejected with its reason, nothing changes.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import Optional, Sequence
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from msg_adapters import ModelLayout, VectorCovLayout, fill_diagnostics
+from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config)
+from rs_estimator.nodes.common import declare, message_class, parameter_value, qos_profile, run
+from rs_estimator.pipeline import Pipeline
+
+NODE_NAME = 'rs_estimator'
+WARN_PERIOD_S = 5.0
+
+
+class EstimatorNode(Node):
+    """The estimator node; ``pipeline`` is the shared estimation path."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        names_spec = next(s for s in ESTIMATOR_PARAMS if s.name == 'measurements.names')
+        names = declare(self, [names_spec])['measurements.names']
+        specs = [s for s in estimator_specs(names) if s.name != 'measurements.names']
+        values = declare(self, specs)
+        values['measurements.names'] = names
+        self._specs = {s.name: s for s in estimator_specs(names)}
+        self.config = load_config(values)
+        self.pipeline = Pipeline(self.config)
+        cfg = self.config
+        out_qos = qos_profile(cfg.output.qos)
+        self._state_pub = self.create_publisher(JointState, '~/state', out_qos)
+        self._pred_pub = self.create_publisher(JointState, '~/prediction', out_qos) \
+            if cfg.output.prediction else None
+        self._model_pub = self.create_publisher(JointState, '~/model', out_qos) \
+            if cfg.output.model else None
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        frame = cfg.output.frame_id
+        self._state_layout = VectorCovLayout(cfg.state_names, frame)
+        self._model_layout = ModelLayout(cfg.model.n_states, cfg.model.n_outputs, frame)
+        # Messages are serialised on publish, so one instance per topic is reused.
+        self._state_msg, self._pred_msg, self._model_msg = JointState(), JointState(), \
+            JointState()
+        self._subs = []
+        for mc in cfg.measurements:
+            cls = message_class(mc.type)
+            needs_clock = not self.pipeline.stamped(mc.topic)
+            self._subs.append(self.create_subscription(
+                cls, mc.topic, self._measurement_callback(mc.topic, needs_clock),
+                qos_profile(mc.qos)))
+        if cfg.control.enabled:
+            cls = message_class(cfg.control.type)
+            topic = cfg.control.topic
+            self._subs.append(self.create_subscription(
+                cls, topic, lambda msg: self.pipeline.on_control(
+                    topic, msg, self.get_clock().now().nanoseconds),
+                qos_profile(cfg.control.qos)))
+        self._reset_srv = self.create_service(Trigger, '~/reset', self._on_reset)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._diag_timer = self.create_timer(cfg.output.diagnostics_period_ns / 1e9,
+                                             self._publish_diagnostics)
+        self._rejected_seen = 0
+        self._resets_seen = 0
+        self._event_seen = ''
+        self.get_logger().info(
+            f'{cfg.filter.mode} filter, N={cfg.model.n_states}, P={cfg.model.n_outputs}, '
+            f'θ={cfg.filter.theta:g}; sensors: '
+            + ', '.join(f'{m.name} on {m.topic} ({m.type} {list(m.fields)})'
+                        for m in cfg.measurements))
+
+    # -- input ----------------------------------------------------------------------------
+    def _measurement_callback(self, topic: str, needs_clock: bool):
+        on_measurement = self.pipeline.on_measurement
+        publish = self._publish
+        clock = self.get_clock()
+
+        if needs_clock:
+            def callback(msg):
+                for est in on_measurement(topic, msg, clock.now().nanoseconds):
+                    publish(est)
+                self._after_input()
+        else:
+            def callback(msg):
+                for est in on_measurement(topic, msg, None):
+                    publish(est)
+                self._after_input()
+        return callback
+
+    def _after_input(self):
+        pipe = self.pipeline
+        if pipe.rejected_total != self._rejected_seen:
+            self._rejected_seen = pipe.rejected_total
+            self.get_logger().warn(f'measurement rejected ({pipe.rejected_total} so far): '
+                                   f'{pipe.last_rejection}',
+                                   throttle_duration_sec=WARN_PERIOD_S)
+        if pipe.last_event != self._event_seen:
+            self._event_seen = pipe.last_event
+            self.get_logger().warn(pipe.last_event)
+
+    # -- output ----------------------------------------------------------------------------
+    def _publish(self, est):
+        self._state_pub.publish(self._state_layout.fill(self._state_msg, est.stamp_ns, est.x,
+                                                        est.P))
+        if self._pred_pub is not None:
+            self._pred_pub.publish(self._state_layout.fill(self._pred_msg, est.stamp_ns,
+                                                           est.x_pred, est.P_pred))
+        if self._model_pub is not None:
+            self._model_pub.publish(self._model_layout.fill(self._model_msg, est.stamp_ns,
+                                                            est.A_hat, est.C_hat))
+
+    def _publish_diagnostics(self):
+        now = self.get_clock().now().nanoseconds
+        d = self.pipeline.diagnostics(now_ns=now)
+        level, message = d.pop('level'), d.pop('message')
+        msg = fill_diagnostics(DiagnosticArray(), DiagnosticStatus, KeyValue, now,
+                               f'{self.get_name()}: estimator', self.get_fully_qualified_name(),
+                               level, message, {k: v for k, v in d.items() if v is not None})
+        self._diag_pub.publish(msg)
+
+    # -- services and parameters ------------------------------------------------------------
+    def _on_reset(self, request, response):
+        self.pipeline.reset('reset service')
+        response.success = True
+        response.message = 'filter and estimator reset to the prior'
+        self.get_logger().info('reset by service')
+        return response
+
+    def _on_set_parameters(self, params):
+        changes = {}
+        for p in params:
+            if p.name == 'use_sim_time':
+                continue
+            spec = self._specs.get(p.name)
+            if spec is None or not spec.dynamic:
+                return SetParametersResult(
+                    successful=False, reason=f'parameter {p.name} cannot change at run time')
+            changes[p.name] = parameter_value(p)
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            self.pipeline.apply(changes)
+        except ConfigError as exc:
+            self.get_logger().warn(f'rejected parameter change: {exc}')
+            return SetParametersResult(successful=False, reason=str(exc))
+        self.get_logger().info('parameters changed: ' + ', '.join(
+            f'{k}={v!r}' for k, v in changes.items()))
+        return SetParametersResult(successful=True)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    return run(EstimatorNode, argv, 'estimator_node', __doc__.splitlines()[0])
+
+
+if __name__ == '__main__':
+    sys.exit(main())
