@@ -18,7 +18,12 @@ import tempfile
 import time
 import warnings
 
-import numpy as np
+# Single-threaded BLAS: the comparison is with serial C loops, and on a shared 2-core
+# machine BLAS threads only wait for each other at these matrix sizes.
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+os.environ.setdefault('OMP_NUM_THREADS', '1')
+
+import numpy as np  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.dirname(HERE))

@@ -267,27 +267,35 @@ def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray,
     nb = int(math.ceil(T / L))
     Vp = np.zeros((nb * L, R, N))
     Vp[:T] = V
-    Vb = Vp.reshape(nb, L, R, N)
+    # (L, nb·R, N): step j of every block is one contiguous 2-D slab, one product per step
+    Vb = np.ascontiguousarray(Vp.reshape(nb, L, R * N).transpose(1, 0, 2)).reshape(
+        L, nb * R, N)
     Ft = np.ascontiguousarray(F.T)
     Z = np.empty_like(Vb)
-    z = Vb[:, 0]
-    Z[:, 0] = z
+    Z[0] = Vb[0]
     for j in range(1, L):
-        z = z @ Ft + Vb[:, j]
-        Z[:, j] = z
-    Fpow = np.empty((L, N, N))                                       # F^(j+1)
+        np.matmul(Z[j - 1], Ft, out=Z[j])
+        Z[j] += Vb[j]
+    Zb = Z.reshape(L, nb, R, N)
+    Fpow = np.zeros((L, N, N))                                       # F^(j+1)
     Fpow[0] = F
     for j in range(1, L):
-        Fpow[j] = F @ Fpow[j - 1]
+        np.matmul(F, Fpow[j - 1], out=Fpow[j])
+        if not np.abs(Fpow[j]).max() > 1e-200:
+            # the rest would be subnormal (100x slower arithmetic) and is far below rounding
+            Fpow[j] = 0.0
+            break
     FLt = np.ascontiguousarray(Fpow[L - 1].T)
     starts = np.empty((nb, R, N))
     s = x_prev
     for b in range(nb):
         starts[b] = s
-        s = s @ FLt + Z[b, L - 1]
-    # X[b, j, r, n] = Z[b, j, r, n] + Σ_m F^(j+1)[n, m] starts[b, r, m]
-    X = Z + np.tensordot(starts, Fpow, axes=([2], [2])).transpose(0, 2, 1, 3)
-    out[:] = X.reshape(nb * L, R, N)[:T]
+        s = s @ FLt + Zb[L - 1, b]
+    # X[b, j, r, n] = Z[j, b, r, n] + Σ_m F^(j+1)[n, m] starts[b, r, m]
+    # einsum's own loop: a BLAS call of this shape is slower (threads) at these sizes
+    corr = np.einsum('brm,jnm->bjrn', starts, Fpow)                  # (nb, L, R, N)
+    corr += Zb.transpose(1, 0, 2, 3)
+    out[:] = corr.reshape(nb * L, R, N)[:T]
     return out
 
 
@@ -324,10 +332,14 @@ def filter_time_major(model: LinearGaussianModel, Y: np.ndarray, seq: GainSequen
             x = o
     if n_tv < T:
         K, F = seq.K[-1], seq.F[-1]
-        V = Y[n_tv:] * K[0, 0] if K.shape == (1, 1) else Y[n_tv:] @ K.T
+        Ys = Y[n_tv:]
+        # one 2-D product (a stacked one over T would cost a call per step)
+        V = Ys * K[0, 0] if K.shape == (1, 1) else (
+            Ys.reshape(-1, Ys.shape[-1]) @ K.T).reshape(Ys.shape[:-1] + (N,))
         if use_u:
             H = (eye - K @ C) @ model.G
-            V += U[n_tv - 1:T - 1] @ H.T
+            Us = U[n_tv - 1:T - 1]
+            V += (Us.reshape(-1, Us.shape[-1]) @ H.T).reshape(V.shape)
         linear_recursion(F, V, np.ascontiguousarray(x, dtype=float), out=X[n_tv:])
     return X
 
