@@ -195,7 +195,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         from rs_estimator.bag.bag import BagTopicError
         print(f'rs-bag: error: {exc}', file=sys.stderr)
         return 2 if isinstance(exc, BagTopicError) else 1
-    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+    except (ValueError, FileNotFoundError, FileExistsError, TimeoutError) as exc:
         print(f'rs-bag: error: {exc}', file=sys.stderr)
         return 2
 

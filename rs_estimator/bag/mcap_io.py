@@ -105,10 +105,22 @@ class Channel:
     metadata: Dict[str, str] = field(default_factory=dict)
 
 
+FLUSH_EVERY = 16384
+
+
 def _compress(data: bytes, compression: str) -> bytes:
     if compression == 'zstd':
         import zstandard
-        return zstandard.ZstdCompressor(level=1).compress(data)
+        # A block ends every FLUSH_EVERY input bytes, so a chunk cut short still decompresses
+        # up to its last complete block: a cut loses at most ~16 KiB of messages, not the chunk.
+        c = zstandard.ZstdCompressor(level=1).compressobj(size=len(data))
+        parts = []
+        mv = memoryview(data)
+        for a in range(0, len(data), FLUSH_EVERY):
+            parts.append(c.compress(mv[a:a + FLUSH_EVERY]))
+            parts.append(c.flush(zstandard.COMPRESSOBJ_FLUSH_BLOCK))
+        parts.append(c.flush())
+        return b''.join(parts)
     if compression == 'lz4':
         import lz4.frame
         return lz4.frame.compress(data)

@@ -122,3 +122,10 @@ def type_hash(type_name: str) -> str:
         if h.get('type_name') == normalize_type(type_name):
             return h.get('hash_string', '')
     return ''
+
+
+def message_class(type_name: str):
+    """The generated Python class of a message type (imports the ROS package; live use only)."""
+    import importlib
+    pkg, _, name = normalize_type(type_name).split('/')
+    return getattr(importlib.import_module(f'{pkg}.msg'), name)

@@ -49,7 +49,7 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, start_offset: float = 
     import rclpy.duration
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
-    from rosidl_runtime_py.utilities import get_message
+    from rs_estimator.bag.msgdef import message_class as get_message
 
     if rate <= 0:
         raise ValueError(f'rate must be > 0, got {rate}')

@@ -139,11 +139,11 @@ def record_live(out: str, topics: Sequence[str], duration: Optional[float] = Non
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPolicy
-    from rosidl_runtime_py.utilities import get_message
+    from rs_estimator.bag.msgdef import message_class as get_message
 
     rclpy.init(args=None)
     node = rclpy.create_node('rs_bag_recorder')
-    writer = BagWriter(out, overwrite=overwrite)
+    writer = None
     received = {'n': 0}
     try:
         deadline = time.monotonic() + wait
@@ -156,8 +156,9 @@ def record_live(out: str, topics: Sequence[str], duration: Optional[float] = Non
                 rclpy.spin_once(node, timeout_sec=0.1)
         missing = [t for t in topics if t not in types]
         if missing:
-            raise RuntimeError(f'no publisher for {missing} within {wait} s; the graph has: '
+            raise TimeoutError(f'no publisher for {missing} within {wait} s; the graph has: '
                                f'{sorted(n for n, _ in node.get_topic_names_and_types())}')
+        writer = BagWriter(out, overwrite=overwrite)
         subs = []
         for topic in topics:
             infos = node.get_publishers_info_by_topic(topic)
@@ -196,7 +197,7 @@ def record_live(out: str, topics: Sequence[str], duration: Optional[float] = Non
         except KeyboardInterrupt:
             log('interrupted; closing the bag', file=sys.stderr)
     finally:
-        meta = writer.close()
+        meta = writer.close() if writer is not None else None
         node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()

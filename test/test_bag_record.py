@@ -1,0 +1,165 @@
+"""rs-bag record: the simulator offline (deterministic, the node's sequence) and live topics.
+
+Bags are read back with `rosbags` (an independent rosbag2/MCAP implementation) and the values
+compared with the core simulator; live recording runs the CLI in its own process against a
+publisher in this one.
+"""
+
+import hashlib
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rs_estimator.bag.record import record_simulation, stamps_ns
+from rs_estimator.config import load_simulator_config
+from rs_estimator.plant import PlantSimulator, Schedule
+
+REPO = Path(__file__).resolve().parents[1]
+RS_BAG = [sys.executable, '-m', 'rs_estimator.bag.cli']
+
+SIM = {'model.A': [1.0, 0.01, 0.0, 0.98], 'model.B': [0.0, 0.0, 0.0, 0.1],
+       'model.C': [1.0, 0.0], 'model.D': [0.5], 'model.G': [0.0, 0.01],
+       'model.state_names': ['pos', 'vel'], 'simulator.seed': 11, 'simulator.rate': 50.0,
+       'simulator.start_time': 20.0, 'simulator.x0': [1.0, -1.0],
+       'simulator.control.topic': '/cmd', 'simulator.control.profile': 'sine',
+       'simulator.control.amplitude': 2.0, 'simulator.damage.step': 150,
+       'simulator.damage.A': [1.0, 0.01, 0.0, 0.9]}
+
+
+def _rosbags_read(path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+    out = {}
+    with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as r:
+        conns = {c.topic: c for c in r.connections}
+        for c, t, raw in r.messages():
+            out.setdefault(c.topic, []).append((t, r.deserialize(raw, c.msgtype)))
+    return conns, out
+
+
+def test_simulated_bag_is_the_simulator_sequence(tmp_path):
+    cfg = load_simulator_config(SIM)
+    T = 300
+    out = str(tmp_path / 'sim')
+    record_simulation(cfg, out, T)
+    # the reference: the core streaming simulator with the same schedule, seed and inputs
+    plant = PlantSimulator(cfg.schedule, seed=11, x0=[1.0, -1.0])
+    X, Y, U = [], [], []
+    for k in range(T):
+        u = cfg.control_at(k)
+        x, y = plant.step(u)
+        X.append(x)
+        Y.append(y)
+        U.append(u)
+    assert isinstance(cfg.schedule, Schedule) and len(cfg.schedule.segments) == 2
+    conns, msgs = _rosbags_read(out)
+    assert {t: c.msgtype for t, c in conns.items()} == {
+        '/measurement': 'geometry_msgs/msg/Vector3Stamped',
+        '/ground_truth': 'sensor_msgs/msg/JointState', '/cmd': 'geometry_msgs/msg/Vector3Stamped'}
+    assert {t: c.msgcount for t, c in conns.items()} == {t: T for t in conns}
+    st = 20_000_000_000 + np.arange(T) * 20_000_000
+    for topic in conns:
+        log_times = np.array([t for t, _ in msgs[topic]])
+        heads = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                          for _, m in msgs[topic]])
+        assert np.array_equal(log_times, st) and np.array_equal(heads, st)
+    assert np.array_equal([m.vector.x for _, m in msgs['/measurement']], np.ravel(Y))
+    assert np.array_equal([m.position for _, m in msgs['/ground_truth']], np.array(X))
+    assert all(list(m.name) == ['pos', 'vel'] for _, m in msgs['/ground_truth'])
+    assert np.array_equal([m.vector.x for _, m in msgs['/cmd']], np.array(U)[:, 0])
+    # QoS metadata as rosbag2 writes it: the measurement is sensor data (best effort)
+    q = conns['/measurement'].ext.offered_qos_profiles[0]
+    assert q.reliability.name == 'BEST_EFFORT' and q.depth == 10
+    assert conns['/ground_truth'].ext.offered_qos_profiles[0].reliability.name == 'RELIABLE'
+
+
+def test_stamps_match_the_simulator_node_rule():
+    # the simulator node stamps sample k at t0 + k * round(1e9 / rate)
+    got = stamps_ns(10, 3.0, np.array([0, 1, 3])).tolist()
+    assert got == [10, 10 + 333333333, 10 + 3 * 333333333]
+
+
+def _digest(path):
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(path)):
+        h.update(name.encode())
+        h.update(open(os.path.join(path, name), 'rb').read())
+    return h.hexdigest()
+
+
+def test_record_is_deterministic_and_seed_dependent(tmp_path):
+    cfg = load_simulator_config(SIM)
+    record_simulation(cfg, str(tmp_path / 'a'), 200)
+    record_simulation(cfg, str(tmp_path / 'b'), 200)
+    record_simulation(cfg, str(tmp_path / 'c'), 200, seed=12)
+    os.rename(tmp_path / 'b' / 'b_0.mcap', tmp_path / 'b' / 'a_0.mcap')
+    meta_b = (tmp_path / 'b' / 'metadata.yaml').read_text().replace('b_0.mcap', 'a_0.mcap')
+    (tmp_path / 'b' / 'metadata.yaml').write_text(meta_b)
+    assert _digest(tmp_path / 'a') == _digest(tmp_path / 'b')
+    assert (tmp_path / 'a' / 'a_0.mcap').read_bytes() != (tmp_path / 'c' / 'c_0.mcap').read_bytes()
+
+
+def test_sample_bags_regenerate_bit_for_bit(tmp_path):
+    sums = (REPO / 'bags' / 'SHA256SUMS').read_text().split('\n')
+    want = dict(reversed(line.split()) for line in sums if line.strip())
+    for name in ('example1', 'damage'):
+        out = tmp_path / name
+        r = subprocess.run(RS_BAG + ['record', 'sim', str(out), '--config',
+                                     str(REPO / 'bags' / f'{name}.yaml')],
+                           capture_output=True, text=True, cwd=REPO, timeout=120)
+        assert r.returncode == 0, r.stderr
+        got = hashlib.sha256((out / f'{name}_0.mcap').read_bytes()).hexdigest()
+        assert got == want[f'bags/{name}/{name}_0.mcap']
+
+
+@pytest.mark.ros
+def test_record_live_topics(tmp_path, ros_domain):
+    import rclpy
+    from geometry_msgs.msg import Vector3Stamped
+    from std_msgs.msg import Float64
+    from conftest import ros_environment
+    out = tmp_path / 'live'
+    proc = subprocess.Popen(RS_BAG + ['record', 'live', str(out), '--topics', '/v', '/f',
+                                      '--count', '40', '--wait', '20'],
+                            env=ros_environment(ros_domain), cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    rclpy.init()
+    node = rclpy.create_node('rs_bag_test_pub')
+    try:
+        pv = node.create_publisher(Vector3Stamped, '/v', 100)
+        pf = node.create_publisher(Float64, '/f', 100)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and (pv.get_subscription_count() == 0 or
+                                               pf.get_subscription_count() == 0):
+            rclpy.spin_once(node, timeout_sec=0.05)
+        assert pv.get_subscription_count() and pf.get_subscription_count(), \
+            'recorder did not subscribe'
+        sent = 0
+        while proc.poll() is None and time.monotonic() < deadline:
+            v = Vector3Stamped()
+            v.header.stamp.sec = 1 + sent
+            v.vector.x = float(sent)
+            pv.publish(v)
+            pf.publish(Float64(data=-float(sent)))
+            sent += 1
+            time.sleep(0.01)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        node.destroy_node()
+        rclpy.shutdown()
+    assert proc.returncode == 0, err
+    conns, msgs = _rosbags_read(out)
+    assert conns['/v'].msgtype == 'geometry_msgs/msg/Vector3Stamped'
+    assert conns['/f'].msgtype == 'std_msgs/msg/Float64'
+    n = len(msgs['/v']) + len(msgs['/f'])
+    assert n >= 40
+    xs = [m.vector.x for _, m in msgs['/v']]
+    assert xs == sorted(xs) and xs == [float(i) for i in range(int(xs[0]), int(xs[0]) + len(xs))]
+    assert conns['/v'].ext.offered_qos_profiles[0].reliability.name == 'RELIABLE'
