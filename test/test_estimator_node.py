@@ -1,0 +1,256 @@
+"""The estimator node in a real graph: simulator and estimators as separate processes, checked
+from this process with plain rclpy (no code of this package on the reading side except the
+documented message layouts) against the core library's batch filter."""
+
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from ros_helpers import NodeProcess, spin_until, wait_for_subscribers, wait_matched
+
+pytestmark = pytest.mark.ros
+
+N_STEPS = 150
+THETA = 0.5
+
+ESTIMATOR = {
+    'model.A': [1.0, 0.05, 0.0, 0.95],
+    'model.B': [0.05, 0.0, 0.0, 0.2],
+    'model.C': [1.0, 0.0],
+    'model.D': [0.4],
+    'model.state_names': ['position', 'velocity'],
+    'filter.Q': [1.0, 0.0, 0.0, 0.01],
+    'measurements.names': ['pos'],
+    'measurements.pos.topic': '/test/pos',
+    'measurements.pos.type': 'geometry_msgs/msg/Vector3Stamped',
+    'measurements.pos.fields': ['vector.x'],
+    'measurements.pos.qos': 'reliable',
+    'measurements.pos.depth': 1000,
+    'output.depth': 1000,
+    'diagnostics.period': 0.2,
+}
+
+
+class _NoAliases(yaml.SafeDumper):
+    # rcl's params-file parser rejects YAML aliases, which shared lists would produce.
+    def ignore_aliases(self, data):
+        return True
+
+
+def _dump(doc):
+    return yaml.dump(doc, Dumper=_NoAliases)
+
+
+def _config(tmp_path):
+    doc = {
+        'gauss_markov_simulator': {'ros__parameters': {
+            'model.A': [1.0, 0.05, 0.0, 0.9], 'model.B': [0.05, 0.0, 0.0, 0.3],
+            'model.C': [1.0, 0.0], 'model.D': [0.4],
+            'simulator.seed': 7, 'simulator.rate': 200.0, 'simulator.steps': N_STEPS,
+            'simulator.measurement.topic': '/test/pos',
+            'simulator.measurement.type': 'geometry_msgs/msg/Vector3Stamped',
+            'simulator.measurement.fields': ['vector.x'],
+            'simulator.measurement.qos': 'reliable', 'simulator.measurement.depth': 1000,
+            'simulator.ground_truth.topic': '/test/truth',
+            'simulator.wait_for_subscribers': 3}},
+        'rs_estimator': {'ros__parameters': dict(ESTIMATOR, **{'filter.mode': 'kf'})},
+        'rs_est_rs': {'ros__parameters': dict(ESTIMATOR, **{'filter.mode': 'rs',
+                                                            'filter.theta': THETA})},
+    }
+    path = tmp_path / 'graph.yaml'
+    path.write_text(_dump(doc))
+    return str(path)
+
+
+def _model():
+    from rs_estimator.model import LinearGaussianModel
+    return LinearGaussianModel(A=np.reshape(ESTIMATOR['model.A'], (2, 2)),
+                               B=np.reshape(ESTIMATOR['model.B'], (2, 2)),
+                               C=[[1.0, 0.0]], D=[[0.4]])
+
+
+def _stamp(msg):
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def _x_P(msg):
+    # The documented ~/state layout: N states then P row-major, all labelled in msg.name.
+    names = list(msg.name)
+    pos = np.asarray(msg.position)
+    x = np.array([pos[names.index('position')], pos[names.index('velocity')]])
+    P = np.array([[pos[names.index(f'P[{i},{j}]')] for j in range(2)] for i in range(2)])
+    return x, P
+
+
+def _diag_values(msg, node_name):
+    for st in msg.status:
+        if st.hardware_id == node_name:
+            return {kv.key: kv.value for kv in st.values}
+    return None
+
+
+def test_node_estimates_parameters_nan_and_reset(ros_domain, tmp_path):
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import Vector3Stamped
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+    from std_srvs.srv import Trigger
+
+    from rs_estimator.filters import KalmanFilter, RiskSensitiveFilter, batch_filter
+
+    config = _config(tmp_path)
+    est_kf = NodeProcess('estimator_node', ros_domain, ['--params-file', config])
+    est_rs = NodeProcess('estimator_node', ros_domain,
+                         ['-r', '__node:=rs_est_rs', '--params-file', config])
+    procs = [est_kf, est_rs]
+    rclpy.init()
+    node = rclpy.create_node('test_probe')
+    try:
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        meas, states, preds, diags = [], {'rs_estimator': [], 'rs_est_rs': []}, [], {}
+        node.create_subscription(Vector3Stamped, '/test/pos', meas.append, qos)
+        subs = [node.create_subscription(JointState, f'/{name}/state', lst.append, qos)
+                for name, lst in states.items()]
+        subs.append(node.create_subscription(JointState, '/rs_est_rs/prediction',
+                                             preds.append, qos))
+
+        def on_diag(msg):
+            for name in states:
+                values = _diag_values(msg, '/' + name)
+                if values is not None:
+                    diags[name] = values
+        node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+        for s in subs:
+            wait_matched(node, s, 1, 30.0, procs)
+        wait_for_subscribers(node, '/test/pos', 3, 30.0, procs)   # 2 estimators + us
+        sim = NodeProcess('simulator_node', ros_domain, ['--params-file', config])
+        procs.append(sim)
+        spin_until(node, lambda: len(meas) >= N_STEPS and all(
+            len(v) >= N_STEPS for v in states.values()) and len(preds) >= N_STEPS, 30.0,
+            what=f'{N_STEPS} measurements and estimates')
+        assert sim.wait(15.0) == 0, sim.output()
+
+        # Estimates carry the stamps of the measurements, one per measurement.
+        meas.sort(key=_stamp)
+        stamps = [_stamp(m) for m in meas]
+        assert len(set(stamps)) == N_STEPS
+        Y = np.array([[m.vector.x] for m in meas])
+        model = _model()
+        Q = np.diag([1.0, 0.01])
+        for name, theta in (('rs_estimator', 0.0), ('rs_est_rs', THETA)):
+            got = {_stamp(m): _x_P(m) for m in states[name]}
+            assert sorted(got) == stamps, name
+            X = np.array([got[s][0] for s in stamps])
+            P = np.array([got[s][1] for s in stamps])
+            ref = batch_filter(model.A, model.BBt, model.C, model.DDt, Y, theta=theta, Q=Q,
+                               x0=np.zeros(2), P0=np.eye(2))
+            np.testing.assert_allclose(X, ref, rtol=0, atol=1e-12)
+            run = (RiskSensitiveFilter(model, theta=theta, Q=Q) if theta else
+                   KalmanFilter(model)).run(Y)
+            np.testing.assert_allclose(P, run.P, rtol=0, atol=1e-12)
+        pred = {_stamp(m): np.asarray(m.position)[:2] for m in preds}
+        run = RiskSensitiveFilter(model, theta=THETA, Q=Q).run(Y)
+        np.testing.assert_allclose(np.array([pred[s] for s in stamps]), run.prediction,
+                                   rtol=0, atol=1e-12)
+
+        # Parameters through a real parameter client: switch kf -> rs and set θ.
+        client = AsyncParameterClient(node, 'rs_estimator')
+        assert client.wait_for_services(timeout_sec=15.0)
+
+        def call(future, what):
+            spin_until(node, future.done, 15.0, what=what)
+            return future.result()
+
+        res = call(client.set_parameters([Parameter('filter.mode', value='rs'),
+                                          Parameter('filter.theta', value=THETA)]), 'set')
+        assert [r.successful for r in res.results] == [True, True], res
+        res = call(client.set_parameters([Parameter('filter.theta', value=1e6)]), 'set θ')
+        assert not res.results[0].successful
+        reason = res.results[0].reason
+        assert 'largest admissible' in reason and 'filter.theta' in reason, reason
+        bound = float(reason.split('largest admissible θ is ')[1].split()[0])
+        assert 0.5 < bound < 1e6
+        res = call(client.get_parameters(['filter.theta', 'filter.mode']), 'get')
+        assert res.values[0].double_value == THETA and res.values[1].string_value == 'rs'
+        res = call(client.set_parameters([Parameter('simulator.seed', value=3)]), 'unknown')
+        assert not res.results[0].successful
+
+        # The rejected θ changed nothing: the next measurement is filtered exactly as the
+        # RS filter that continues from the KF state of the last step with θ = 0.5 would.
+        pub = node.create_publisher(Vector3Stamped, '/test/pos', qos)
+        wait_matched(node, pub, 2, 15.0, procs)
+
+        def publish(value, stamp_ns):
+            m = Vector3Stamped()
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+            m.vector.x = value
+            pub.publish(m)
+
+        kf = KalmanFilter(model)
+        kf.run(Y)
+        rs = RiskSensitiveFilter(model, theta=THETA, Q=Q)
+        from rs_estimator.filters import FilterState
+        s = kf.state
+        rs.state = FilterState(**{**s.__dict__, 'P_prop': s.P})
+        rs.set_risk(THETA)
+        t_next = stamps[-1] + 5_000_000
+        n_before = len(states['rs_estimator'])
+        publish(0.25, t_next)
+        spin_until(node, lambda: len(states['rs_estimator']) > n_before, 10.0,
+                   what='estimate after the parameter change')
+        x_new, _ = _x_P(states['rs_estimator'][-1])
+        assert _stamp(states['rs_estimator'][-1]) == t_next
+        np.testing.assert_allclose(x_new, rs.step([0.25]), rtol=0, atol=1e-12)
+
+        # A NaN measurement is counted in /diagnostics and skipped; the filter goes on.
+        publish(math.nan, t_next + 5_000_000)
+        spin_until(node, lambda: diags.get('rs_estimator', {}).get('rejected.non_finite')
+                   == '1', 10.0, what='the NaN counted in /diagnostics')
+        assert diags['rs_estimator']['theta'] == '0.5'
+        assert diags['rs_estimator']['mode'] == 'rs'
+        n_before = len(states['rs_estimator'])
+        publish(0.5, t_next + 10_000_000)
+        spin_until(node, lambda: len(states['rs_estimator']) > n_before, 10.0,
+                   what='estimate after the NaN')
+        x_new, _ = _x_P(states['rs_estimator'][-1])
+        np.testing.assert_allclose(x_new, rs.step([0.5], None), rtol=0, atol=1e-12)
+
+        # The reset service: back to the prior, so the next estimate is a first step.
+        cli = node.create_client(Trigger, '/rs_estimator/reset')
+        assert cli.wait_for_service(timeout_sec=15.0)
+        resp = call(cli.call_async(Trigger.Request()), 'reset')
+        assert resp.success
+        n_before = len(states['rs_estimator'])
+        publish(1.5, t_next + 15_000_000)
+        spin_until(node, lambda: len(states['rs_estimator']) > n_before, 10.0,
+                   what='estimate after the reset')
+        fresh = RiskSensitiveFilter(model, theta=THETA, Q=Q)
+        x_new, P_new = _x_P(states['rs_estimator'][-1])
+        np.testing.assert_allclose(x_new, fresh.step([1.5]), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(P_new, fresh.P, rtol=0, atol=1e-12)
+        spin_until(node, lambda: diags.get('rs_estimator', {}).get('resets') == '1', 10.0,
+                   what='the reset in /diagnostics')
+        assert diags['rs_estimator']['last_reset_reason'] == 'reset service'
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        codes = [p.stop() for p in procs]
+    assert codes[:2] == [0, 0], [p.output() for p in procs]
+
+
+def test_invalid_config_stops_node_with_message(ros_domain, tmp_path):
+    doc = {'rs_estimator': {'ros__parameters': dict(ESTIMATOR, **{
+        'filter.mode': 'rs', 'filter.theta': 1e6})}}
+    path = tmp_path / 'bad.yaml'
+    path.write_text(_dump(doc))
+    proc = NodeProcess('estimator_node', ros_domain, ['--params-file', str(path)])
+    code = proc.wait(30.0)
+    out = proc.output()
+    proc.stop()
+    assert code == 2, out
+    assert 'filter.theta' in out and 'largest admissible' in out, out
