@@ -116,8 +116,12 @@ def run(quick=False):
     lib = c_library()
     m1 = bench_model(1, 1)                  # warm-up: imports and first calls are not timed
     filter_records(m1, simulate(m1, 200, seed=0).y)
-    for N, P in ((1, 1), (1, 3), (2, 1), (2, 3), (6, 1), (6, 3)):
-        model = bench_model(N, P)
+    # (N, P, model seed): seed 0 of N = 6, P = 1 has a nearly unobservable mode (the Riccati
+    # takes ~560 steps to converge); seed 3 is typical (~50 steps; seeds 1-5: 145, 20, 50, 51,
+    # 37). Both are reported.
+    for N, P, seed in ((1, 1, 0), (1, 3, 0), (2, 1, 0), (2, 3, 0), (6, 1, 0), (6, 1, 3),
+                       (6, 3, 0)):
+        model = bench_model(N, P, seed)
         Y = c64(simulate(model, T_batch, seed=1).y)
         ref_x = KalmanFilter(model).filter(Y)
         # --- peers -------------------------------------------------------------------------
@@ -193,7 +197,7 @@ def run(quick=False):
                  'c_full': float(np.max(np.abs(Xc - ref_x)))}
         fp_batch = fp_step * T_batch
         row = {
-            'N': N, 'P': P, 'T_batch': T_batch, 'riccati_steps': seq.n,
+            'N': N, 'P': P, 'seed': seed, 'T_batch': T_batch, 'riccati_steps': seq.n,
             'filterpy_step_us': fp_step * 1e6, 'pykalman_step_us': pk_step * 1e6,
             'ref_step_us': rst[0] / T_step * 1e6,
             'fast_step_us': st[0] / T_step * 1e6, 'fast_step_med_us': st[1] / T_step * 1e6,
@@ -212,7 +216,7 @@ def run(quick=False):
             'max_abs_diff': diffs,
         }
         rows.append(row)
-        print(f'N={N} P={P}: filterpy {row["filterpy_step_us"]:.2f} us/step, pykalman '
+        print(f'N={N} P={P} seed={seed}: filterpy {row["filterpy_step_us"]:.2f} us/step, pykalman '
               f'{row["pykalman_step_us"]:.2f}, reference step {row["ref_step_us"]:.2f}, fast '
               f'step {row["fast_step_us"]:.3f} ({row["ratio_step"]:.1f}x)'
               + ('' if sc is None else f', scalar {row["scalar_step_us"]:.3f} '

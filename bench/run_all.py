@@ -86,9 +86,11 @@ def filters_section(d):
            'predict+update time divided by ours, measured in the same process on the same '
            'data.', '']
     out.append(table(
-        ['N', 'P', 'filterpy', 'pykalman', 'reference step', 'fast step', 'RS fast step',
+        ['N', 'P', 'model', 'filterpy', 'pykalman', 'reference step', 'fast step',
+         'RS fast step',
          'scalar', 'C full KF, ns', 'step ×', 'scalar ×', 'target'],
-        [[r['N'], r['P'], r['filterpy_step_us'], r['pykalman_step_us'], r['ref_step_us'],
+        [[r['N'], r['P'], r.get('seed', 0), r['filterpy_step_us'], r['pykalman_step_us'],
+          r['ref_step_us'],
           r['fast_step_us'], r['rs_fast_step_us'], r['scalar_step_us'],
           r['c_scalar_step_ns'] if r.get('c_scalar_step_ns') else r['c_full_step_ns'],
           r['ratio_step'], r['ratio_scalar'],
@@ -97,12 +99,14 @@ def filters_section(d):
     out += ['', f'Batch over one (T, P) record, T = {rows[0]["T_batch"]}, ms. "cold" '
             'includes computing the gain sequence (cache cleared); "warm" reuses it (the same '
             'model filtering another record). Steps to converge: the Riccati iterations '
-            'before the gain is frozen.', '']
+            'before the gain is frozen; "model" is the seed of the random stable model '
+            '(N = 6, P = 1: seed 0 has a nearly unobservable mode, seed 3 is typical).', '']
     out.append(table(
-        ['N', 'P', 'steps to converge', 'filterpy loop', 'ours cold', 'ours warm', 'RS cold',
-         'C full KF', 'C steady gain', '× filterpy (cold)', '× (warm)', '× pykalman (cold)',
-         'target'],
-        [[r['N'], r['P'], r.get('riccati_steps'), r['filterpy_batch_ms'], r['batch_cold_ms'],
+        ['N', 'P', 'model', 'steps to converge', 'filterpy loop', 'ours cold', 'ours warm',
+         'RS cold', 'C full KF', 'C steady gain', '× filterpy (cold)', '× (warm)',
+         '× pykalman (cold)', 'target'],
+        [[r['N'], r['P'], r.get('seed', 0), r.get('riccati_steps'), r['filterpy_batch_ms'],
+          r['batch_cold_ms'],
           r['batch_warm_ms'], r['rs_batch_cold_ms'], r['c_full_step_ns'] * r['T_batch'] * 1e-6,
           r['c_fixed_step_ns'] * r['T_batch'] * 1e-6, r['ratio_batch_cold'],
           r['ratio_batch_warm'], r['ratio_pykalman_batch_cold'],

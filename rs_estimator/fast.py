@@ -635,13 +635,14 @@ def _scalar_kernel(coef, x0: float, z0: float, has_input: bool):
     """The steady N = P = 1 step as a closure over floats (no attribute look-ups), and a
     function returning its state (x̂_k, z_k, x̂_k-1, y_k, u_k-1, steps taken)."""
     x, z, xprev, ylast, ulast, n = x0, z0, x0, 0.0, None, 0
+    ndarray, one = np.ndarray, (1,)
     if len(coef) == 3:
         f, kk, h = coef
 
         def step(y, u=None):
             nonlocal x, xprev, ylast, ulast, n
             if y.__class__ is not float:
-                y = _y_scalar(y)
+                y = float(y[0]) if y.__class__ is ndarray and y.shape == one else _y_scalar(y)
             xn = f * x + kk * y
             if u is not None and has_input:
                 if u.__class__ is not float:
@@ -658,7 +659,7 @@ def _scalar_kernel(coef, x0: float, z0: float, has_input: bool):
         def step(y, u=None):
             nonlocal x, z, xprev, ylast, ulast, n
             if y.__class__ is not float:
-                y = _y_scalar(y)
+                y = float(y[0]) if y.__class__ is ndarray and y.shape == one else _y_scalar(y)
             xn = f * x + kk * y
             zn = fz * z + kz * y
             if u is not None and has_input:
