@@ -174,6 +174,8 @@ SIMULATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('simulator.publish_clock', 'bool', False, 'publish /clock with the stamps'),
     ParamSpec('simulator.wait_for_subscribers', 'integer', 0, 'start only when this many '
               'subscribers match the measurement topic', 0, 1000),
+    ParamSpec('simulator.wait_for_truth_subscribers', 'integer', 0, 'and this many on the '
+              'ground-truth topic', 0, 1000),
     ParamSpec('simulator.frame_id', 'string', 'map', 'frame_id of the messages'),
     ParamSpec('simulator.measurement.topic', 'string', '/measurement', 'measurement topic'),
     ParamSpec('simulator.measurement.type', 'string', 'geometry_msgs/msg/Vector3Stamped',
@@ -325,6 +327,7 @@ class SimulatorConfig:
     start_time_ns: int
     publish_clock: bool
     wait_for_subscribers: int
+    wait_for_truth_subscribers: int
     frame_id: str
     measurement: MeasurementConfig
     ground_truth_topic: str
@@ -773,6 +776,7 @@ def load_simulator_config(path_or_mapping,
         x0=x0, start_time_ns=int(round(values['simulator.start_time'] * 1e9)),
         publish_clock=values['simulator.publish_clock'],
         wait_for_subscribers=values['simulator.wait_for_subscribers'],
+        wait_for_truth_subscribers=values['simulator.wait_for_truth_subscribers'],
         frame_id=values['simulator.frame_id'],
         measurement=MeasurementConfig(
             name='y', topic=topic, type=values['simulator.measurement.type'],

@@ -99,7 +99,7 @@ def _wait_count(node, getter, count, timeout, what, procs: List[NodeProcess]):
     deadline = time.monotonic() + timeout
     while getter() < count:
         for p in procs:
-            if p.proc.poll() is not None:
+            if p.proc.poll() not in (None, 0):
                 raise AssertionError(f'{p.name} exited with {p.proc.returncode} while waiting '
                                      f'for {what}:\n{p.output()}')
         if time.monotonic() > deadline:

@@ -68,8 +68,8 @@ class SimulatorNode(Node):
 
     def _start(self) -> bool:
         cfg = self.config
-        if cfg.wait_for_subscribers and \
-                self._meas_pub.get_subscription_count() < cfg.wait_for_subscribers:
+        if self._meas_pub.get_subscription_count() < cfg.wait_for_subscribers or \
+                self._truth_pub.get_subscription_count() < cfg.wait_for_truth_subscribers:
             return False
         self._t0_ns = cfg.start_time_ns or self.get_clock().now().nanoseconds
         self._wall0 = time.monotonic()
