@@ -1,0 +1,263 @@
+"""``rs-demo``: the main job -- simulator and estimators as separate processes, compared live.
+
+Starts, in a ROS domain of its own on loopback, the Gauss-Markov simulator and two estimator
+nodes on one config: ``rs_estimator`` (the config's risk-sensitive filter) and
+``kf_estimator`` (the same section with ``filter.mode: kf``). This process subscribes to the
+ground truth and both ``~/state`` topics with plain rclpy and prints, once per second, the
+estimation error of each filter against the truth (RMS over the last second and the measured
+cost (2.7) so far) and the adaptive estimate Â. Runs ``--duration`` seconds of data, then
+stops every child by PID; Ctrl-C does the same at any time. Exit code 0 on a clean run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+import yaml
+
+from rs_estimator.config import ConfigError, load_config, load_simulator_config
+
+SIM_NAME = 'gauss_markov_simulator'
+RS_NAME = 'rs_estimator'
+KF_NAME = 'kf_estimator'
+
+
+def default_config_path() -> str:
+    here = os.path.dirname(os.path.abspath(__file__))
+    candidates = [os.path.join(os.path.dirname(here), 'config', 'default.yaml'),
+                  os.path.join(sys.prefix, 'share', 'rs_estimator', 'config', 'default.yaml')]
+    for path in candidates:
+        if os.path.isfile(path):
+            return path
+    return candidates[0]
+
+
+class _NoAliases(yaml.SafeDumper):
+    def ignore_aliases(self, data):   # rcl's params-file parser rejects YAML aliases
+        return True
+
+
+def write_graph_config(config_path: str, out_dir: str) -> str:
+    """The config with a ``kf_estimator`` section (the estimator's, mode kf) and the
+    simulator waiting for both estimators and this process."""
+    with open(config_path, encoding='utf-8') as f:
+        doc = yaml.safe_load(f)
+    try:
+        est = dict(doc[RS_NAME]['ros__parameters'])
+        sim = dict(doc[SIM_NAME]['ros__parameters'])
+    except (KeyError, TypeError) as exc:
+        raise ConfigError(f'{config_path}: rs-demo needs sections {RS_NAME} and {SIM_NAME} '
+                          f'with ros__parameters') from exc
+    sim['simulator.wait_for_subscribers'] = 2
+    sim['simulator.wait_for_truth_subscribers'] = 1
+    out = {SIM_NAME: {'ros__parameters': sim}, RS_NAME: {'ros__parameters': est},
+           KF_NAME: {'ros__parameters': dict(est, **{'filter.mode': 'kf'})}}
+    path = os.path.join(out_dir, 'rs_demo_graph.yaml')
+    with open(path, 'w', encoding='utf-8') as f:
+        yaml.dump(out, f, Dumper=_NoAliases)
+    return path
+
+
+class Child:
+    def __init__(self, name: str, cmd: List[str], env: dict, log_dir: str):
+        self.name = name
+        self.log_path = os.path.join(log_dir, f'{name}.log')
+        self._log = open(self.log_path, 'w')
+        # Own session: a terminal Ctrl-C reaches only the demo, which stops children in order.
+        self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+
+    def stop(self, timeout: float = 10.0) -> Optional[int]:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5.0)
+        self._log.close()
+        return self.proc.returncode
+
+    def tail(self, lines: int = 20) -> str:
+        with open(self.log_path, encoding='utf-8', errors='replace') as f:
+            return ''.join(f.readlines()[-lines:])
+
+
+class _Stats:
+    def __init__(self, n: int):
+        self.sq_window = np.zeros(n)
+        self.count_window = 0
+        self.sq_total = np.zeros(n)
+        self.count_total = 0
+
+    def add(self, err: np.ndarray):
+        sq = err * err
+        self.sq_window += sq
+        self.sq_total += sq
+        self.count_window += 1
+        self.count_total += 1
+
+    def rms_window(self) -> np.ndarray:
+        return np.sqrt(self.sq_window / max(1, self.count_window))
+
+    def cost(self) -> float:
+        # Measured cost (2.7): mean over steps of |x_k - x̂_k|².
+        return float(self.sq_total.sum() / max(1, self.count_total))
+
+    def roll(self):
+        self.sq_window[:] = 0.0
+        self.count_window = 0
+
+
+def _vec(v) -> str:
+    return '[' + ' '.join(f'{x:.4f}' for x in v) + ']'
+
+
+def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) -> int:
+    est_cfg = load_config(config_path, RS_NAME)
+    sim_cfg = load_simulator_config(config_path, SIM_NAME)
+    n = est_cfg.model.n_states
+    names = list(est_cfg.state_names)
+    tmp = tempfile.mkdtemp(prefix='rs-demo-')
+    graph = write_graph_config(config_path, tmp)
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    env['PYTHONUNBUFFERED'] = '1'
+    os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
+                                           'AMENT_PREFIX_PATH')})
+    bindir = os.path.dirname(sys.executable)
+    children: List[Child] = []
+
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    from msg_adapters import decode_indexed, decode_vector_cov, stamp_of
+
+    print(f'rs-demo: domain {domain_id}, config {config_path}; logs in {tmp}', file=out)
+    rclpy.init()
+    node = rclpy.create_node('rs_demo_monitor')
+    code = 0
+    try:
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        truth: Dict[int, np.ndarray] = {}
+        stats = {RS_NAME: _Stats(n), KF_NAME: _Stats(n)}
+        latest = {'A': None, 'k': 0, 'x': None}
+
+        def on_truth(msg):
+            truth[stamp_of(msg)] = np.asarray(msg.position, dtype=float)
+            latest['k'] += 1
+            latest['x'] = truth[stamp_of(msg)]
+
+        def on_state(name):
+            def callback(msg):
+                stamp, x, _ = decode_vector_cov(msg)
+                x_true = truth.get(stamp)
+                if x_true is not None:
+                    stats[name].add(x - x_true)
+            return callback
+
+        def on_model(msg):
+            latest['A'] = decode_indexed(msg).get('A')
+
+        node.create_subscription(JointState, sim_cfg.ground_truth_topic, on_truth, qos)
+        for name in (RS_NAME, KF_NAME):
+            node.create_subscription(JointState, f'/{name}/state', on_state(name), qos)
+        node.create_subscription(JointState, f'/{RS_NAME}/model', on_model, qos)
+
+        def spawn(name, exe, ros_args):
+            children.append(Child(name, [os.path.join(bindir, exe), '--ros-args', *ros_args],
+                                  env, tmp))
+
+        spawn(RS_NAME, 'estimator_node', ['--params-file', graph])
+        spawn(KF_NAME, 'estimator_node', ['-r', f'__node:={KF_NAME}', '--params-file', graph])
+        spawn(SIM_NAME, 'simulator_node', ['--params-file', graph])
+        print(f'{"t [s]":>6} {"k":>6}  ' + '  '.join(f'{s:>10}' for s in names)
+              + f'  {"RMS err KF":>22}  {"RMS err RS":>22}  {"W^m KF":>9} {"W^m RS":>9}  Â',
+              file=out)
+        started = None
+        last_print = time.monotonic()
+        deadline_wait = time.monotonic() + 60.0
+        while True:
+            rclpy.spin_once(node, timeout_sec=0.05)
+            now = time.monotonic()
+            for c in children:
+                if c.proc.poll() is not None:
+                    raise RuntimeError(f'{c.name} exited with {c.proc.returncode}:\n{c.tail()}')
+            if started is None:
+                if latest['k']:
+                    started = now
+                    last_print = now
+                elif now > deadline_wait:
+                    raise RuntimeError('no data from the simulator within 60 s')
+                continue
+            if now - last_print >= 1.0:
+                last_print = now
+                kf, rs = stats[KF_NAME], stats[RS_NAME]
+                A = latest['A']
+                a_text = '' if A is None else '[' + '; '.join(
+                    ' '.join(f'{v:.4f}' for v in row) for row in A) + ']'
+                x = latest['x'] if latest['x'] is not None else np.full(n, math.nan)
+                print(f'{now - started:6.1f} {latest["k"]:6d}  '
+                      + '  '.join(f'{v:10.4f}' for v in x)
+                      + f'  {_vec(kf.rms_window()):>22}  {_vec(rs.rms_window()):>22}'
+                      + f'  {kf.cost():9.5f} {rs.cost():9.5f}  {a_text}', file=out, flush=True)
+                kf.roll()
+                rs.roll()
+                if len(truth) > 100000:
+                    for s in sorted(truth)[:50000]:
+                        del truth[s]
+            if now - started >= duration:
+                break
+        kf, rs = stats[KF_NAME], stats[RS_NAME]
+        print(f'done: {latest["k"]} samples; measured cost (2.7) W^m: KF {kf.cost():.6g}, '
+              f'RS {rs.cost():.6g}', file=out)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        print('rs-demo: interrupted, shutting down', file=out)
+    except RuntimeError as exc:
+        print(f'rs-demo: {exc}', file=sys.stderr)
+        code = 1
+    finally:
+        codes = [c.stop() for c in reversed(children)]
+        node.destroy_node()
+        rclpy.try_shutdown()
+    if code == 0 and any(c not in (0, None) for c in codes):
+        print(f'rs-demo: a child exited with {codes}', file=sys.stderr)
+    return code
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = argparse.ArgumentParser(prog='rs-demo', description=__doc__.splitlines()[0])
+    parser.add_argument('--duration', type=float, default=20.0,
+                        help='seconds of data to run (default 20)')
+    parser.add_argument('--config', default=None,
+                        help='ros__parameters YAML with rs_estimator and '
+                             'gauss_markov_simulator sections (default: config/default.yaml)')
+    parser.add_argument('--domain', type=int, default=None,
+                        help='ROS_DOMAIN_ID for the demo graph (default: one from the PID)')
+    args = parser.parse_args(argv)
+    if not args.duration > 0:
+        parser.error('--duration must be > 0')
+    config = args.config or default_config_path()
+    domain = args.domain if args.domain is not None else 150 + os.getpid() % 80
+    try:
+        return run_demo(config, args.duration, domain)
+    except ConfigError as exc:
+        print(f'rs-demo: invalid configuration: {exc}', file=sys.stderr)
+        return 2
+
+
+if __name__ == '__main__':
+    sys.exit(main())
