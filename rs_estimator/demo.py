@@ -233,7 +233,8 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
         codes = [c.stop() for c in reversed(children)]
         node.destroy_node()
         rclpy.try_shutdown()
-    if code == 0 and any(c not in (0, None) for c in codes):
+    # -SIGINT: a child stopped while still importing, before rclpy installed its handler.
+    if code == 0 and any(c not in (0, None, -signal.SIGINT) for c in codes):
         print(f'rs-demo: a child exited with {codes}', file=sys.stderr)
     return code
 
