@@ -24,7 +24,6 @@ setup(
     maintainer_email='rs-estimator@example.com',
     description='Risk-sensitive filtering and parameter estimation for ROS 2 (DSTO-TR-0764).',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'rs-experiment = rs_estimator.experiments:main',
