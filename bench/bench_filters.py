@@ -73,6 +73,18 @@ def timed(fn, repeats):
     return min(times), statistics.median(times)
 
 
+def interleaved(jobs, repeats):
+    """{name: (min, median) seconds}, running every job once per round for ``repeats``
+    rounds, so that a change of machine load affects all of them alike."""
+    times = {name: [] for name in jobs}
+    for _ in range(repeats):
+        for name, fn in jobs.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+    return {name: (min(v), statistics.median(v)) for name, v in times.items()}
+
+
 def bench_model(N, P, seed=0):
     rng = np.random.default_rng(seed + 10 * N + P)
     A = rng.standard_normal((N, N))
@@ -109,7 +121,7 @@ def pykalman_filter(model, Y):
 
 def run(quick=False):
     rows = []
-    reps = 3 if quick else 5
+    reps = 3 if quick else 7
     T_batch = 2000 if quick else 10000
     T_step = 1000 if quick else 3000
     T_pyk = 500 if quick else 2000
@@ -124,72 +136,64 @@ def run(quick=False):
         model = bench_model(N, P, seed)
         Y = c64(simulate(model, T_batch, seed=1).y)
         ref_x = KalmanFilter(model).filter(Y)
-        # --- peers -------------------------------------------------------------------------
-        fp_x = filterpy_loop(model, Y[:T_step])
-        fp = timed(lambda: filterpy_loop(model, Y[:T_step]), reps)
-        fp_step = fp[0] / T_step
-        with warnings.catch_warnings():
-            warnings.simplefilter('ignore')
-            pk = timed(lambda: pykalman_filter(model, Y[:T_pyk]), max(1, reps // 2))
-            pk_x = pykalman_filter(model, Y[:T_pyk])
-        pk_step = pk[0] / T_pyk
-        # --- ours, one step ------------------------------------------------------------------
+        theta = 0.5 * existence_bound(model)
         ys = list(Y[:T_step])
         fs = FastStepper(KalmanFilter(model))
+        rsf = FastStepper(RiskSensitiveFilter(model, theta=theta))
         for y in ys:                       # reach the steady state (the node's regime)
             fs.step(y)
-
-        def our_step(fs=fs, ys=ys):
-            for y in ys:
-                fs.step(y)
-        st = timed(our_step, reps)
-        ref = KalmanFilter(model)
-
-        def ref_step(ref=ref, ys=ys):
-            for y in ys:
-                ref.step(y)
-        rst = timed(ref_step, max(1, reps // 2))
-        theta = 0.5 * existence_bound(model)
-        rsf = FastStepper(RiskSensitiveFilter(model, theta=theta))
-        for y in ys:
             rsf.step(y)
-
-        def rs_step(f=rsf, ys=ys):
-            for y in ys:
-                f.step(y)
-        rss = timed(rs_step, reps)
-        sc = None
-        if N == 1 and P == 1:
-            yf = [float(v) for v in Y[:T_step, 0]]
-
-            def scalar(fs=fs, yf=yf):
-                step = fs.step_scalar
-                for y in yf:
-                    step(y)
-            sc = timed(scalar, reps)
-        # --- ours, batch ---------------------------------------------------------------------
-
-        def cold():
-            clear_cache()
-            return filter_records(model, Y)
-        bc = timed(cold, reps)
-        bw = timed(lambda: filter_records(model, Y), reps)
-        brs = timed(lambda: (clear_cache(), filter_records(model, Y, theta)), reps)
-        fast_x = filter_records(model, Y)
-        # --- C floor --------------------------------------------------------------------------
-        Xc = np.empty((T_batch, N))
+        ref = KalmanFilter(model)
+        yf = [float(v) for v in Y[:T_step, 0]]
+        Xc, Xf = np.empty((T_batch, N)), np.empty((T_batch, N))
         args = [c64(model.A), c64(model.BBt), c64(model.C), c64(model.DDt), np.zeros(N),
                 c64(np.eye(N)), Y, Xc]
-        cf = timed(lambda: lib.kf_full(T_batch, N, P, *args), reps)
-        cs = None
-        if N == 1 and P == 1:
-            sargs = [float(model.A[0, 0]), float(model.BBt[0, 0]), float(model.C[0, 0]),
-                     float(model.DDt[0, 0]), 0.0, 1.0, Y, Xc]
-            cs = timed(lambda: lib.kf_scalar(T_batch, *sargs), reps)
         seq = gain_sequence(model, 0.0, None, None, max_steps=T_batch)
-        Xf = np.empty((T_batch, N))
         fargs = [c64(seq.F[-1]), c64(seq.K[-1]), np.zeros(N), Y, Xf]
-        cx = timed(lambda: lib.kf_fixed(T_batch, N, P, *fargs), reps)
+        sargs = [float(model.A[0, 0]), float(model.BBt[0, 0]), float(model.C[0, 0]),
+                 float(model.DDt[0, 0]), 0.0, 1.0, Y, Xc]
+
+        def steps(f, data):
+            def loop():
+                for y in data:
+                    f(y)
+            return loop
+
+        def cold(th=0.0):
+            clear_cache()
+            return filter_records(model, Y, th)
+
+        # Every job once per round, rounds repeated: load drifts hit all of them alike.
+        jobs = {
+            'filterpy': lambda: filterpy_loop(model, Y[:T_step]),
+            'pykalman': lambda: pykalman_filter(model, Y[:T_pyk]),
+            'ref_step': steps(ref.step, ys),
+            'fast_step': steps(fs.step, ys),
+            'rs_fast_step': steps(rsf.step, ys),
+            'batch_cold': cold,
+            'batch_warm': lambda: filter_records(model, Y),
+            'rs_batch_cold': lambda: cold(theta),
+            'c_full': lambda: lib.kf_full(T_batch, N, P, *args),
+            'c_fixed': lambda: lib.kf_fixed(T_batch, N, P, *fargs),
+        }
+        if N == 1 and P == 1:
+            jobs['scalar'] = steps(fs.step_scalar, yf)
+            jobs['c_scalar'] = lambda: lib.kf_scalar(T_batch, *sargs)
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            tm = interleaved(jobs, reps)
+        fp_x = filterpy_loop(model, Y[:T_step])
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            pk_x = pykalman_filter(model, Y[:T_pyk])
+        fast_x = filter_records(model, Y)
+        lib.kf_full(T_batch, N, P, *args)
+        fp_step = tm['filterpy'][0] / T_step
+        pk_step = tm['pykalman'][0] / T_pyk
+        st, rst, rss = tm['fast_step'], tm['ref_step'], tm['rs_fast_step']
+        sc = tm.get('scalar')
+        bc, bw, brs = tm['batch_cold'], tm['batch_warm'], tm['rs_batch_cold']
+        cf, cx, cs = tm['c_full'], tm['c_fixed'], tm.get('c_scalar')
         # consistency of every implementation with the reference (printed, not asserted)
         diffs = {'filterpy': float(np.max(np.abs(fp_x - ref_x[:T_step]))),
                  'pykalman': float(np.max(np.abs(pk_x - ref_x[:T_pyk]))),
