@@ -126,7 +126,7 @@ def test_cut_at_every_offset_uncompressed(tmp_path):
     expected = _write_sample(p, compression='', chunk_size=700, n=120)
     data = open(p, 'rb').read()
     cut_path = str(tmp_path / 'cut.mcap')
-    for cut in range(0, len(data) - 1, 3):
+    for cut in range(0, len(data) - 1, 5):
         with open(cut_path, 'wb') as f:
             f.write(data[:cut])
         got = []

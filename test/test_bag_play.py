@@ -1,0 +1,127 @@
+"""rs-bag play: a bag into a live graph with /clock; the estimator node against offline replay.
+
+Everything runs in processes of their own on a private ROS domain (loopback only): the
+player is the rs-bag CLI, the estimator is the ``estimator_node`` console script with
+use_sim_time, and this test subscribes with a real rclpy client.
+"""
+
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import ros_environment
+
+REPO = Path(__file__).resolve().parents[1]
+RS_BAG = [sys.executable, '-m', 'rs_estimator.bag.cli']
+BAG = REPO / 'bags' / 'example1'
+CONFIG = REPO / 'bags' / 'example1.yaml'
+
+pytestmark = [pytest.mark.ros,
+              pytest.mark.skipif(not BAG.is_dir(), reason='bags/example1 not generated')]
+
+
+def _spin_until(node, cond, timeout):
+    import rclpy
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not cond():
+        rclpy.spin_once(node, timeout_sec=0.05)
+    return cond()
+
+
+def _reliable(depth=5000):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def test_play_publishes_recorded_bytes_and_clock(ros_domain):
+    import rclpy
+    from geometry_msgs.msg import Vector3Stamped
+    from rosgraph_msgs.msg import Clock
+    from rs_estimator.bag.play import load_messages
+    msgs, types, error = load_messages(str(BAG), ['/measurement'])
+    assert error is None and types == {'/measurement': 'geometry_msgs/msg/Vector3Stamped'}
+    rclpy.init()
+    node = rclpy.create_node('rs_bag_play_test')
+    got, clocks = [], []
+    try:
+        node.create_subscription(Vector3Stamped, '/measurement', got.append, _reliable(),
+                                 raw=True)
+        node.create_subscription(Clock, '/clock', lambda m: clocks.append(
+            m.clock.sec * 10**9 + m.clock.nanosec), _reliable())
+        # play the first 2 s twice (--loop), 20x faster than recorded, skipping 8 s
+        proc = subprocess.Popen(RS_BAG + ['play', str(BAG), '--rate', '20', '--loop',
+                                          '--max-loops', '2', '--start-offset', '8',
+                                          '--topics', '/measurement',
+                                          '--wait-for-subscribers', '20'],
+                                env=ros_environment(ros_domain), cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            tail = [m for m in msgs if m[0] >= msgs[0][0] + 8_000_000_000]
+            ok = _spin_until(node, lambda: len(got) >= 2 * len(tail), 40)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert ok, f'received {len(got)} of {2 * len(tail)}; player: {err}'
+        assert proc.returncode == 0, err
+        assert [bytes(g) for g in got] == [m[2] for m in tail] * 2
+        # /clock carries the log times; the second pass jumps back to the first stamp
+        want = [m[0] for m in tail]
+        assert _spin_until(node, lambda: len(clocks) >= 2 * len(want), 5)
+        assert clocks[:len(want)] == want and clocks[len(want):2 * len(want)] == want
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
+
+
+@pytest.mark.skipif(shutil.which('estimator_node') is None and
+                    not (Path(sys.executable).parent / 'estimator_node').exists(),
+                    reason='estimator_node console script not installed')
+def test_estimator_node_on_played_bag_equals_offline_replay(ros_domain, tmp_path):
+    import rclpy
+    from sensor_msgs.msg import JointState
+    from rs_estimator.bag.replay import replay, variants
+    exe = shutil.which('estimator_node') or str(Path(sys.executable).parent / 'estimator_node')
+    offline = replay(str(BAG), variants(str(CONFIG)), engine='step', progress=False)
+    ref = offline.results[0]
+    env = ros_environment(ros_domain)
+    node_proc = subprocess.Popen([exe, '--ros-args', '--params-file', str(CONFIG),
+                                  '-p', 'use_sim_time:=true'], env=env, cwd=REPO,
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rclpy.init()
+    node = rclpy.create_node('rs_bag_live_test')
+    states = []
+    player = None
+    try:
+        sub = node.create_subscription(JointState, '/rs_estimator/state', states.append,
+                                       _reliable())
+        assert _spin_until(node, lambda: sub.get_publisher_count() > 0, 30), \
+            'estimator_node did not come up'
+        player = subprocess.run(RS_BAG + ['play', str(BAG), '--rate', '5',
+                                          '--topics', '/measurement',
+                                          '--wait-for-subscribers', '30'],
+                                env=env, cwd=REPO, capture_output=True, text=True, timeout=90)
+        assert player.returncode == 0, player.stderr
+        n = ref.x.shape[0]
+        ok = _spin_until(node, lambda: len(states) >= n, 30)
+        assert ok, f'{len(states)} of {n} estimates arrived'
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()
+        node_proc.terminate()
+        try:
+            node_proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            node_proc.kill()
+    st = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in states])
+    pos = np.array([m.position for m in states])
+    assert np.array_equal(st, ref.stamps)
+    N = ref.x.shape[1]
+    # the node and the offline replay run the same Pipeline on the same messages
+    assert np.array_equal(pos[:, :N], ref.x)
+    assert np.array_equal(pos[:, N:].reshape(-1, N, N), ref.P)
