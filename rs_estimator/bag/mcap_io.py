@@ -17,6 +17,8 @@ the byte offset.
 
 from __future__ import annotations
 
+import mmap
+import os
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -521,7 +523,9 @@ class McapReader:
     def __init__(self, path):
         self.path = str(path)
         with open(self.path, 'rb') as f:
-            self._data = f.read()
+            # Mapped, not read: a bag of many GB costs address space, not memory.
+            size = os.fstat(f.fileno()).st_size
+            self._data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b''
         self.profile: Optional[str] = None
         self.library: Optional[str] = None
         self.schemas: Dict[int, Schema] = {}
