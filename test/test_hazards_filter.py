@@ -1,0 +1,310 @@
+"""Hazards inside the filter loop, through the Pipeline API: measurement gating, the divergence
+watch (windowed NIS against chi-square bounds, fallback RS -> KF or reset), and θ near the
+existence bound of Theorem 1 on a changing (adapted) model.
+
+References are independent of the pipeline: scipy's chi-square quantiles, the core filters
+stepped by hand (an update skipped = ``step(None)``), and the state before an event.
+"""
+
+from types import SimpleNamespace as NS
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from rs_estimator.config import load_config
+from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
+                                  RiskSensitiveFilter, existence_bound)
+from rs_estimator.model import LinearGaussianModel
+from rs_estimator.pipeline import Pipeline, chi2_ppf
+from rs_estimator.plant import simulate
+
+SEC = 1_000_000_000
+DT = 10_000_000
+MODEL = LinearGaussianModel(A=0.9, B=1.0, C=1.0, D=0.5)
+
+BASE = {
+    'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [0.5],
+    'filter.mode': 'kf', 'filter.theta': 0.0,
+    'measurements.names': ['y'], 'measurements.y.topic': '/y',
+    'measurements.y.type': 'geometry_msgs/msg/Vector3Stamped',
+    'measurements.y.fields': ['vector.x'],
+}
+
+
+def config(**over):
+    values = dict(BASE)
+    values.update({k.replace('__', '.'): v for k, v in over.items()})
+    return load_config(values)
+
+
+def msg(k, x):
+    t = SEC + k * DT
+    return NS(header=NS(stamp=NS(sec=t // SEC, nanosec=t % SEC)), vector=NS(x=float(x)))
+
+
+def run(p, Y, k0=0):
+    out = []
+    for k, y in enumerate(np.ravel(Y)):
+        out += p.on_measurement('/y', msg(k0 + k, y))
+    return out
+
+
+# -- the chi-square quantiles the gate and the watch use ------------------------------------
+
+@pytest.mark.parametrize('p', [0.5, 0.9, 0.99, 0.9999, 1 - 1e-9])
+@pytest.mark.parametrize('dof', [1, 2, 3, 6, 100, 600])
+def test_chi2_quantile_matches_scipy(p, dof):
+    # Near p = 1 the CDF is known only to ~1e-16 absolute, i.e. 1e-7 relative in 1 - p.
+    assert chi2_ppf(p, dof) == pytest.approx(stats.chi2.ppf(p, dof), rel=1e-7)
+
+
+# -- gating ----------------------------------------------------
+
+def test_gate_skips_the_update_of_an_outlier_and_counts_it():
+    cfg = config(gating__enabled=True, gating__probability=0.999)
+    p = Pipeline(cfg)
+    Y = simulate(MODEL, 60, seed=3).y[:, 0]
+    Y_bad = Y.copy()
+    Y_bad[30] = 50.0                                    # NIS ~ 1e4 >> χ²_1(0.999) = 10.8
+    ests = run(p, Y_bad)
+    assert len(ests) == 60 and ests[30].gated and ests[30].nis is None
+    assert sum(e.gated for e in ests) == 1
+    d = p.diagnostics()
+    assert d['rejected.gated'] == 1 and 'gated' in d['last_rejection']
+    assert '10.8276' in d['last_rejection']             # the documented quantile
+    # Reference: the core KF with a predict-only step at k = 30.
+    kf = KalmanFilter(cfg.model, x0=cfg.filter.x0, P0=cfg.filter.P0)
+    ref = [kf.step(None if k == 30 else y).copy() for k, y in enumerate(Y)]
+    np.testing.assert_allclose(np.array([e.x for e in ests]), np.array(ref), rtol=0, atol=0)
+
+
+def test_without_the_gate_the_outlier_drags_the_estimate():
+    """The same data with gating off: the outlier is used (the gate is what protects)."""
+    p = Pipeline(config())
+    Y = simulate(MODEL, 60, seed=3).y[:, 0]
+    Y[30] = 50.0
+    ests = run(p, Y)
+    assert not any(e.gated for e in ests) and ests[30].x[0] > 20.0
+    assert p.rejected_total == 0
+
+
+@pytest.mark.parametrize('mode, theta', [('kf', 0.0), ('rs', 0.5)])
+def test_gate_boundary_is_the_quantile(mode, theta):
+    """A measurement with NIS just under the χ² quantile passes, just over is gated."""
+    prob = 0.99
+    gate = stats.chi2.ppf(prob, 1)
+    for factor, gated in ((1 - 1e-6, False), (1 + 1e-6, True)):
+        p = Pipeline(config(filter__mode=mode, filter__theta=theta, gating__enabled=True,
+                            gating__probability=prob))
+        run(p, simulate(MODEL, 20, seed=1).y)
+        f = p.filter
+        x_prior = MODEL.A @ f.x
+        S = MODEL.C @ f.prediction_cov() @ MODEL.C.T + MODEL.DDt
+        y = (MODEL.C @ x_prior).item() + np.sqrt(factor * gate * S[0, 0])
+        est = p.on_measurement('/y', msg(20, y))[0]
+        assert est.gated is gated
+        if not gated:
+            assert est.nis == pytest.approx(factor * gate, rel=1e-9)
+        assert p.rejected.get('gated', 0) == int(gated)
+
+
+def test_gated_steps_keep_the_accounting():
+    p = Pipeline(config(gating__enabled=True, gating__probability=0.9))
+    ests = run(p, simulate(MODEL, 300, seed=5).y)
+    d = p.diagnostics()
+    gated = sum(e.gated for e in ests)
+    assert gated == d['rejected.gated'] > 0
+    # About 10% of consistent measurements fall outside the 0.9 quantile.
+    assert 0.04 < gated / 300 < 0.2
+    assert d['steps'] - gated + d['rejected_total'] == d['received']
+
+
+# -- divergence watch ----------------------------------------------------
+
+def inconsistent_data(T, seed=7):
+    """The plant's measurement noise is 6x the model's: NIS ~ 36x its expectation."""
+    return simulate(LinearGaussianModel(A=0.9, B=1.0, C=1.0, D=3.0), T, seed=seed).y
+
+
+def test_windowed_nis_bounds_are_the_chi_square_quantiles():
+    W, prob = 25, 0.99
+    p = Pipeline(config(consistency__window=W, consistency__probability=prob))
+    lo, hi = p.diagnostics()['nis_window_bounds']
+    assert lo == pytest.approx(stats.chi2.ppf(0.005, W) / W, rel=1e-9)
+    assert hi == pytest.approx(stats.chi2.ppf(0.995, W) / W, rel=1e-9)
+
+
+def test_consistent_filter_stays_ok():
+    p = Pipeline(config(consistency__window=50))
+    states = []
+    for k, y in enumerate(simulate(MODEL, 3000, seed=11).y[:, 0]):
+        p.on_measurement('/y', msg(k, y))
+        states.append(p.diagnostics()['consistency'])
+    full = states[49:]
+    assert full.count('high') / len(full) < 0.03
+    assert p.diagnostics()['level'] == 'OK' or full[-1] == 'high'
+
+
+def test_inconsistent_filter_is_reported_warn():
+    p = Pipeline(config(filter__mode='rs', filter__theta=0.2, consistency__window=20))
+    run(p, inconsistent_data(19))
+    assert p.diagnostics()['consistency'] == 'filling'
+    run(p, inconsistent_data(30, seed=8), k0=19)
+    d = p.diagnostics()
+    assert d['consistency'] == 'high' and d['level'] == 'WARN'
+    assert 'NIS above its bound' in d['message']
+    assert d['nis_window_mean'] > d['nis_window_bounds'][1]
+    assert p.mode == 'rs' and d['consistency_actions'] == 0      # action 'none': report only
+
+
+def test_underconfident_filter_is_low():
+    p = Pipeline(config(model__D=[3.0], consistency__window=30))
+    run(p, simulate(MODEL, 100, seed=2).y)
+    assert p.diagnostics()['consistency'] == 'low'
+
+
+def test_fallback_to_kf_at_the_first_full_window():
+    p = Pipeline(config(filter__mode='rs', filter__theta=0.2, consistency__window=20,
+                        consistency__action='fallback_kf'))
+    Y = inconsistent_data(40)
+    modes, xs = [], []
+    for k, y in enumerate(Y[:, 0]):
+        p.on_measurement('/y', msg(k, y))
+        modes.append(p.mode)
+        xs.append(p.filter.x.copy())
+    switch = modes.index('kf')
+    assert switch == 19                                   # the first full window
+    assert all(m == 'kf' for m in modes[switch:])
+    d = p.diagnostics()
+    assert d['consistency_actions'] >= 1 and d['last_event'].startswith('fallback_kf')
+    assert np.all(np.isfinite(xs[-1]))
+
+
+def test_fallback_state_continuity_against_a_hand_switch():
+    """After the fallback the pipeline's KF equals a core KF seeded (FilterState) with a core
+    RS filter's x̂_k, Σ_k at the switch and stepped on the same measurements."""
+    cfg = config(filter__mode='rs', filter__theta=0.2, consistency__window=20,
+                 consistency__action='fallback_kf')
+    p = Pipeline(cfg)
+    Y = inconsistent_data(60)[:, 0]
+    run(p, Y[:20])
+    assert p.mode == 'kf'
+    rs = RiskSensitiveFilter(cfg.model, theta=0.2, Q=cfg.filter.Q, x0=cfg.filter.x0,
+                             R0=cfg.filter.P0)
+    for y in Y[:20]:
+        rs.step(y)
+    s = rs.state
+    np.testing.assert_array_equal(p.filter.x, s.x)
+    np.testing.assert_array_equal(p.filter.P, s.P)
+    kf = KalmanFilter(cfg.model)
+    kf.state = FilterState(**{**s.__dict__, 'P_prop': s.P, 'z': cfg.model.A @ s.x})
+    ests = run(p, Y[20:], k0=20)
+    ref = [kf.step(y).copy() for y in Y[20:]]
+    np.testing.assert_array_equal(np.array([e.x for e in ests]), np.array(ref))
+
+
+def test_consistency_reset_action():
+    p = Pipeline(config(consistency__window=20, consistency__action='reset'))
+    run(p, inconsistent_data(25))
+    d = p.diagnostics()
+    assert d['resets'] >= 1 and d['last_reset_reason'].startswith('consistency')
+    assert p.filter.k < 25
+
+
+def test_action_is_a_run_time_parameter():
+    p = Pipeline(config(consistency__window=20))
+    run(p, inconsistent_data(20))
+    assert p.mode == 'kf' and p.diagnostics()['resets'] == 0
+    p.apply({'consistency.action': 'reset'})
+    run(p, inconsistent_data(20, seed=9), k0=20)
+    assert p.diagnostics()['resets'] >= 1
+
+
+@pytest.mark.xfail(strict=True, reason="Pipeline.diagnostics() never reports ERROR: a filter "
+                   "whose windowed NIS stays above its bound for a whole window (W consecutive "
+                   "tests) is still only WARN")
+def test_persistent_inconsistency_is_error():
+    p = Pipeline(config(consistency__window=20))
+    run(p, inconsistent_data(80))
+    assert p.diagnostics()['level'] == 'ERROR'
+
+
+# -- θ near the existence bound ----------------------------------------------------
+
+def adapted_config(theta, **over):
+    return config(filter__mode='rs', filter__theta=theta, model__A=[0.5],
+                  adaptation__enabled=True, adaptation__feedback=True,
+                  adaptation__warmup=5, adaptation__forgetting=0.99, **over)
+
+
+@pytest.fixture(scope='module')
+def adapted_run():
+    """The plant's A is 0.99; the filter starts from 0.5 with θ between the two models'
+    bounds, and the estimator feeds Â back after 5 steps. (Short: with feedback on, every step
+    runs the existence-bound bisection, about 0.25 s here; see docs/HAZARDS.md.)"""
+    b_start = existence_bound(LinearGaussianModel(0.5, 1.0, 1.0, 0.5), Q=np.eye(1),
+                              R0=np.eye(1))
+    b_true = existence_bound(LinearGaussianModel(0.99, 1.0, 1.0, 0.5), Q=np.eye(1),
+                             R0=np.eye(1))
+    assert b_true < b_start
+    theta = 0.5 * (b_start + b_true)
+    p = Pipeline(adapted_config(theta, consistency__window=1000))
+    with np.errstate(all='ignore'):
+        ests = run(p, simulate(LinearGaussianModel(0.99, 1.0, 1.0, 0.5), 14, seed=1).y)
+    return p, ests, theta, b_true
+
+
+def test_adapted_model_never_violates_theorem_1(adapted_run):
+    """Every step keeps the existence condition; the model that would break it is refused
+    and the refusal names the largest admissible θ."""
+    p, ests, theta, _ = adapted_run
+    assert min(e.existence_margin for e in ests) > 0.0
+    d = p.diagnostics()
+    assert d['feedback_rejected'] + d['theta_clamped'] > 0
+    assert 'largest admissible θ' in d['last_event']
+    assert np.all(np.isfinite(p.filter.x)) and np.all(np.isfinite(p.filter.P))
+
+
+def test_theta_clamped_when_the_model_changes_under_it():
+    """A model changed on the filter object (no admissibility check) makes the next step
+    violate Theorem 1: the pipeline clamps θ below that step's bound and says so."""
+    theta = 4.2            # admissible for A = 0.5 (bound 4.25), not for A = 3
+    p = Pipeline(config(filter__mode='rs', filter__theta=theta, model__A=[0.5]))
+    run(p, simulate(MODEL, 30, seed=4).y)
+    worse = LinearGaussianModel(A=3.0, B=3.0, C=1.0, D=0.5)
+    p.filter.set_model(worse)
+    probe = type(p.filter)(worse, theta=theta, Q=p.Q)
+    probe.state = p.filter.state
+    with pytest.raises(ExistenceError):              # the unprotected step fails
+        probe.step(0.1)
+    est = p.on_measurement('/y', msg(30, 0.1))[0]
+    d = p.diagnostics()
+    assert d['theta_clamped'] >= 1 and d['level'] == 'WARN'
+    assert 'clamped' in d['last_event'] and 'theta was clamped' in d['message']
+    assert est.theta < theta and est.existence_margin > 0.0
+    assert np.all(np.isfinite(est.x))
+
+
+@pytest.mark.xfail(strict=True, reason='a refused feedback model (θ inadmissible on the adapted '
+                   'model) is only counted (feedback_rejected): Pipeline.diagnostics() stays OK '
+                   'and θ is not clamped, so the filter silently stays on the old model')
+def test_theta_near_the_bound_on_the_adapted_model_is_clamped_and_warned(adapted_run):
+    p, _, theta, b_true = adapted_run
+    d = p.diagnostics()
+    assert d['level'] == 'WARN'
+    assert d['theta'] < theta and d['theta_clamped'] >= 1
+
+
+@pytest.mark.xfail(strict=True, reason='the Banavar-Speyer predictor recursion (RiskSensitive'
+                   'Filter._predictor) is unstable when θ is admissible for Theorem 1 but '
+                   'prediction_margin() < 0: Estimate.x_pred (~/prediction) overflows to inf/NaN '
+                   'within ~100 steps while x and P stay finite')
+@pytest.mark.filterwarnings('ignore::RuntimeWarning')
+def test_prediction_stays_finite_for_every_admissible_theta():
+    model = LinearGaussianModel(A=0.9, B=1.0, C=1.0, D=0.5)
+    bound = existence_bound(model, Q=np.eye(1), R0=np.eye(1))
+    p = Pipeline(config(filter__mode='rs', filter__theta=0.95 * bound))
+    ests = run(p, simulate(model, 500, seed=1).y)
+    assert all(np.all(np.isfinite(e.x)) for e in ests)
+    assert all(np.all(np.isfinite(e.x_pred)) for e in ests)
