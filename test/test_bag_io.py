@@ -367,3 +367,20 @@ def test_summary_less_file_is_still_listed(tmp_path):
     ts = BagReader(cut).topics()
     assert set(ts) == {'/a', '/b'}
     assert 0 < ts['/a'].count + ts['/b'].count < 100
+
+
+@needs_fixture
+def test_cli_info_on_the_fixture():
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, '-m', 'rs_estimator.bag.cli', 'info', FIXTURE],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert 'version:   4 (mcap)' in lines
+    assert 'start:     1585866235.112411371 s' in lines
+    assert 'duration:  4.531096768 s' in lines
+    assert 'messages:  20' in lines
+    assert any(ln.split() == ['/topic', 'std_msgs/msg/String', '10'] for ln in lines)
+    assert any(ln.split() == ['/parameter_events', 'rcl_interfaces/msg/ParameterEvent', '0']
+               for ln in lines)

@@ -102,14 +102,15 @@ def test_estimator_node_on_played_bag_equals_offline_replay(ros_domain, tmp_path
                                        _reliable())
         assert _spin_until(node, lambda: sub.get_publisher_count() > 0, 30), \
             'estimator_node did not come up'
-        player = subprocess.run(RS_BAG + ['play', str(BAG), '--rate', '5',
-                                          '--topics', '/measurement',
+        # two passes: the clock and the stamps jump back 10 s, which must reset the node
+        player = subprocess.run(RS_BAG + ['play', str(BAG), '--rate', '5', '--loop',
+                                          '--max-loops', '2', '--topics', '/measurement',
                                           '--wait-for-subscribers', '30'],
                                 env=env, cwd=REPO, capture_output=True, text=True, timeout=90)
         assert player.returncode == 0, player.stderr
         n = ref.x.shape[0]
-        ok = _spin_until(node, lambda: len(states) >= n, 30)
-        assert ok, f'{len(states)} of {n} estimates arrived'
+        ok = _spin_until(node, lambda: len(states) >= 2 * n, 30)
+        assert ok, f'{len(states)} of {2 * n} estimates arrived'
     finally:
         node.destroy_node()
         rclpy.shutdown()
@@ -120,8 +121,10 @@ def test_estimator_node_on_played_bag_equals_offline_replay(ros_domain, tmp_path
             node_proc.kill()
     st = np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in states])
     pos = np.array([m.position for m in states])
-    assert np.array_equal(st, ref.stamps)
+    assert np.array_equal(st, np.concatenate([ref.stamps, ref.stamps]))
     N = ref.x.shape[1]
-    # the node and the offline replay run the same Pipeline on the same messages
-    assert np.array_equal(pos[:, :N], ref.x)
-    assert np.array_equal(pos[:, N:].reshape(-1, N, N), ref.P)
+    # the node and the offline replay run the same Pipeline on the same messages; after the
+    # time-jump reset the second pass starts from the prior again and repeats the first
+    for part in (pos[:n], pos[n:]):
+        assert np.array_equal(part[:, :N], ref.x)
+        assert np.array_equal(part[:, N:].reshape(-1, N, N), ref.P)

@@ -111,8 +111,8 @@ def cmd_replay(args) -> int:
             from rs_estimator.bag.bag import BagReader
             parts = []
             try:
-                for names, types, blk in BagReader(args.bag).blocks([args.truth_topic]):
-                    _truth_from(names, types, blk, args.truth_topic, parts)
+                for names, types, blk in BagReader(args.bag).blocks([res.truth_topic]):
+                    _truth_from(names, types, blk, res.truth_topic, parts)
             except BagError:
                 pass
             truth = _join_truth(parts)
@@ -168,7 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--output', help='output bag: the inputs plus the estimate topics')
     s.add_argument('--plot', metavar='DIR', help='write PNGs of the estimates here')
     s.add_argument('--engine', default='auto', choices=('auto', 'step', 'batch'))
-    s.add_argument('--truth-topic', default='/ground_truth')
+    s.add_argument('--truth-topic', help='ground truth (sensor_msgs/JointState); default: '
+                   '/ground_truth or the one topic ending in ground_truth')
     s.add_argument('--quiet', action='store_true', help='no progress bar')
     s.add_argument('--overwrite', action='store_true')
     s.set_defaults(func=cmd_replay)

@@ -266,6 +266,7 @@ class ReplayResult:
     seconds: float
     error: Optional[BagError] = None
     truth_steps: int = 0
+    truth_topic: Optional[str] = None
 
 
 def _copy_block(writer: BagWriter, names, types, blk, topic_ids):
@@ -285,7 +286,7 @@ def _copy_block(writer: BagWriter, names, types, blk, topic_ids):
 
 
 def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None,
-           engine: str = 'auto', progress: bool = True, truth_topic: str = GROUND_TRUTH,
+           engine: str = 'auto', progress: bool = True, truth_topic: Optional[str] = None,
            overwrite: bool = False) -> ReplayResult:
     """Replay the bag through every variant in one pass over the data; see the module doc."""
     if engine not in ('auto', 'step', 'batch'):
@@ -303,6 +304,10 @@ def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None
         raise ValueError(f'the batch engine does not apply: {next(r for r in reasons if r)}')
     if engine == 'auto':
         want_engine = 'batch' if not any(reasons) else 'step'
+    if truth_topic is None:      # /ground_truth, or the simulator's <ns>/ground_truth
+        cands = [t for t, i in topics_info.items() if t.endswith('ground_truth') and
+                 i.type == 'sensor_msgs/msg/JointState']
+        truth_topic = GROUND_TRUTH if GROUND_TRUTH in cands or not cands else cands[0]
     has_truth = truth_topic in topics_info
     writer = None
     topic_ids: Dict[str, int] = {}
@@ -335,7 +340,8 @@ def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None
     steps = 0
     if truth is not None:
         steps = _score(results, truth, cfg0)
-    return ReplayResult(results, n_in, want_engine, time.monotonic() - t0, error, steps)
+    return ReplayResult(results, n_in, want_engine, time.monotonic() - t0, error, steps,
+                        truth_topic if has_truth else None)
 
 
 def _truth_from(names, types, blk, truth_topic, store):
