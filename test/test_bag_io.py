@@ -384,3 +384,61 @@ def test_cli_info_on_the_fixture():
     assert any(ln.split() == ['/topic', 'std_msgs/msg/String', '10'] for ln in lines)
     assert any(ln.split() == ['/parameter_events', 'rcl_interfaces/msg/ParameterEvent', '0']
                for ln in lines)
+
+
+@needs_fixture
+def test_schema_comparison_with_the_install():
+    from mcap.reader import make_reader
+    from rs_estimator.bag.msgdef import schema_matches
+    with open(os.path.join(FIXTURE, 'talker.mcap'), 'rb') as f:
+        schemas = {s.name: s.data.decode() for s in make_reader(f).get_summary()
+                   .schemas.values()}
+    for name, text in schemas.items():
+        assert schema_matches(name, text), name
+    changed = schemas['std_msgs/msg/String'].replace('string data', 'float64 data')
+    assert not schema_matches('std_msgs/msg/String', changed)
+    assert not schema_matches('no_such_pkg/msg/Thing', 'float64 a\n')
+
+
+def test_types_not_installed_or_redefined_use_the_bags_schema(tmp_path):
+    from mcap_ros2._dynamic import serialize_dynamic
+    from types import SimpleNamespace
+    p = str(tmp_path / 'custom.mcap')
+    custom = 'float64 a\nstring b\nint32[] c\n'
+    # a Vector3Stamped whose definition in this bag has an extra field
+    v3s = full_definition('geometry_msgs/msg/Vector3Stamped').replace(
+        'Vector3 vector\n', 'Vector3 vector\nfloat64 extra\n', 1)
+    enc_c = serialize_dynamic('my_pkg/msg/Thing', custom)['my_pkg/msg/Thing']
+    enc_v = serialize_dynamic('geometry_msgs/msg/Vector3Stamped', v3s)[
+        'geometry_msgs/msg/Vector3Stamped']
+    w = McapWriter(p)
+    c1 = w.add_channel('/thing', w.add_schema('my_pkg/msg/Thing', 'ros2msg', custom.encode()))
+    c2 = w.add_channel('/v', w.add_schema('geometry_msgs/msg/Vector3Stamped', 'ros2msg',
+                                          v3s.encode()))
+    for i in range(5):
+        w.write(c1, i, enc_c(SimpleNamespace(a=i * 0.5, b='s%d' % i, c=[i, -i])))
+        hdr = SimpleNamespace(stamp=SimpleNamespace(sec=i + 1, nanosec=0), frame_id='f')
+        w.write(c2, i, enc_v(SimpleNamespace(header=hdr, extra=7.0, vector=SimpleNamespace(
+            x=float(i), y=0.0, z=0.0))))
+    w.close()
+    got = list(BagReader(p).messages())
+    things = [m for t, _, m in got if t == '/thing']
+    assert [(m.a, m.b, list(m.c)) for m in things] == [(i * 0.5, 's%d' % i, [i, -i])
+                                                       for i in range(5)]
+    vs = [m for t, _, m in got if t == '/v']
+    assert [(m.vector.x, m.extra) for m in vs] == [(float(i), 7.0) for i in range(5)]
+
+
+def test_offline_modules_import_no_ros_and_no_matplotlib():
+    import subprocess
+    import sys
+    code = ('import sys\n'
+            'import rs_estimator.bag.cli, rs_estimator.bag.replay, rs_estimator.bag.record\n'
+            'import rs_estimator.bag.play, rs_estimator.bag.plot, rs_estimator.bag.bag\n'
+            'bad = [m for m in sys.modules if m.split(".")[0] in '
+            '("rclpy", "rosidl_runtime_py", "matplotlib")]\n'
+            'print(bad)\n')
+    r = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == '[]'

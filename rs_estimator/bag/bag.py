@@ -22,7 +22,7 @@ import yaml
 
 from rs_estimator.bag import cdr
 from rs_estimator.bag.mcap_io import BagError, McapReader, McapWriter, MessageBlock
-from rs_estimator.bag.msgdef import full_definition, normalize_type, type_hash
+from rs_estimator.bag.msgdef import full_definition, normalize_type, schema_matches, type_hash
 
 INFINITE = {'sec': 9223372036, 'nsec': 854775807}
 
@@ -320,7 +320,10 @@ def decode_block_objects(types, blk: MessageBlock, schemas=None) -> list:
     for cid in np.unique(blk.channel).tolist():
         idx = np.nonzero(blk.channel == cid)[0]
         t = types[cid]
+        text = (schemas or {}).get(t)
         try:
+            if text is not None and not schema_matches(t, text.decode('utf-8', 'replace')):
+                raise cdr.Unsupported(f'the bag defines {t} differently from the install')
             cols = cdr.decode_block(t, blk, idx)
             objs = cdr.columns_to_objects(t, cols, idx.shape[0])
         except cdr.Unsupported:

@@ -91,7 +91,10 @@ _FLAT: Dict[str, list] = {}
 def flat_fields(type_name: str):
     t = normalize_type(type_name)
     if t not in _FLAT:
-        _FLAT[t] = _flatten(t)
+        try:
+            _FLAT[t] = _flatten(t)
+        except FileNotFoundError as exc:   # not installed here: the caller falls back
+            raise Unsupported(str(exc)) from None
     return _FLAT[t]
 
 

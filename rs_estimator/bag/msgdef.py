@@ -58,11 +58,11 @@ def msg_text(type_name: str) -> str:
 _FIELD = re.compile(r'^\s*([A-Za-z_][\w/]*)(?:<=\d+)?(\[[^\]]*\])?\s+([A-Za-z_]\w*)')
 
 
-def field_types(type_name: str) -> List[Tuple[str, str, Optional[str]]]:
-    """(field name, element type as pkg/msg/Name or a primitive, array suffix) per field."""
-    pkg = normalize_type(type_name).split('/')[0]
+def parse_fields(text: str, pkg: str) -> List[Tuple[str, str, Optional[str]]]:
+    """(field name, element type as pkg/msg/Name or a primitive, array suffix) per field of a
+    .msg text (constants skipped; ``Header`` and bare names resolved as rosidl does)."""
     out = []
-    for line in msg_text(type_name).splitlines():
+    for line in text.splitlines():
         line = line.split('#', 1)[0].rstrip()
         if not line.strip():
             continue
@@ -82,6 +82,11 @@ def field_types(type_name: str) -> List[Tuple[str, str, Optional[str]]]:
                 typ = f'{pkg}/msg/{typ}'
         out.append((name, typ, arr))
     return out
+
+
+def field_types(type_name: str) -> List[Tuple[str, str, Optional[str]]]:
+    """(field name, element type as pkg/msg/Name or a primitive, array suffix) per field."""
+    return parse_fields(msg_text(type_name), normalize_type(type_name).split('/')[0])
 
 
 def dependencies(type_name: str) -> List[str]:
@@ -129,3 +134,42 @@ def message_class(type_name: str):
     import importlib
     pkg, _, name = normalize_type(type_name).split('/')
     return getattr(importlib.import_module(f'{pkg}.msg'), name)
+
+
+_SAME_LAYOUT = {'byte': 'uint8', 'char': 'uint8'}
+
+
+def _layout_fields(text: str, type_name: str):
+    pkg = normalize_type(type_name).split('/')[0]
+    return [(n, _SAME_LAYOUT.get(t, t), a) for n, t, a in parse_fields(text, pkg)]
+
+
+def _sections(full_text: str, type_name: str):
+    """{type: fields} of a concatenated ros2msg definition (what decides the CDR layout)."""
+    sections = {}
+    current = normalize_type(type_name)
+    lines: List[str] = []
+    for line in full_text.splitlines():
+        if line.strip() == SEPARATOR:
+            sections.setdefault(current, _layout_fields('\n'.join(lines), current))
+            current, lines = None, []
+            continue
+        if current is None and line.startswith('MSG: '):
+            current = normalize_type(line[5:].strip())
+            continue
+        lines.append(line)
+    if current is not None:
+        sections.setdefault(current, _layout_fields('\n'.join(lines), current))
+    return sections
+
+
+@functools.lru_cache(maxsize=256)
+def schema_matches(type_name: str, schema_text: str) -> bool:
+    """Whether a bag's ros2msg schema defines the type's fields as the installed .msg files do
+    (comments, constants and defaults aside), so the installed layout decodes its messages."""
+    try:
+        ours = _sections(full_definition(type_name), type_name)
+        theirs = _sections(schema_text, type_name)
+    except (FileNotFoundError, ValueError):
+        return False
+    return all(theirs.get(t) == fields for t, fields in ours.items())

@@ -33,6 +33,7 @@ import numpy as np
 from rs_estimator.bag import cdr
 from rs_estimator.bag.bag import BagReader, BagTopicError, BagWriter, decode_block_objects
 from rs_estimator.bag.mcap_io import BagError
+from rs_estimator.bag.msgdef import normalize_type
 from rs_estimator.bag.record import stamp_columns
 
 OUTPUT_TYPE = 'sensor_msgs/msg/JointState'
@@ -367,9 +368,17 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
     error = None
     n_in = 0
     bar = _Progress(total, progress)
+    from rs_estimator.bag.msgdef import schema_matches
+    checked = False
     try:
         for names, types, blk in reader.blocks():
             n_in += len(blk)
+            if not checked:
+                text = reader._schema_texts().get(normalize_type(mc.type))
+                if text is not None and not schema_matches(mc.type, text.decode('utf-8',
+                                                                                'replace')):
+                    return None      # the bag's definition differs: decode it generically
+                checked = True
             ids = [c for c, t in names.items() if t == mc.topic]
             idx = np.nonzero(np.isin(blk.channel, ids))[0]
             if idx.shape[0]:
