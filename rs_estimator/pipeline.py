@@ -64,10 +64,11 @@ MODES = ('kf', 'rs')
 
 # -- chi-square quantiles without scipy (runtime dependencies stay numpy + pyyaml) ------------
 
-def _gamma_p(a: float, x: float) -> float:
-    """Regularised lower incomplete gamma P(a, x): series below a + 1, Lentz fraction above."""
+def _gamma_pq(a: float, x: float):
+    """Regularised incomplete gammas (P(a, x), Q(a, x)) = (lower, upper), each accurate in
+    its own tail: the series below a + 1 gives P, Lentz's continued fraction above gives Q."""
     if x <= 0.0:
-        return 0.0
+        return 0.0, 1.0
     log_pre = -x + a * math.log(x) - math.lgamma(a)
     if x < a + 1.0:
         term = total = 1.0 / a
@@ -76,9 +77,10 @@ def _gamma_p(a: float, x: float) -> float:
             n += 1.0
             term *= x / n
             total += term
-            if abs(term) < abs(total) * 1e-16:
+            if abs(term) < abs(total) * 1e-17:
                 break
-        return min(1.0, total * math.exp(log_pre))
+        p = min(1.0, total * math.exp(log_pre))
+        return p, 1.0 - p
     tiny = 1e-300
     b = x + 1.0 - a
     c = 1.0 / tiny
@@ -94,29 +96,42 @@ def _gamma_p(a: float, x: float) -> float:
         d = 1.0 / d
         delta = d * c
         h *= delta
-        if abs(delta - 1.0) < 1e-16:
+        if abs(delta - 1.0) < 1e-17:
             break
-    return max(0.0, 1.0 - math.exp(log_pre) * h)
+    q = min(1.0, math.exp(log_pre) * h)
+    return 1.0 - q, q
 
 
 def chi2_cdf(x: float, dof: float) -> float:
-    return _gamma_p(0.5 * dof, 0.5 * x)
+    return _gamma_pq(0.5 * dof, 0.5 * x)[0]
+
+
+def chi2_sf(x: float, dof: float) -> float:
+    """1 - CDF, computed in the upper tail directly (no cancellation near 1)."""
+    return _gamma_pq(0.5 * dof, 0.5 * x)[1]
 
 
 def chi2_ppf(p: float, dof: float) -> float:
-    """The χ² quantile by bisection on the CDF (to 1e-12 relative)."""
+    """The χ² quantile by bisection (to ~1e-14 relative): on the CDF below the median, on
+    the survival function above it, so quantiles like 1 - 1e-9 keep their precision."""
     if not 0.0 < p < 1.0:
         raise ValueError(f'probability must be in (0, 1), got {p!r}')
+    upper = p > 0.5
+    target = 1.0 - p if upper else p
+
+    def below(x):      # True while x is below the quantile
+        return chi2_sf(x, dof) > target if upper else chi2_cdf(x, dof) < target
+
     lo, hi = 0.0, dof + 10.0 * math.sqrt(2.0 * dof) + 50.0
-    while chi2_cdf(hi, dof) < p:
+    while below(hi):
         hi *= 2.0
-    for _ in range(200):
+    for _ in range(400):
         mid = 0.5 * (lo + hi)
-        if chi2_cdf(mid, dof) < p:
+        if below(mid):
             lo = mid
         else:
             hi = mid
-        if hi - lo <= 1e-12 * hi:
+        if hi - lo <= 1e-15 * hi:
             break
     return 0.5 * (lo + hi)
 
