@@ -119,11 +119,15 @@ def test_two_state_model_with_control(tmp_path):
     _, Y = _truth(plant, n, U)
     out = str(tmp_path / 'sim')
     record_simulation(cfg, out, n)
-    vs = variants(filt)
-    res = replay(out, vs, progress=False)
-    assert res.engine == 'step'              # a control topic needs the pipeline
-    ref = _reference(vs[0].config, Y, 0.05, U)
-    assert np.array_equal(res.results[0].x, ref)
+    vs = variants(filt, compare=['kf', 'rs'])
+    step = replay(out, vs, engine='step', progress=False)
+    batch = replay(out, vs, engine='batch', progress=False)
+    for a, b, theta in zip(step.results, batch.results, (0.0, 0.05)):
+        ref = _reference(vs[0].config, Y, theta, U)
+        assert np.array_equal(a.x, ref)                    # the pipeline, bit for bit
+        for name in ('x', 'P', 'x_pred', 'P_pred'):
+            np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0,
+                                       atol=1e-12)
 
 
 def test_bag_written_by_rosbags_is_replayed(tmp_path):

@@ -135,8 +135,6 @@ def batch_eligible(config) -> Optional[str]:
         return f'consistency.action is {config.consistency.action}'
     if len(config.measurements) != 1:
         return 'more than one sensor'
-    if config.control.enabled:
-        return 'a control topic is configured'
     return None
 
 
@@ -191,8 +189,12 @@ def _tv_then_steady(F_tv, V, x_init, F_steady):
     return out
 
 
-def batch_filter_run(config, Y: np.ndarray):
-    """(x, P, x_pred, P_pred, nis) of the pipeline's filter over Y (T, P), as arrays."""
+def batch_filter_run(config, Y: np.ndarray, U_step: Optional[np.ndarray] = None):
+    """(x, P, x_pred, P_pred, nis) of the pipeline's filter over Y (T, P), as arrays.
+
+    ``U_step[k]`` is the input the pipeline holds at step k: applied by the step (k >= 1, via
+    G) and used by the prediction x̂_k+1|k that step publishes.
+    """
     from rs_estimator.fast import filter_time_major, gain_sequence
     fc = config.filter
     m = config.model
@@ -202,7 +204,14 @@ def batch_filter_run(config, Y: np.ndarray):
     seq = gain_sequence(m, theta, fc.Q, fc.P0, max_steps=max(T + 1, 2))
     if seq.error is not None and seq.n <= T:
         raise seq.error
-    X = filter_time_major(m, Y[:, None, :], seq, fc.x0[None, :])[:, 0, :]
+    use_u = U_step is not None and m.G is not None
+    Ut = None
+    Gu = np.zeros((T, m.n_states))
+    if use_u:
+        # filter_time_major takes U[k-1] for step k
+        Ut = np.concatenate([U_step[1:], np.zeros((1, U_step.shape[1]))])[:, None, :]
+        Gu = U_step @ m.G.T
+    X = filter_time_major(m, Y[:, None, :], seq, fc.x0[None, :], Ut)[:, 0, :]
     idx = np.minimum(np.arange(T), seq.n - 1)
     nxt = np.minimum(np.arange(T) + 1, seq.n - 1)
     P = seq.Sigma[idx]
@@ -217,12 +226,15 @@ def batch_filter_run(config, Y: np.ndarray):
         G_y = A @ M
         n_tv = min(T, seq.n - 1 if seq.steady else seq.n)
         V = np.einsum('kij,kj->ki', G_y[idx], Y)
+        if use_u:
+            # step k >= 1 predicts from z_k-1 + G u: z_k = F_k (z_k-1 + G u) + A M_k y_k
+            V[1:] += np.einsum('kij,kj->ki', F[idx[1:]], Gu[1:])
         # step 0 starts from z = x0 without a prediction: z_0 = A (x0 + M_0 (y_0 - C x0))
         Z = _tv_then_steady(F[:n_tv], V, fc.x0, F[-1])
-        x_pred = Z
+        x_pred = Z + Gu
     else:
-        x_pred = X @ A.T
-    prior = np.concatenate([fc.x0[None, :], X[:-1] @ A.T], axis=0)
+        x_pred = X @ A.T + Gu
+    prior = np.concatenate([fc.x0[None, :], X[:-1] @ A.T + Gu[1:]], axis=0)
     nu = Y - prior @ C.T
     S = seq.S[idx]
     nis = np.einsum('ki,ki->k', nu, np.linalg.solve(S, nu[:, :, None])[:, :, 0])
@@ -364,21 +376,28 @@ def _truth_from(names, types, blk, truth_topic, store):
 def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, total, progress):
     cfg0 = variants_[0].config
     mc = cfg0.primary
-    Ys, Ss, truth_parts = [], [], []
+    cc = cfg0.control
+    Ys, Ss, Qs, truth_parts = [], [], [], []
+    Us, USs, UQs = [], [], []
     error = None
     n_in = 0
     bar = _Progress(total, progress)
     from rs_estimator.bag.msgdef import schema_matches
     checked = False
+    wanted = [(mc.type, mc.fields)] + ([(cc.type, cc.fields)] if cc.enabled else [])
     try:
         for names, types, blk in reader.blocks():
             n_in += len(blk)
             if not checked:
-                text = reader._schema_texts().get(normalize_type(mc.type))
-                if text is not None and not schema_matches(mc.type, text.decode('utf-8',
-                                                                                'replace')):
-                    return None      # the bag's definition differs: decode it generically
+                texts = reader._schema_texts()
+                for t, _ in wanted:
+                    text = texts.get(normalize_type(t))
+                    if text is not None and not schema_matches(t, text.decode('utf-8',
+                                                                              'replace')):
+                        return None  # the bag's definition differs: decode it generically
                 checked = True
+            # the bag order of every message, to find the input each step holds
+            order = n_in - len(blk) + np.arange(len(blk))
             ids = [c for c, t in names.items() if t == mc.topic]
             idx = np.nonzero(np.isin(blk.channel, ids))[0]
             if idx.shape[0]:
@@ -388,6 +407,18 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
                     return None
                 Ss.append(_stamps_from(cols, blk.log_time[idx], cfg0, mc.type))
                 Ys.append(_y_from(cols, mc))
+                Qs.append(order[idx])
+            if cc.enabled:
+                cids = [c for c, t in names.items() if t == cc.topic]
+                cidx = np.nonzero(np.isin(blk.channel, cids))[0]
+                if cidx.shape[0]:
+                    try:
+                        ccols = cdr.decode_block(cc.type, blk, cidx)
+                    except (cdr.Unsupported, cdr.CdrError):
+                        return None
+                    USs.append(_stamps_from(ccols, blk.log_time[cidx], cfg0, cc.type))
+                    Us.append(_y_from(ccols, cc))
+                    UQs.append(order[cidx])
             if has_truth:
                 _truth_from(names, types, blk, truth_topic, truth_parts)
             bar.update(n_in // 2)
@@ -397,10 +428,16 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
     Y = np.concatenate(Ys) if Ys else np.zeros((0, cfg0.model.n_outputs))
     if Y.shape[1:] != (cfg0.model.n_outputs,) or _data_eligible(cfg0, stamps, Y) is not None:
         return None
+    U_step = None
+    if cc.enabled:
+        U_step = _inputs_at_steps(cfg0, np.concatenate(Qs) if Qs else np.zeros(0, np.int64),
+                                  stamps, Us, USs, UQs)
+        if U_step is None:
+            return None
     results = []
     for v in variants_:
         c = v.config
-        x, P, x_pred, P_pred, nis = batch_filter_run(c, Y)
+        x, P, x_pred, P_pred, nis = batch_filter_run(c, Y, U_step)
         results.append(FilterResult(
             v.label, c.filter.mode, float(c.filter.theta if c.filter.mode == 'rs' else 0.0),
             stamps, x, P, x_pred, P_pred, c.model.A, c.model.C, Y,
@@ -413,6 +450,32 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
     bar.close()
     truth = _join_truth(truth_parts) if has_truth else None
     return results, n_in, truth, error
+
+
+def _inputs_at_steps(config, meas_order, stamps, Us, USs, UQs) -> Optional[np.ndarray]:
+    """The input the pipeline holds at each step: the latest control message before the
+    measurement in bag order, zero before the first one or when older than control.timeout;
+    None if a control message is one the pipeline would reject (the step engine then runs)."""
+    from rs_estimator.pipeline import MAX_ABS
+    nu = config.model.n_inputs
+    T = stamps.shape[0]
+    if not Us:
+        return np.zeros((T, nu))
+    U = np.concatenate(Us)
+    ust = np.concatenate(USs)
+    uq = np.concatenate(UQs)
+    if U.shape[1] != nu or not np.all(np.isfinite(U)) or np.any(np.abs(U) > MAX_ABS) or \
+            np.any(ust <= 0) or (ust.shape[0] > 1 and np.any(np.diff(ust) < 0)):
+        return None
+    j = np.searchsorted(uq, meas_order) - 1
+    out = np.zeros((T, nu))
+    have = j >= 0
+    out[have] = U[j[have]]
+    timeout = config.control.timeout_ns
+    if timeout:
+        stale = have & (stamps - ust[np.maximum(j, 0)] > timeout)
+        out[stale] = 0.0
+    return out
 
 
 def _write_outputs_interleaved(reader, writer, topic_ids, results, error, bar, n_in):
