@@ -1,0 +1,368 @@
+"""Faults with real processes: a sensor (the simulator) stopping and restarting, the estimator
+restarting mid-stream, a parameter change arriving during a burst, and a bag cut at an
+arbitrary byte replayed by ``rs-bag replay``.
+
+Nothing may be lost silently: with reliable QoS every measurement published after matching
+reaches the estimator, and its /diagnostics counts (received, steps, rejected) close.
+Estimates are checked against the core filters run in this process on the same data.
+"""
+
+import os
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import yaml
+
+from ros_helpers import NodeProcess, spin_until, wait_for_subscribers, wait_matched
+
+BIN = os.path.dirname(sys.executable)
+SEC = 1_000_000_000
+THETA = 0.5
+
+ESTIMATOR = {
+    'model.A': [0.95], 'model.B': [0.3], 'model.C': [1.0], 'model.D': [0.4],
+    'filter.mode': 'rs', 'filter.theta': THETA,
+    'measurements.names': ['pos'], 'measurements.pos.topic': '/fault/y',
+    'measurements.pos.type': 'geometry_msgs/msg/Vector3Stamped',
+    'measurements.pos.fields': ['vector.x'],
+    'measurements.pos.qos': 'reliable', 'measurements.pos.depth': 5000,
+    'output.depth': 5000, 'output.prediction': False, 'output.model': False,
+    'diagnostics.period': 0.1,
+}
+SIMULATOR = {
+    'model.A': [0.95], 'model.B': [0.3], 'model.C': [1.0], 'model.D': [0.4],
+    'simulator.seed': 3, 'simulator.rate': 300.0, 'simulator.steps': 300,
+    'simulator.measurement.topic': '/fault/y',
+    'simulator.measurement.type': 'geometry_msgs/msg/Vector3Stamped',
+    'simulator.measurement.fields': ['vector.x'],
+    'simulator.measurement.qos': 'reliable', 'simulator.measurement.depth': 1000,
+    'simulator.ground_truth.topic': '/fault/truth',
+    'simulator.wait_for_subscribers': 2,          # the estimator and this test
+}
+
+
+class _NoAliases(yaml.SafeDumper):
+    def ignore_aliases(self, data):        # rcl's params parser rejects YAML aliases
+        return True
+
+
+def write_config(tmp_path, **sections):
+    doc = {name: {'ros__parameters': params} for name, params in sections.items()}
+    path = tmp_path / 'faults.yaml'
+    path.write_text(yaml.dump(doc, Dumper=_NoAliases))
+    return str(path)
+
+
+def model():
+    from rs_estimator.model import LinearGaussianModel
+    return LinearGaussianModel(A=0.95, B=0.3, C=1.0, D=0.4)
+
+
+def stamp_of(msg):
+    return msg.header.stamp.sec * SEC + msg.header.stamp.nanosec
+
+
+def state_x_P(msg):
+    pos = np.asarray(msg.position)
+    return pos[0], pos[1]
+
+
+class Probe:
+    """This test's rclpy node: subscribes to measurements, states and /diagnostics."""
+
+    def __init__(self, node_name='rs_estimator'):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import Vector3Stamped
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        self.qos = QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE)
+        self.node = rclpy.create_node('fault_probe')
+        self.meas, self.states, self.diag = [], [], {}
+        self.diag_messages = []
+        self.meas_sub = self.node.create_subscription(Vector3Stamped, '/fault/y',
+                                                      self.meas.append, self.qos)
+        self.state_sub = self.node.create_subscription(
+            JointState, f'/{node_name}/state', self.states.append, self.qos)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, 10)
+        self.pub = None
+
+    def _on_diag(self, msg):
+        for st in msg.status:
+            self.diag = {kv.key: kv.value for kv in st.values}
+            self.diag['_message'] = st.message
+            self.diag['_level'] = st.level
+            self.diag_messages.append(self.diag)
+
+    def publisher(self):
+        from geometry_msgs.msg import Vector3Stamped
+        self.pub = self.node.create_publisher(Vector3Stamped, '/fault/y', self.qos)
+        return self.pub
+
+    def publish(self, stamp_ns, value):
+        from geometry_msgs.msg import Vector3Stamped
+        m = Vector3Stamped()
+        m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(stamp_ns), SEC)
+        m.vector.x = float(value)
+        self.pub.publish(m)
+
+    def spin_until(self, predicate, timeout, what):
+        spin_until(self.node, predicate, timeout, what=what)
+
+    def diag_int(self, key):
+        return int(self.diag.get(key, -1))
+
+
+@pytest.fixture
+def rclpy_context(ros_domain):
+    import rclpy
+    rclpy.init()
+    yield
+    rclpy.try_shutdown()
+
+
+def reference_rs(Y, theta=THETA):
+    from rs_estimator.filters import RiskSensitiveFilter
+    return RiskSensitiveFilter(model(), theta=theta, Q=np.eye(1)).run(np.reshape(Y, (-1, 1)))
+
+
+# -- a sensor that stops and comes back ------------------------------------------------------
+
+@pytest.mark.ros
+def test_simulator_stops_and_restarts_estimator_resumes(tmp_path, ros_domain, rclpy_context):
+    """Two simulator runs of 300 samples with a pause between: the estimator keeps running,
+    takes every sample of both (stamps keep increasing: no reset), and its estimates equal
+    the core RS filter over the 600 measurements as one sequence."""
+    path = write_config(tmp_path, rs_estimator=ESTIMATOR, gauss_markov_simulator=SIMULATOR)
+    est = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+    procs = [est]
+    probe = Probe()
+    try:
+        wait_matched(probe.node, probe.state_sub, 1, 30.0, procs)
+        for run in (1, 2):
+            sim = NodeProcess('simulator_node', ros_domain, ['--params-file', path])
+            procs.append(sim)
+            probe.spin_until(lambda: len(probe.states) >= 300 * run, 30.0,
+                             f'run {run}: {300 * run} estimates')
+            assert sim.wait(15.0) == 0, sim.output()
+            assert est.proc.poll() is None, est.output()       # still running
+            if run == 1:
+                # The sensor is gone; the estimator idles without error.
+                wait_for_subscribers(probe.node, '/fault/y', 2, 5.0, procs)
+        probe.spin_until(lambda: probe.diag_int('received') == 600, 10.0,
+                         'diagnostics counting 600')
+        d = probe.diag
+        assert int(d['steps']) == 600 and int(d['rejected_total']) == 0
+        assert int(d['resets']) == 0
+        meas = sorted(probe.meas, key=stamp_of)
+        assert len(meas) == 600
+        stamps = [stamp_of(m) for m in meas]
+        assert [stamp_of(m) for m in probe.states] == stamps
+        ref = reference_rs([m.vector.x for m in meas])
+        X = np.array([state_x_P(m)[0] for m in probe.states])
+        np.testing.assert_allclose(X, ref.x[:, 0], rtol=0, atol=1e-12)
+    finally:
+        probe.node.destroy_node()
+        for p in procs:
+            p.stop()
+
+
+# -- the estimator restarts mid-stream ----------------------------------------------------------
+
+@pytest.mark.ros
+def test_estimator_restart_reinitialises_from_config(tmp_path, ros_domain, rclpy_context):
+    """Kill the estimator after 100 steps, start it again: it comes back at k = 0 from the
+    configured prior (its estimates equal a fresh core filter on the messages after the
+    restart), says so in its log and /diagnostics, and counts only its own messages."""
+    path = write_config(tmp_path, rs_estimator=ESTIMATOR)
+    rng = np.random.default_rng(5)
+    Y = rng.normal(size=200)
+    t0 = 50 * SEC
+    probe = Probe()
+    probe.publisher()
+    first = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+    procs = [first]
+    try:
+        wait_matched(probe.node, probe.pub, 2, 30.0, procs)   # the estimator + our own
+        wait_matched(probe.node, probe.state_sub, 1, 30.0, procs)
+        for k in range(100):
+            probe.publish(t0 + k * 5_000_000, Y[k])
+        probe.spin_until(lambda: len(probe.states) >= 100, 20.0, '100 estimates')
+        old = endpoint_gids(probe)
+        first.stop(sig=9)                        # a crash, not a clean shutdown
+        assert first.proc.returncode != 0
+        # DDS keeps the dead endpoints until their lease expires: wait for new ones.
+        second = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+        procs.append(second)
+        probe.spin_until(lambda: all(g - o for g, o in zip(endpoint_gids(probe), old)), 30.0,
+                         'the restarted estimator to be discovered')
+        for k in range(100, 200):
+            probe.publish(t0 + k * 5_000_000, Y[k])
+        probe.spin_until(lambda: len(probe.states) >= 200, 20.0, '200 estimates')
+        probe.spin_until(lambda: probe.diag_int('received') == 100, 10.0,
+                         'diagnostics of the new process')
+        assert int(probe.diag['k']) == 99 and int(probe.diag['steps']) == 100
+        before, after = probe.states[:100], probe.states[100:]
+        np.testing.assert_allclose([state_x_P(m)[0] for m in before],
+                                   reference_rs(Y[:100]).x[:, 0], rtol=0, atol=1e-12)
+        ref = reference_rs(Y[100:])               # a fresh filter from the configured prior
+        np.testing.assert_allclose([state_x_P(m)[0] for m in after], ref.x[:, 0],
+                                   rtol=0, atol=1e-12)
+        np.testing.assert_allclose([state_x_P(m)[1] for m in after], ref.P[:, 0, 0],
+                                   rtol=0, atol=1e-12)
+        # It says so: the start-up line gives the configuration it re-initialised from.
+        log = second.output()
+        assert re.search(r'rs filter, N=1, P=1, θ=0\.5; sensors: pos on /fault/y', log), log
+        assert 'waiting for measurements' not in probe.diag['_message']
+    finally:
+        probe.node.destroy_node()
+        for p in procs:
+            p.stop()
+
+
+def endpoint_gids(probe):
+    """(gids of the subscriptions on /fault/y, gids of the publishers of the states)"""
+    node = probe.node
+    return ({bytes(i.endpoint_gid) for i in node.get_subscriptions_info_by_topic('/fault/y')
+             if i.node_name == 'rs_estimator'},
+            {bytes(i.endpoint_gid) for i in node.get_publishers_info_by_topic(
+                '/rs_estimator/state')})
+
+
+# -- a parameter change during a burst ------------------------------------------------------
+
+@pytest.mark.ros
+def test_parameter_change_during_a_burst_is_atomic(tmp_path, ros_domain, rclpy_context):
+    """2000 measurements published back to back; filter.theta 0.5 -> 1.0 set through the
+    parameter service in the middle. Every measurement gives one estimate, and the change
+    falls between two steps: the estimates equal the core filter at θ = 0.5 up to some k*,
+    then the same filter with set_risk(1.0) applied before step k*."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from rs_estimator.filters import RiskSensitiveFilter
+    path = write_config(tmp_path, rs_estimator=ESTIMATOR)
+    n = 2000
+    Y = np.random.default_rng(8).normal(size=n)
+    t0 = 70 * SEC
+    probe = Probe()
+    probe.publisher()
+    est = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+    procs = [est]
+    try:
+        wait_matched(probe.node, probe.pub, 2, 30.0, procs)   # the estimator + our own
+        wait_matched(probe.node, probe.state_sub, 1, 30.0, procs)
+        client = AsyncParameterClient(probe.node, 'rs_estimator')
+        assert client.wait_for_services(timeout_sec=15.0)
+        for k in range(n // 2):
+            probe.publish(t0 + k * 1_000_000, Y[k])
+        future = client.set_parameters([Parameter('filter.theta', value=1.0)])
+        for k in range(n // 2, n):
+            probe.publish(t0 + k * 1_000_000, Y[k])
+        probe.spin_until(future.done, 20.0, 'the parameter call')
+        assert future.result().results[0].successful, future.result()
+        probe.spin_until(lambda: len(probe.states) >= n, 30.0, f'{n} estimates')
+        probe.spin_until(lambda: probe.diag_int('received') == n, 10.0, 'diagnostics')
+        assert int(probe.diag['steps']) == n and int(probe.diag['rejected_total']) == 0
+        assert float(probe.diag['theta']) == 1.0
+        assert [stamp_of(m) for m in probe.states] == [t0 + k * 1_000_000 for k in range(n)]
+        P = np.array([state_x_P(m)[1] for m in probe.states])
+        X = np.array([state_x_P(m)[0] for m in probe.states])
+        before = reference_rs(Y, THETA)
+        changed = np.nonzero(P != before.P[:, 0, 0])[0]
+        assert changed.size, 'the θ change never took effect'
+        k_star = int(changed[0])
+        print(f"θ change applied between steps {k_star - 1} and {k_star} of {n}")
+        assert 0 < k_star < n
+        rs = RiskSensitiveFilter(model(), theta=THETA, Q=np.eye(1))
+        ref_x, ref_P = [], []
+        for k in range(n):
+            if k == k_star:
+                rs.set_risk(1.0)
+            rs.step(Y[k])
+            ref_x.append(rs.x[0])
+            ref_P.append(rs.P[0, 0])
+        np.testing.assert_allclose(X, ref_x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(P, ref_P, rtol=0, atol=1e-12)
+    finally:
+        probe.node.destroy_node()
+        for p in procs:
+            p.stop()
+
+
+# -- a bag cut at an arbitrary byte ---------------------------------------------------------
+
+def run_cli(*args, timeout=120):
+    return subprocess.run([os.path.join(BIN, 'rs-bag'), *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def steps_in_report(stdout, label_prefix=''):
+    for line in stdout.splitlines():
+        parts = line.split()
+        if len(parts) >= 7 and parts[1] in ('kf', 'rs') and parts[0].startswith(label_prefix):
+            return int(parts[3])
+    raise AssertionError(f'no result line in:\n{stdout}')
+
+
+def test_cut_bag_replays_every_complete_message_then_errors(tmp_path):
+    """Record 3000 samples, cut the .mcap at three arbitrary bytes, replay each with the CLI:
+    exit 1, a clear error naming the damage, and the estimates written before it are exactly
+    the intact bag's first ones; a later cut never yields fewer (no silent short read).
+    (The bag helper's tests cover the reader at every 5th byte; this is the CLI end to end.)"""
+    cfg = write_config(tmp_path, rs_estimator={
+        k: v for k, v in ESTIMATOR.items() if not k.startswith(('output.', 'diagnostics'))},
+        gauss_markov_simulator={**SIMULATOR, 'simulator.steps': 3000,
+                                'simulator.wait_for_subscribers': 0})
+    bag = tmp_path / 'full'
+    r = run_cli('record', 'sim', str(bag), '--config', cfg, '--steps', '3000')
+    assert r.returncode == 0, r.stderr
+    mcaps = [f for f in os.listdir(bag) if f.endswith('.mcap')]
+    assert len(mcaps) == 1
+    data = (bag / mcaps[0]).read_bytes()
+    full = run_cli('replay', str(bag), '--config', cfg, '--quiet', '--engine', 'step',
+                   '--output', str(tmp_path / 'full_out'))
+    assert full.returncode == 0, full.stderr
+    assert steps_in_report(full.stdout) == 3000
+    s_full = states_in_bag(str(tmp_path / 'full_out'))
+    assert s_full and all(len(v) == 3000 for v in s_full.values())
+
+    counts = []
+    for fraction in (0.11, 0.23, 0.31):
+        cut = tmp_path / f'cut{fraction}.mcap'
+        cut.write_bytes(data[:int(len(data) * fraction) + 7])     # an arbitrary byte
+        out = tmp_path / f'cut_out{fraction}'
+        damaged = run_cli('replay', str(cut), '--config', cfg, '--quiet', '--engine', 'step',
+                          '--output', str(out))
+        assert damaged.returncode == 1, (damaged.stdout, damaged.stderr)
+        text = damaged.stdout + damaged.stderr
+        assert re.search(r'ERROR: .*(truncat|damag|corrupt|incomplete|end of file)', text,
+                         re.IGNORECASE), text
+        got = steps_in_report(damaged.stdout)
+        assert 0 < got < 3000
+        s_cut = states_in_bag(str(out))
+        assert s_cut.keys() == s_full.keys()
+        for topic, msgs in s_cut.items():
+            assert len(msgs) == got
+            assert msgs == s_full[topic][:got]
+        counts.append(got)
+    print(f'cut replay: {counts} of 3000 steps at 11/23/31% of the bytes')
+    assert counts == sorted(counts) and len(set(counts)) == 3
+
+
+def states_in_bag(path):
+    """Raw CDR bytes of every ~/state message in a bag, per topic, up to any damage."""
+    from rs_estimator.bag.bag import BagReader
+    from rs_estimator.bag.mcap_io import BagError
+    out = {}
+    try:
+        for names, _types, blk in BagReader(path).blocks():
+            for i, cid in enumerate(blk.channel.tolist()):
+                if names[cid].endswith('/state'):
+                    a, b = int(blk.offset[i]), int(blk.offset[i] + blk.length[i])
+                    out.setdefault(names[cid], []).append(bytes(blk.buf[a:b]))
+    except BagError:
+        pass
+    return out
