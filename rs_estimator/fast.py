@@ -136,26 +136,41 @@ def _matrix_riccati(model, theta, Q_chol, P0, rtol, max_steps):
     eye_q = np.eye(Q_chol.shape[1])
     Lt = Q_chol.T.copy()
     inv, chol, LinAlgError = np.linalg.inv, np.linalg.cholesky, np.linalg.LinAlgError
-    Ks, Fs, Sig, Pp, Pr, Ss = [], [], [], [], [], []
+    d = float(DDt[0, 0]) if p == 1 else None
+    Ks, IKCs, Sig, Pp, Pr, Ss = [], [], [], [], [], []
     P_pred = np.array(P0, dtype=float)
     error = None
     steady = False
+    scale = 0.0
     for k in range(max_steps):
         PCt = P_pred @ Ct
-        S = C @ PCt + DDt
-        S = 0.5 * (S + S.T)
-        K = PCt * (1.0 / S[0, 0]) if p == 1 else PCt @ inv(S)
+        if p == 1:
+            S = C @ PCt
+            S += d
+            K = PCt * (1.0 / S[0, 0])
+        else:
+            S = C @ PCt
+            S += DDt
+            S += S.T                    # symmetrised in place (numpy buffers the overlap)
+            S *= 0.5
+            K = PCt @ inv(S)
         IKC = eye - K @ C
-        Sigma = IKC @ P_pred @ IKC.T + K @ DDt @ K.T
-        Sigma = 0.5 * (Sigma + Sigma.T)
+        Sigma = IKC @ P_pred @ IKC.T
+        Sigma += (K * d) @ K.T if p == 1 else K @ DDt @ K.T
+        Sigma += Sigma.T
+        Sigma *= 0.5
         if theta:
             SL = Sigma @ Q_chol
             M = eye_q - theta * (Lt @ SL)
-            M = 0.5 * (M + M.T)
+            M += M.T
+            M *= 0.5
             try:
                 chol(M)
-                P_prop = Sigma + theta * (SL @ inv(M) @ SL.T)
-                P_prop = 0.5 * (P_prop + P_prop.T)
+                P_prop = SL @ inv(M) @ SL.T
+                P_prop *= theta
+                P_prop += Sigma
+                P_prop += P_prop.T
+                P_prop *= 0.5
             except LinAlgError:
                 try:
                     risk_sensitive_cov(Sigma, theta, Q_chol, k)
@@ -166,20 +181,30 @@ def _matrix_riccati(model, theta, Q_chol, P0, rtol, max_steps):
         else:
             P_prop = Sigma
         Ks.append(K)
-        Fs.append(IKC if k == 0 else IKC @ A)
+        IKCs.append(IKC)
         Sig.append(Sigma)
         Pp.append(P_pred)
         Pr.append(P_prop)
         Ss.append(S)
-        if k >= 1 and _converged(P_pred, Pp[-2], rtol):
-            steady = True
-            break
-        P_pred = A @ P_prop @ At + BBt
-        P_pred = 0.5 * (P_pred + P_pred.T)
+        if k >= 1:
+            if k % 32 == 1:
+                scale = float(np.abs(P_pred).max())
+            # the cheap test first, on a scale refreshed now and then; the exact one confirms
+            diff = float(np.abs(P_pred - Pp[-2]).max())
+            if diff <= rtol * scale and _converged(P_pred, Pp[-2], rtol):
+                steady = True
+                break
+        P_pred = A @ P_prop @ At
+        P_pred += BBt
+        P_pred += P_pred.T
+        P_pred *= 0.5
 
     def stack(v, shape):
         return np.array(v) if v else np.empty((0,) + shape)
-    return GainSequence(K=stack(Ks, (n, p)), F=stack(Fs, (n, n)), Sigma=stack(Sig, (n, n)),
+    F = stack(IKCs, (n, n))
+    if F.shape[0] > 1:
+        F[1:] = F[1:] @ A                                 # (I - K_k C) A; step 0 only updates
+    return GainSequence(K=stack(Ks, (n, p)), F=F, Sigma=stack(Sig, (n, n)),
                         P_pred=stack(Pp, (n, n)), P_prop=stack(Pr, (n, n)),
                         S=stack(Ss, (p, p)), steady=steady, error=error)
 
