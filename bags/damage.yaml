@@ -32,12 +32,12 @@ rs_estimator:
     filter.theta: 35.0
     filter.Q: [1.0]
     filter.P0: [0.01]
-    measurements.names: [y]
-    measurements.y.topic: /measurement
-    measurements.y.type: geometry_msgs/msg/Vector3Stamped
-    measurements.y.fields: [vector.x]
-    measurements.y.qos: reliable
-    measurements.y.depth: 1000
+    measurements.names: [sensor]
+    measurements.sensor.topic: /measurement
+    measurements.sensor.type: geometry_msgs/msg/Vector3Stamped
+    measurements.sensor.fields: [vector.x]
+    measurements.sensor.qos: reliable
+    measurements.sensor.depth: 1000
     adaptation.enabled: true
     adaptation.driver: rs
     adaptation.estimate: A

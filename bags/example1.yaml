@@ -29,10 +29,10 @@ rs_estimator:
     filter.theta: 0.5
     filter.Q: [1.0]
     filter.P0: [1.0]
-    measurements.names: [y]
-    measurements.y.topic: /measurement
-    measurements.y.type: geometry_msgs/msg/Vector3Stamped
-    measurements.y.fields: [vector.x]
-    measurements.y.qos: reliable
-    measurements.y.depth: 1000
+    measurements.names: [sensor]
+    measurements.sensor.topic: /measurement
+    measurements.sensor.type: geometry_msgs/msg/Vector3Stamped
+    measurements.sensor.fields: [vector.x]
+    measurements.sensor.qos: reliable
+    measurements.sensor.depth: 1000
     output.frame_id: map

@@ -347,6 +347,11 @@ def test_bag_writer_metadata_and_topic_errors(tmp_path):
     assert meta['duration']['nanoseconds'] == 9_000_000
     t = meta['topics_with_message_count'][0]
     assert t['message_count'] == 10 and t['topic_metadata']['serialization_format'] == 'cdr'
+    # as rosbag2 does, the MCAP carries the same information in a 'rosbag2' Metadata record
+    from mcap.reader import make_reader
+    with open(os.path.join(out, 'bag_0.mcap'), 'rb') as f:
+        (rec,) = list(make_reader(f).iter_metadata())
+    assert rec.name == 'rosbag2' and yaml.safe_load(rec.metadata['serialized_metadata']) == meta
     r = BagReader(out)
     with pytest.raises(BagTopicError) as e:
         r.require('/measurement', 'geometry_msgs/msg/Vector3Stamped')

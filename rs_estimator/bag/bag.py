@@ -116,8 +116,12 @@ class BagWriter:
         self.mcap.flush()
 
     def close(self) -> dict:
-        """Finish the MCAP and write metadata.yaml; returns the metadata mapping."""
-        self.mcap.close()
+        """Finish the MCAP and write metadata.yaml; returns the metadata mapping.
+
+        Like rosbag2, the MCAP also carries the bag information as a Metadata record named
+        ``rosbag2`` (key ``serialized_metadata``), so a bare .mcap file is self-describing.
+        """
+        self.mcap.flush()
         m = self.mcap
         start = m.start_time or 0
         duration = (m.end_time - m.start_time) if m.start_time is not None else 0
@@ -146,6 +150,9 @@ class BagWriter:
             'ros_distro': 'jazzy',
         }
         doc = {'rosbag2_bagfile_information': info}
+        self.mcap.add_metadata('rosbag2', {'serialized_metadata': yaml.safe_dump(
+            info, sort_keys=False, default_flow_style=False).strip(), 'ROS_DISTRO': 'jazzy'})
+        self.mcap.close()
         with open(os.path.join(self.path, 'metadata.yaml'), 'w') as f:
             yaml.safe_dump(doc, f, sort_keys=False, default_flow_style=False)
         return doc

@@ -36,6 +36,8 @@ OP_MESSAGE = 0x05
 OP_CHUNK = 0x06
 OP_MESSAGE_INDEX = 0x07
 OP_CHUNK_INDEX = 0x08
+OP_METADATA = 0x0C
+OP_METADATA_INDEX = 0x0D
 OP_STATISTICS = 0x0B
 OP_SUMMARY_OFFSET = 0x0E
 OP_DATA_END = 0x0F
@@ -165,6 +167,7 @@ class McapWriter:
         self.start_time: Optional[int] = None
         self.end_time: Optional[int] = None
         self._seq: Dict[int, int] = {}
+        self._metadata: List[Tuple[str, Dict[str, str]]] = []
         self._closed = False
         self._emit(MAGIC)
         self._emit(_record(OP_HEADER, _str(profile) + _str(library)))
@@ -352,10 +355,20 @@ class McapWriter:
         self.start_time = t0 if self.start_time is None else min(self.start_time, t0)
         self.end_time = t1 if self.end_time is None else max(self.end_time, t1)
 
+    def add_metadata(self, name: str, data: Dict[str, str]):
+        """A Metadata record (written at close, before DataEnd, and indexed in the summary)."""
+        self._metadata.append((name, dict(data)))
+
     def close(self):
         if self._closed:
             return
         self.flush()
+        meta_index = []
+        for name, data in self._metadata:
+            start = self._pos
+            self._emit(_record(OP_METADATA, _str(name) + _map_str(data)))
+            meta_index.append(_record(OP_METADATA_INDEX, struct.pack(
+                '<QQ', start, self._pos - start) + _str(name)))
         self._emit(_record(OP_DATA_END, struct.pack('<I', self._crc)))
         summary_start = self._pos
         groups = []
@@ -372,11 +385,13 @@ class McapWriter:
         group(OP_CHANNEL, [self._channel_record(c) for c in self.channels.values()])
         counts = b''.join(struct.pack('<HQ', k, v) for k, v in self.channel_counts.items())
         stats = struct.pack('<QHIIII', self.message_count, len(self.schemas),
-                            len(self.channels), 0, 0, len(self._chunk_indexes))
+                            len(self.channels), 0, len(self._metadata),
+                            len(self._chunk_indexes))
         stats += struct.pack('<QQ', self.start_time or 0, self.end_time or 0)
         stats += struct.pack('<I', len(counts)) + counts
         group(OP_STATISTICS, [_record(OP_STATISTICS, stats)])
         group(OP_CHUNK_INDEX, self._chunk_indexes)
+        group(OP_METADATA_INDEX, meta_index)
         summary_offset_start = summary_start + sum(len(r) for r in summary)
         for op, start, length in groups:
             summary.append(_record(OP_SUMMARY_OFFSET, struct.pack('<BQQ', op, start, length)))
