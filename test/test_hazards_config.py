@@ -288,3 +288,62 @@ def test_node_malformed_yaml_is_one_clear_line(tmp_path, ros_domain):
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 2
     assert 'Traceback' not in err and 'params.yaml' in err
+
+
+# -- safety-relevant parameters: only through the parameter service ---------------------------
+
+SAFETY = ('filter.mode', 'filter.theta', 'filter.Q', 'model.A', 'model.B', 'model.C',
+          'model.D', 'model.G', 'consistency.action')
+READ_ONLY = ('filter.P0', 'filter.x0', 'gating.enabled', 'gating.probability',
+             'consistency.window', 'consistency.probability', 'adaptation.feedback',
+             'measurements.names', 'time.jump_threshold')
+
+
+@pytest.mark.ros
+def test_safety_parameters_only_through_the_parameter_service(tmp_path, ros_domain):
+    """The node's only services are ~/reset and the standard parameter services; the
+    safety-relevant parameters are declared writable (each change validated), every other
+    one read-only, so a set of gating.enabled is refused by rclpy itself."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from ros_helpers import NodeProcess, spin_until
+    from rs_estimator.config import ESTIMATOR_PARAMS
+
+    path = write(tmp_path, MODEL_YAML + '    filter.theta: 1.0\n')
+    proc = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+    rclpy.init()
+    node = rclpy.create_node('param_probe')
+    try:
+        client = AsyncParameterClient(node, 'rs_estimator')
+        assert client.wait_for_services(timeout_sec=30.0), proc.output()
+
+        def call(future):
+            spin_until(node, future.done, 15.0, what='parameter call')
+            return future.result()
+
+        names = list(SAFETY + READ_ONLY)
+        desc = {d.name: d for d in call(client.describe_parameters(names)).descriptors}
+        for name in SAFETY:
+            assert not desc[name].read_only, name
+        for name in READ_ONLY:
+            assert desc[name].read_only, name
+        dynamic = {s.name for s in ESTIMATOR_PARAMS if s.dynamic}
+        assert dynamic == set(SAFETY)
+        res = call(client.set_parameters([Parameter('gating.enabled', value=True)]))
+        assert not res.results[0].successful
+        res = call(client.set_parameters([Parameter('filter.theta', value=0.5)]))
+        assert res.results[0].successful, res
+        res = call(client.set_parameters([Parameter('filter.theta', value='abc')]))
+        assert not res.results[0].successful
+        assert call(client.get_parameters(['filter.theta'])).values[0].double_value == 0.5
+        services = dict(node.get_service_names_and_types_by_node('rs_estimator', '/'))
+        own = {s for s in services if not s.startswith('/rs_estimator/') or not any(
+            s.endswith(p) for p in ('describe_parameters', 'get_parameters',
+                                    'get_parameter_types', 'list_parameters', 'set_parameters',
+                                    'set_parameters_atomically', 'get_type_description'))}
+        assert own == {'/rs_estimator/reset'}, services
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        proc.stop()
