@@ -94,14 +94,13 @@ def _digest(path):
 
 def test_record_is_deterministic_and_seed_dependent(tmp_path):
     cfg = load_simulator_config(SIM)
-    record_simulation(cfg, str(tmp_path / 'a'), 200)
-    record_simulation(cfg, str(tmp_path / 'b'), 200)
-    record_simulation(cfg, str(tmp_path / 'c'), 200, seed=12)
-    os.rename(tmp_path / 'b' / 'b_0.mcap', tmp_path / 'b' / 'a_0.mcap')
-    meta_b = (tmp_path / 'b' / 'metadata.yaml').read_text().replace('b_0.mcap', 'a_0.mcap')
-    (tmp_path / 'b' / 'metadata.yaml').write_text(meta_b)
-    assert _digest(tmp_path / 'a') == _digest(tmp_path / 'b')
-    assert (tmp_path / 'a' / 'a_0.mcap').read_bytes() != (tmp_path / 'c' / 'c_0.mcap').read_bytes()
+    for d in ('a', 'b', 'c'):
+        (tmp_path / d).mkdir()
+    record_simulation(cfg, str(tmp_path / 'a' / 'run'), 200)
+    record_simulation(cfg, str(tmp_path / 'b' / 'run'), 200)
+    record_simulation(cfg, str(tmp_path / 'c' / 'run'), 200, seed=12)
+    assert _digest(tmp_path / 'a' / 'run') == _digest(tmp_path / 'b' / 'run')
+    assert _digest(tmp_path / 'a' / 'run') != _digest(tmp_path / 'c' / 'run')
 
 
 def test_sample_bags_regenerate_bit_for_bit(tmp_path):
