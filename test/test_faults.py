@@ -237,14 +237,15 @@ def endpoint_gids(probe):
 @pytest.mark.ros
 def test_parameter_change_during_a_burst_is_atomic(tmp_path, ros_domain, rclpy_context):
     """2000 measurements published back to back; filter.theta 0.5 -> 1.0 set through the
-    parameter service in the middle. Every measurement gives one estimate, and the change
-    falls between two steps: the estimates equal the core filter at θ = 0.5 up to some k*,
-    then the same filter with set_risk(1.0) applied before step k*."""
+    parameter service in the middle (then 200 more). Every measurement gives one estimate,
+    and the change falls between two steps: the estimates equal the core filter at θ = 0.5
+    up to some k*, then the same filter with set_risk(1.0) applied before step k*."""
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
     from rs_estimator.filters import RiskSensitiveFilter
     path = write_config(tmp_path, rs_estimator=ESTIMATOR)
-    n = 2000
+    n_burst, n_after = 2000, 200
+    n = n_burst + n_after
     Y = np.random.default_rng(8).normal(size=n)
     t0 = 70 * SEC
     probe = Probe()
@@ -256,13 +257,17 @@ def test_parameter_change_during_a_burst_is_atomic(tmp_path, ros_domain, rclpy_c
         wait_matched(probe.node, probe.state_sub, 1, 30.0, procs)
         client = AsyncParameterClient(probe.node, 'rs_estimator')
         assert client.wait_for_services(timeout_sec=15.0)
-        for k in range(n // 2):
+        for k in range(n_burst // 2):
             probe.publish(t0 + k * 1_000_000, Y[k])
         future = client.set_parameters([Parameter('filter.theta', value=1.0)])
-        for k in range(n // 2, n):
+        for k in range(n_burst // 2, n_burst):
             probe.publish(t0 + k * 1_000_000, Y[k])
         probe.spin_until(future.done, 20.0, 'the parameter call')
         assert future.result().results[0].successful, future.result()
+        # The service may be served after the burst's last step: a few more measurements
+        # then show where the change fell.
+        for k in range(n_burst, n):
+            probe.publish(t0 + k * 1_000_000, Y[k])
         probe.spin_until(lambda: len(probe.states) >= n, 30.0, f'{n} estimates')
         probe.spin_until(lambda: probe.diag_int('received') == n, 10.0, 'diagnostics')
         assert int(probe.diag['steps']) == n and int(probe.diag['rejected_total']) == 0
@@ -274,7 +279,8 @@ def test_parameter_change_during_a_burst_is_atomic(tmp_path, ros_domain, rclpy_c
         changed = np.nonzero(P != before.P[:, 0, 0])[0]
         assert changed.size, 'the θ change never took effect'
         k_star = int(changed[0])
-        print(f"θ change applied between steps {k_star - 1} and {k_star} of {n}")
+        print(f"θ change applied between steps {k_star - 1} and {k_star} "
+              f"({'inside' if k_star < n_burst else 'after'} the burst of {n_burst})")
         assert 0 < k_star < n
         rs = RiskSensitiveFilter(model(), theta=THETA, Q=np.eye(1))
         ref_x, ref_P = [], []
