@@ -447,3 +447,35 @@ def test_offline_modules_import_no_ros_and_no_matplotlib():
                        timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == '[]'
+
+
+def test_cut_file_written_by_the_mcap_library(tmp_path):
+    # the mcap library puts schema and channel records inside the chunks: a cut must still
+    # find them before the messages that use them
+    from mcap.writer import CompressionType, Writer
+    p = str(tmp_path / 'lib.mcap')
+    with open(p, 'wb') as f:
+        w = Writer(f, chunk_size=400, compression=CompressionType.NONE)
+        w.start('ros2', 'test')
+        s = w.register_schema('x', 'ros2msg', b'')
+        c1 = w.register_channel('/x', 'cdr', s)
+        expected = []
+        for i in range(150):
+            if i == 75:
+                c2 = w.register_channel('/late', 'cdr', s)
+            ch, topic = (c2, '/late') if i >= 75 and i % 2 else (c1, '/x')
+            w.add_message(ch, log_time=i, publish_time=i, data=_payload(i))
+            expected.append((topic, i, _payload(i)))
+        w.finish()
+    data = open(p, 'rb').read()
+    cut_path = str(tmp_path / 'cut.mcap')
+    for cut in range(0, len(data) - 1, 11):
+        open(cut_path, 'wb').write(data[:cut])
+        got = []
+        with pytest.raises(BagError):
+            r = McapReader(cut_path)
+            for b in r.blocks():
+                for i in range(len(b)):
+                    got.append((r.channels[int(b.channel[i])].topic, int(b.log_time[i]),
+                                b.payload(i)))
+        assert got == expected[:_complete_before(data, expected, cut)], f'cut at {cut}'
