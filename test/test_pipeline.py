@@ -74,13 +74,16 @@ def test_equals_batch_filter_with_known_input(data, mode, theta):
     filt = RiskSensitiveFilter(model, theta=theta, Q=Q) if mode == 'rs' else KalmanFilter(model)
     run = filt.run(Y, U)
     np.testing.assert_array_equal(np.array([e.P for e in ests]), run.P)
-    np.testing.assert_array_equal(np.array([e.nis for e in ests]), run.nis)
+    # x̂ and Σ are bit-equal (the steady-state path repeats the reference arithmetic); NIS and
+    # the RS predictor use precomputed S^-1 and gain there, equal to round-off.
+    np.testing.assert_allclose(np.array([e.nis for e in ests]), run.nis, rtol=1e-13, atol=0)
     # x̂_k+1|k with the input known at step k (u_k arrives after y_k: the latest is u_k-1)
     U_known = np.vstack([np.zeros((1, 1)), U[:-1]])
     filt.reset()
     for k in range(len(Y)):
         filt.step(Y[k], None if k == 0 else U[k - 1])
-        np.testing.assert_array_equal(ests[k].x_pred, filt.prediction(U_known[k]))
+        np.testing.assert_allclose(ests[k].x_pred, filt.prediction(U_known[k]), rtol=0,
+                                   atol=1e-13)
     assert pipe.diagnostics()['rejected_total'] == 0
 
 
