@@ -308,3 +308,25 @@ def test_prediction_stays_finite_for_every_admissible_theta():
     ests = run(p, simulate(model, 500, seed=1).y)
     assert all(np.all(np.isfinite(e.x)) for e in ests)
     assert all(np.all(np.isfinite(e.x_pred)) for e in ests)
+
+
+@pytest.mark.xfail(strict=True, reason='with adaptation.feedback every step re-checks the fed-back'
+                   ' model through config.check_risk, which runs the full existence_bound '
+                   'bisection (about 0.25 s per step on this machine, 25x a 100 Hz budget) even '
+                   'when θ is far inside the bound')
+def test_feedback_check_does_not_bisect_every_step(monkeypatch):
+    """Counts the bisections (the real one is replaced by a counter, so this is quick)."""
+    import rs_estimator.config as config_module
+    calls = []
+
+    def counting_bound(model, Q=None, R0=None, **kw):
+        calls.append(1)
+        return np.inf
+
+    cfg = config(filter__mode='rs', filter__theta=0.5, adaptation__enabled=True,
+                 adaptation__feedback=True, adaptation__warmup=5)
+    monkeypatch.setattr(config_module, 'existence_bound', counting_bound)
+    p = Pipeline(cfg)
+    run(p, simulate(MODEL, 30, seed=2).y)
+    assert p.diagnostics()['feedback_rejected'] == 0
+    assert len(calls) <= 1, f'{len(calls)} bisections in 30 steps'
