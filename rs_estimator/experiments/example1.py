@@ -28,6 +28,8 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 
 from rs_estimator.filters import batch_filter
+from rs_estimator.model import LinearGaussianModel, ModelSet
+from rs_estimator.montecarlo import run_sweep
 
 A_VALUES = (0.8, 0.9, 1.0)     # Â of Table 1 and true A of Table 2
 A_TRUE_TABLE1 = 1.0
@@ -92,31 +94,19 @@ def simulate_scalar(a_true: float, seeds: Sequence[int], T: int):
 
 
 def measured_costs(a_assumed: Sequence[float], a_true: Sequence[float], thetas: Sequence[float],
-                   seeds: Sequence[int], T: int, chunk: int = 250,
-                   progress=None) -> np.ndarray:
+                   seeds: Sequence[int], T: int, progress=None) -> np.ndarray:
     """W^m (2.7) for every (θ, assumed Â, true A, seed): shape (len θ, len Â, len A, S).
 
-    All filters of a chunk of seeds run as one :func:`batch_filter` call, which carries the
-    Riccati recursion (2.15) once per (θ, Â) and the estimates for all records at once.
+    Runs on the batched Monte Carlo engine (:func:`rs_estimator.montecarlo.run_sweep`): one
+    gain sequence (2.15) per (θ, Â), shared by every seed and true model, the estimates of
+    all records advanced at once, chunked over runs.
     """
-    thetas = np.asarray(thetas, dtype=float)
-    A_hat = np.asarray(a_assumed, dtype=float).reshape(1, -1, 1, 1, 1, 1)
-    costs = np.empty((len(thetas), len(a_assumed), len(a_true), len(seeds)))
-    seeds = list(seeds)
-    for start in range(0, len(seeds), chunk):
-        part = seeds[start:start + chunk]
-        xs, ys = zip(*(simulate_scalar(a, part, T) for a in a_true))
-        X = np.stack(xs)[None, None, ..., None]           # (1, 1, true, S, T+1, 1)
-        Y = np.stack(ys)[None, None, ..., None]
-        x_hat = batch_filter(A_hat, np.ones((1, 1)), np.ones((1, 1)),
-                             np.full((1, 1), D_ASSUMED ** 2), Y,
-                             theta=thetas.reshape(-1, 1, 1, 1), Q=np.full((1, 1), Q),
-                             x0=np.full(1, X0), P0=np.full((1, 1), P0))
-        err = X[..., 1:, 0] - x_hat[..., 1:, 0]
-        costs[..., start:start + len(part)] = np.mean(err * err, axis=-1)
-        if progress is not None:
-            progress(start + len(part), len(seeds))
-    return costs
+    assumed = [LinearGaussianModel(a, 1.0, 1.0, D_ASSUMED) for a in a_assumed]
+    true = ModelSet([LinearGaussianModel(a, 1.0, 1.0, 1.0) for a in a_true])
+    sweep = run_sweep(assumed, true, thetas, list(seeds), T, x0=np.full(1, X0),
+                      Q=np.full((1, 1), Q), filter_x0=[X0], filter_P0=np.full((1, 1), P0),
+                      output_error=False, progress=progress)
+    return sweep.wm.transpose(1, 0, 2, 3)
 
 
 def _summary(kf: np.ndarray, rs: np.ndarray) -> Dict:
