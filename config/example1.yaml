@@ -24,7 +24,7 @@ rs_estimator:
     filter.mode: rs
     filter.theta: 0.5
     filter.Q: [1.0]
-    measurements.names: [y]
-    measurements.y.topic: /example1/y
-    measurements.y.type: geometry_msgs/msg/PointStamped
-    measurements.y.fields: [point.x]
+    measurements.names: [sensor]
+    measurements.sensor.topic: /example1/y
+    measurements.sensor.type: geometry_msgs/msg/PointStamped
+    measurements.sensor.fields: [point.x]

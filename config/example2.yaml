@@ -27,11 +27,11 @@ rs_estimator:
     filter.theta: 35.0
     filter.Q: [1.0]
     filter.P0: [0.01]
-    measurements.names: [y]
-    measurements.y.topic: /example2/y
-    measurements.y.type: std_msgs/msg/Float64MultiArray
-    measurements.y.fields: ['data[0:1]']
-    measurements.y.qos: reliable
+    measurements.names: [sensor]
+    measurements.sensor.topic: /example2/y
+    measurements.sensor.type: std_msgs/msg/Float64MultiArray
+    measurements.sensor.fields: ['data[0:1]']
+    measurements.sensor.qos: reliable
     time.use_header_stamp: false
     adaptation.enabled: true
     adaptation.driver: rs

@@ -48,11 +48,28 @@ class VectorCovLayout:
         self.n = n
         self.names = self.state_names + matrix_names('P', n, n)
         self.frame_id = frame_id
+        self._views = {}
 
-    def fill(self, msg, stamp_ns: int, x, P):
-        set_stamp(msg, stamp_ns, self.frame_id)
-        msg.name = self.names
-        msg.position = _as_double_array(np.concatenate((np.ravel(x), np.ravel(P))))
+    def fill(self, msg, stamp_ns: int, x, P, reuse: bool = False):
+        """Fill ``msg``. With ``reuse=True`` (one instance per topic, published before it is
+        filled again) names and frame are set once, and the values go through one reused
+        float64 buffer (rclpy copies an array.array('d') without a per-element check)."""
+        cached = self._views.get(id(msg)) if reuse else None
+        if cached is None:
+            set_stamp(msg, stamp_ns, self.frame_id)
+            msg.name = self.names
+            buf = _as_double_array(np.concatenate((np.ravel(x), np.ravel(P))))
+            msg.position = buf
+            if reuse:
+                self._views[id(msg)] = (msg, buf, np.frombuffer(buf, dtype=float))
+            return msg
+        _, buf, values = cached
+        stamp = msg.header.stamp
+        stamp.sec, stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        n = self.n
+        values[:n] = x
+        values[n:] = np.ravel(P)
+        msg.position = buf
         return msg
 
 

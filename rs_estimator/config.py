@@ -15,7 +15,8 @@ D has P·L, G has N·U (empty: no known input), ``filter.Q`` and ``filter.P0`` N
 identity), ``filter.x0`` N (empty: zeros).
 
 **y** is the concatenation, in the order of ``measurements.names``, of each sensor's field
-specs; its length must equal P, the rows of C and D.
+specs; its length must equal P, the rows of C and D. (Do not name a sensor ``y``, ``n``,
+``on`` or ``off``: rcl's YAML parser reads those as booleans.)
 
 Invalid configuration raises :class:`ConfigError`, naming the parameter and its value. YAML is
 read with ``yaml.safe_load``; no configuration text is ever evaluated.
@@ -88,7 +89,7 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('filter.x0', 'double_array', [], 'prior mean of x_0 (N); empty: zeros'),
     ParamSpec('filter.P0', 'double_array', [],
               'prior covariance of x_0 (N x N; RS: R_0), row-major; empty: identity'),
-    ParamSpec('measurements.names', 'string_array', ['y'],
+    ParamSpec('measurements.names', 'string_array', ['sensor'],
               'sensors in the order their fields form y; each has measurements.<name>.*'),
     ParamSpec('control.topic', 'string', '', 'known-input topic (u_k via model.G); empty: none'),
     ParamSpec('control.type', 'string', 'geometry_msgs/msg/Vector3Stamped',
@@ -583,7 +584,7 @@ def measurement_names(raw: Mapping[str, Any]) -> List[str]:
             parts = key.split('.')
             if len(parts) == 3 and parts[0] == 'measurements' and parts[1] not in names:
                 names.append(parts[1])
-        names = names or ['y']
+        names = names or ['sensor']
     if not names or len(set(names)) != len(names):
         raise ConfigError(f'parameter measurements.names must be distinct and non-empty, got '
                           f'{names!r}')

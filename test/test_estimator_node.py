@@ -254,3 +254,30 @@ def test_invalid_config_stops_node_with_message(ros_domain, tmp_path):
     proc.stop()
     assert code == 2, out
     assert 'filter.theta' in out and 'largest admissible' in out, out
+
+
+def test_shipped_configs_start_both_nodes(ros_domain):
+    # rcl parses the params files itself (libyaml, YAML 1.1): a value pyyaml accepts can still
+    # fail there (e.g. a sensor named y is a boolean to rcl), so start the real nodes.
+    import time
+    from ros_helpers import CONFIG_DIR
+    procs = []
+    for name in ('default', 'example1', 'example2', 'damage'):
+        path = f'{CONFIG_DIR}/{name}.yaml'
+        procs.append((NodeProcess('estimator_node', ros_domain, ['--params-file', path]),
+                      'filter, N='))
+        procs.append((NodeProcess('simulator_node', ros_domain, ['--params-file', path,
+                                                                 '-p', 'simulator.steps:=1']),
+                      'plant N='))
+    try:
+        deadline = time.monotonic() + 60.0
+        pending = list(procs)
+        while pending and time.monotonic() < deadline:
+            pending = [(p, marker) for p, marker in pending if marker not in p.output()]
+            for p, _ in pending:
+                assert p.proc.poll() in (None, 0), p.output()
+            time.sleep(0.2)
+        assert not pending, [p.output() for p, _ in pending]
+    finally:
+        codes = [p.stop() for p, _ in procs]
+    assert all(c == 0 for c in codes), codes

@@ -173,3 +173,18 @@ def test_diagnostics_round_trip():
     assert d['level'] == 1 and d['message'] == 'hello'
     assert d['values'] == {'theta': '0.5', 'mode': 'rs', 'ok': 'true', 'A_hat': '[1.0, 2.0]',
                            'nan': 'nan'}
+
+
+def test_reused_message_carries_the_latest_values():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+    layout = VectorCovLayout(['a', 'b'], 'map')
+    msg = JointState()
+    sent = []
+    for k in range(3):
+        layout.fill(msg, 10 + k, [k, -k], np.full((2, 2), float(k)), reuse=True)
+        sent.append(deserialize_message(serialize_message(msg), JointState))
+    for k, m in enumerate(sent):
+        stamp, x, P = decode_vector_cov(m)
+        assert stamp == 10 + k and x.tolist() == [k, -k] and P.tolist() == [[k, k], [k, k]]
+        assert m.header.frame_id == 'map' and list(m.name)[:2] == ['a', 'b']

@@ -76,6 +76,8 @@ class EstimatorNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._diag_timer = self.create_timer(cfg.output.diagnostics_period_ns / 1e9,
                                              self._publish_diagnostics)
+        self._adapting = self.pipeline.estimator is not None
+        self._model_dirty = True
         self._rejected_seen = 0
         self._resets_seen = 0
         self._event_seen = ''
@@ -116,14 +118,20 @@ class EstimatorNode(Node):
 
     # -- output ----------------------------------------------------------------------------
     def _publish(self, est):
-        self._state_pub.publish(self._state_layout.fill(self._state_msg, est.stamp_ns, est.x,
-                                                        est.P))
+        layout = self._state_layout
+        self._state_pub.publish(layout.fill(self._state_msg, est.stamp_ns, est.x, est.P, True))
         if self._pred_pub is not None:
-            self._pred_pub.publish(self._state_layout.fill(self._pred_msg, est.stamp_ns,
-                                                           est.x_pred, est.P_pred))
+            self._pred_pub.publish(layout.fill(self._pred_msg, est.stamp_ns, est.x_pred,
+                                               est.P_pred, True))
         if self._model_pub is not None:
-            self._model_pub.publish(self._model_layout.fill(self._model_msg, est.stamp_ns,
-                                                            est.A_hat, est.C_hat))
+            # Â, Ĉ change every step only while the adaptive estimator runs; otherwise they
+            # are published when they change (a parameter set) and with the diagnostics.
+            if self._adapting or self._model_dirty:
+                self._publish_model(est.stamp_ns, est.A_hat, est.C_hat)
+
+    def _publish_model(self, stamp_ns, A, C):
+        self._model_pub.publish(self._model_layout.fill(self._model_msg, stamp_ns, A, C))
+        self._model_dirty = False
 
     def _publish_diagnostics(self):
         now = self.get_clock().now().nanoseconds
@@ -133,6 +141,9 @@ class EstimatorNode(Node):
                                f'{self.get_name()}: estimator', self.get_fully_qualified_name(),
                                level, message, {k: v for k, v in d.items() if v is not None})
         self._diag_pub.publish(msg)
+        est = self.pipeline.last_estimate
+        if self._model_pub is not None and not self._adapting and est is not None:
+            self._publish_model(est.stamp_ns, self.pipeline.model.A, self.pipeline.model.C)
 
     # -- services and parameters ------------------------------------------------------------
     def _on_reset(self, request, response):
@@ -159,6 +170,7 @@ class EstimatorNode(Node):
         except ConfigError as exc:
             self.get_logger().warn(f'rejected parameter change: {exc}')
             return SetParametersResult(successful=False, reason=str(exc))
+        self._model_dirty = True
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{k}={v!r}' for k, v in changes.items()))
         return SetParametersResult(successful=True)
