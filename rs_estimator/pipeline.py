@@ -364,6 +364,10 @@ class Pipeline:
         if stamp_ns is None:
             self._reject('no_stamp', f'{where}: no header and no receive time')
             return None
+        if stamp_ns <= 0:
+            # use_sim_time before the first /clock message: the clock reads zero.
+            self._reject('zero_stamp', f'{where}: receive time {stamp_ns} (no clock yet?)')
+            return None
         return int(stamp_ns)
 
     def on_measurement(self, topic: str, msg, stamp_ns: Optional[int] = None) -> List[Estimate]:

@@ -281,3 +281,57 @@ def test_shipped_configs_start_both_nodes(ros_domain):
     finally:
         codes = [p.stop() for p, _ in procs]
     assert all(c == 0 for c in codes), codes
+
+
+def test_sim_time_from_clock_and_a_jump_back_resets(ros_domain, tmp_path):
+    """use_sim_time: an unstamped sensor (std_msgs/Float64) is stamped with the /clock time;
+    a simulator restarting at the same start time (a looping bag) resets the estimator."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    sim = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.0],
+           'simulator.rate': 100.0, 'simulator.steps': 60, 'simulator.start_time': 1000.0,
+           'simulator.publish_clock': True, 'simulator.measurement.topic': '/st/y',
+           'simulator.measurement.type': 'std_msgs/msg/Float64',
+           'simulator.measurement.fields': ['data'], 'simulator.measurement.qos': 'reliable',
+           'simulator.wait_for_subscribers': 1}
+    est = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.0],
+           'filter.mode': 'kf', 'measurements.names': ['sensor'],
+           'measurements.sensor.topic': '/st/y',
+           'measurements.sensor.type': 'std_msgs/msg/Float64',
+           'measurements.sensor.fields': ['data'], 'measurements.sensor.qos': 'reliable',
+           'measurements.sensor.depth': 1000, 'use_sim_time': True,
+           'diagnostics.period': 0.2, 'time.jump_threshold': 0.1}
+    path = tmp_path / 'simtime.yaml'
+    path.write_text(_dump({'gauss_markov_simulator': {'ros__parameters': sim},
+                           'rs_estimator': {'ros__parameters': est}}))
+    node_proc = NodeProcess('estimator_node', ros_domain, ['--params-file', str(path)])
+    procs = [node_proc]
+    rclpy.init()
+    node = rclpy.create_node('simtime_probe')
+    try:
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        states, diags = [], []
+        sub = node.create_subscription(JointState, '/rs_estimator/state', states.append, qos)
+        node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diags.append(
+            _diag_values(m, '/rs_estimator')), 10)
+        wait_matched(node, sub, 1, 30.0, procs)
+        for run in range(2):
+            sim_proc = NodeProcess('simulator_node', ros_domain, ['--params-file', str(path)])
+            procs.append(sim_proc)
+            spin_until(node, lambda: len(states) >= 55 * (run + 1), 30.0,
+                       what=f'estimates of run {run}')
+            assert sim_proc.wait(20.0) == 0, sim_proc.output()
+        stamps = [_stamp(m) for m in states]
+        # Receive times on the simulated clock: 1000 s + k / 100, never the wall clock.
+        assert all(10 ** 12 <= s <= 10 ** 12 + 10 ** 9 for s in stamps), stamps[:5]
+        spin_until(node, lambda: diags and diags[-1] and diags[-1].get('resets') == '1',
+                   10.0, what='the time-jump reset in /diagnostics')
+        assert diags[-1]['last_reset_reason'].startswith('time_jump: /st/y stamp went back')
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        codes = [p.stop() for p in procs]
+    assert codes[0] == 0, node_proc.output()

@@ -295,3 +295,11 @@ def test_adaptive_estimates_equal_the_estimator_on_the_filter_states(data):
 @pytest.mark.parametrize('dof', [1, 2, 5, 100, 5000])
 def test_chi2_quantile_matches_scipy(p, dof):
     assert chi2_ppf(p, dof) == pytest.approx(stats.chi2.ppf(p, dof), rel=1e-10)
+
+
+def test_unstamped_sensor_before_the_clock_runs_is_rejected():
+    _, pipe = make(**{'measurements.pos.type': 'std_msgs/msg/Float64',
+                      'measurements.pos.fields': ['data'], 'filter.mode': 'kf'})
+    assert pipe.on_measurement('/pos', NS(data=1.0), 0) == []     # sim time, no /clock yet
+    assert pipe.rejected == {'zero_stamp': 1}
+    assert pipe.on_measurement('/pos', NS(data=1.0), 7)[0].stamp_ns == 7
