@@ -264,6 +264,8 @@ def main(argv=None) -> int:
         slope = np.polyfit(t, m, 1)[0] * 60
         print(f'RSS over the run: min {m.min():.1f} MB, max {m.max():.1f} MB, '
               f'fitted slope {slope:+.3f} MB/min')
+        marks = np.linspace(0, len(t) - 1, 6).round().astype(int)
+        print('RSS at ' + ', '.join(f'{t[i]:.0f} s: {m[i]:.2f} MB' for i in marks))
     return 0 if r['lost'] == 0 else 1
 
 
