@@ -335,3 +335,67 @@ def test_sim_time_from_clock_and_a_jump_back_resets(ros_domain, tmp_path):
         rclpy.try_shutdown()
         codes = [p.stop() for p in procs]
     assert codes[0] == 0, node_proc.output()
+
+
+def test_lifecycle_mode_configures_and_activates(ros_domain, tmp_path):
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import Vector3Stamped
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    config = _config(tmp_path)
+    proc = NodeProcess('estimator_node', ros_domain, ['--params-file', config],
+                       args=['--lifecycle'])
+    rclpy.init()
+    node = rclpy.create_node('lifecycle_probe')
+    try:
+        qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        change = node.create_client(ChangeState, '/rs_estimator/change_state')
+        get = node.create_client(GetState, '/rs_estimator/get_state')
+        assert change.wait_for_service(timeout_sec=30.0), proc.output()
+
+        def transition(tid):
+            fut = change.call_async(ChangeState.Request(transition=Transition(id=tid)))
+            spin_until(node, fut.done, 15.0, what=f'transition {tid}')
+            return fut.result().success
+
+        def state():
+            fut = get.call_async(GetState.Request())
+            spin_until(node, fut.done, 15.0, what='get_state')
+            return fut.result().current_state.label
+
+        assert state() == 'unconfigured'
+        assert transition(Transition.TRANSITION_CONFIGURE) and state() == 'inactive'
+        states = []
+        sub = node.create_subscription(JointState, '/rs_estimator/state', states.append, qos)
+        pub = node.create_publisher(Vector3Stamped, '/test/pos', qos)
+        wait_matched(node, sub, 1, 30.0, [proc])
+        wait_matched(node, pub, 1, 30.0, [proc])
+
+        def publish(stamp_ns):
+            m = Vector3Stamped()
+            m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamp_ns, 10 ** 9)
+            m.vector.x = 1.0
+            pub.publish(m)
+
+        diags = []
+        node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diags.append(
+            _diag_values(m, '/rs_estimator')), 10)
+        publish(10 ** 9)                    # inactive: dropped, and counted
+        spin_until(node, lambda: diags and diags[-1] and diags[-1]['dropped_inactive'] == '1',
+                   15.0, what='the inactive drop in /diagnostics')
+        assert diags[-1]['active'] == 'false'
+        assert transition(Transition.TRANSITION_ACTIVATE) and state() == 'active'
+        publish(2 * 10 ** 9)
+        spin_until(node, lambda: len(states) >= 1, 10.0, what='an estimate once active')
+        assert [_stamp(m) for m in states] == [2 * 10 ** 9]
+        assert transition(Transition.TRANSITION_DEACTIVATE) and state() == 'inactive'
+        assert transition(Transition.TRANSITION_CLEANUP) and state() == 'unconfigured'
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        code = proc.stop()
+    assert code == 0, proc.output()

@@ -18,6 +18,7 @@ from typing import Optional, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -31,20 +32,36 @@ NODE_NAME = 'rs_estimator'
 WARN_PERIOD_S = 5.0
 
 
-class EstimatorNode(Node):
-    """The estimator node; ``pipeline`` is the shared estimation path."""
+class _EstimatorMixin:
+    """Parameters, pipeline and ROS entities; shared by the plain and the lifecycle node."""
 
-    def __init__(self, node_name: str = NODE_NAME, **kwargs):
-        super().__init__(node_name, **kwargs)
+    _active = True
+    pipeline = None
+    _dropped_inactive = 0       # messages that arrived while a lifecycle node was inactive
+
+    def _declare_all(self):
         names_spec = next(s for s in ESTIMATOR_PARAMS if s.name == 'measurements.names')
         names = declare(self, [names_spec])['measurements.names']
         specs = [s for s in estimator_specs(names) if s.name != 'measurements.names']
-        values = declare(self, specs)
-        values['measurements.names'] = names
+        declare(self, specs)
+        self._names = names
         self._specs = {s.name: s for s in estimator_specs(names)}
-        self.config = load_config(values)
-        self.pipeline = Pipeline(self.config)
-        cfg = self.config
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+    def _current_values(self):
+        values = {}
+        for name, spec in self._specs.items():
+            # get_parameter_or: an empty-array parameter declared by type only reads as unset.
+            value = self.get_parameter_or(name, None).value
+            if spec.kind.endswith('_array'):
+                value = [] if value is None else list(value)
+            values[name] = value
+        return values
+
+    def _build(self):
+        """Config -> pipeline, publishers, subscriptions, service, timer."""
+        self.config = cfg = load_config(self._current_values())
+        self.pipeline = Pipeline(cfg)
         out_qos = qos_profile(cfg.output.qos)
         self._state_pub = self.create_publisher(JointState, '~/state', out_qos)
         self._pred_pub = self.create_publisher(JointState, '~/prediction', out_qos) \
@@ -68,24 +85,35 @@ class EstimatorNode(Node):
         if cfg.control.enabled:
             cls = message_class(cfg.control.type)
             topic = cfg.control.topic
-            self._subs.append(self.create_subscription(
-                cls, topic, lambda msg: self.pipeline.on_control(
-                    topic, msg, self.get_clock().now().nanoseconds),
-                qos_profile(cfg.control.qos)))
+
+            def on_control(msg):
+                if self._active:
+                    self.pipeline.on_control(topic, msg, self.get_clock().now().nanoseconds)
+            self._subs.append(self.create_subscription(cls, topic, on_control,
+                                                       qos_profile(cfg.control.qos)))
         self._reset_srv = self.create_service(Trigger, '~/reset', self._on_reset)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
         self._diag_timer = self.create_timer(cfg.output.diagnostics_period_ns / 1e9,
                                              self._publish_diagnostics)
         self._adapting = self.pipeline.estimator is not None
         self._model_dirty = True
         self._rejected_seen = 0
-        self._resets_seen = 0
         self._event_seen = ''
         self.get_logger().info(
             f'{cfg.filter.mode} filter, N={cfg.model.n_states}, P={cfg.model.n_outputs}, '
             f'θ={cfg.filter.theta:g}; sensors: '
             + ', '.join(f'{m.name} on {m.topic} ({m.type} {list(m.fields)})'
                         for m in cfg.measurements))
+
+    def _teardown(self):
+        for sub in self._subs:
+            self.destroy_subscription(sub)
+        for pub in (self._state_pub, self._pred_pub, self._model_pub, self._diag_pub):
+            if pub is not None:
+                self.destroy_publisher(pub)
+        self.destroy_service(self._reset_srv)
+        self.destroy_timer(self._diag_timer)
+        self._subs = []
+        self.pipeline = None
 
     # -- input ----------------------------------------------------------------------------
     def _measurement_callback(self, topic: str, needs_clock: bool):
@@ -95,11 +123,17 @@ class EstimatorNode(Node):
 
         if needs_clock:
             def callback(msg):
+                if not self._active:
+                    self._dropped_inactive += 1
+                    return
                 for est in on_measurement(topic, msg, clock.now().nanoseconds):
                     publish(est)
                 self._after_input()
         else:
             def callback(msg):
+                if not self._active:
+                    self._dropped_inactive += 1
+                    return
                 for est in on_measurement(topic, msg, None):
                     publish(est)
                 self._after_input()
@@ -137,6 +171,8 @@ class EstimatorNode(Node):
         now = self.get_clock().now().nanoseconds
         d = self.pipeline.diagnostics(now_ns=now)
         level, message = d.pop('level'), d.pop('message')
+        d['active'] = self._active
+        d['dropped_inactive'] = self._dropped_inactive
         msg = fill_diagnostics(DiagnosticArray(), DiagnosticStatus, KeyValue, now,
                                f'{self.get_name()}: estimator', self.get_fully_qualified_name(),
                                level, message, {k: v for k, v in d.items() if v is not None})
@@ -163,8 +199,8 @@ class EstimatorNode(Node):
                 return SetParametersResult(
                     successful=False, reason=f'parameter {p.name} cannot change at run time')
             changes[p.name] = parameter_value(p)
-        if not changes:
-            return SetParametersResult(successful=True)
+        if not changes or self.pipeline is None:
+            return SetParametersResult(successful=True)   # validated at configure
         try:
             self.pipeline.apply(changes)
         except ConfigError as exc:
@@ -176,8 +212,62 @@ class EstimatorNode(Node):
         return SetParametersResult(successful=True)
 
 
+class EstimatorNode(_EstimatorMixin, Node):
+    """The estimator node; ``pipeline`` is the shared estimation path."""
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._declare_all()
+        self._build()
+
+
+class LifecycleEstimatorNode(_EstimatorMixin, LifecycleNode):
+    """The estimator as a managed node (``estimator_node --lifecycle``): parameters are
+    declared at start; configure builds the pipeline (a bad config fails the transition with
+    the reason), activate starts filtering, deactivate drops input (state kept), cleanup
+    destroys the pipeline. /diagnostics runs from configure on and reports ``active``."""
+
+    _active = False
+
+    def __init__(self, node_name: str = NODE_NAME, **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._declare_all()
+
+    def on_configure(self, state):
+        try:
+            self._build()
+        except ConfigError as exc:
+            self.get_logger().error(f'configure failed: {exc}')
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state):
+        self._active = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_deactivate(self, state):
+        self._active = False
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_cleanup(self, state):
+        self._active = False
+        self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state):
+        self._active = False
+        if self.pipeline is not None:
+            self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    return run(EstimatorNode, argv, 'estimator_node', __doc__.splitlines()[0])
+    args = list(sys.argv if argv is None else argv)
+    lifecycle = '--lifecycle' in args
+    if lifecycle:
+        args.remove('--lifecycle')
+    return run(LifecycleEstimatorNode if lifecycle else EstimatorNode, args, 'estimator_node',
+               __doc__.splitlines()[0] + ' (--lifecycle: a managed node)')
 
 
 if __name__ == '__main__':
