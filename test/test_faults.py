@@ -298,6 +298,51 @@ def test_parameter_change_during_a_burst_is_atomic(tmp_path, ros_domain, rclpy_c
             p.stop()
 
 
+# -- a sensor going bad: the divergence watch on /diagnostics -----------------------------
+
+@pytest.mark.ros
+def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclpy_context):
+    """The sensor's noise grows 10x: the estimator with consistency.action = none reports
+    WARN on /diagnostics with the reason; one with fallback_kf switches RS -> KF and says so;
+    both keep every message."""
+    from diagnostic_msgs.msg import DiagnosticStatus
+    watch = {**ESTIMATOR, 'consistency.window': 50}
+    path = write_config(tmp_path, rs_estimator=watch,
+                        rs_est_fb={**watch, 'consistency.action': 'fallback_kf'})
+    procs = [NodeProcess('estimator_node', ros_domain, ['--params-file', path]),
+             NodeProcess('estimator_node', ros_domain,
+                         ['-r', '__node:=rs_est_fb', '--params-file', path])]
+    probe = Probe()
+    probe.publisher()
+    diags = {}
+
+    def on_diag(msg):
+        for st in msg.status:
+            diags[st.hardware_id] = dict({kv.key: kv.value for kv in st.values},
+                                         _level=st.level, _message=st.message)
+    from diagnostic_msgs.msg import DiagnosticArray
+    probe.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    try:
+        wait_matched(probe.node, probe.pub, 3, 30.0, procs)      # two estimators + our own
+        Y = 10.0 * np.random.default_rng(3).normal(size=120)
+        for k, y in enumerate(Y):
+            probe.publish(90 * SEC + k * 5_000_000, y)
+        probe.spin_until(lambda: all(int(diags.get(n, {}).get('received', -1)) == 120
+                                     for n in ('/rs_estimator', '/rs_est_fb')), 20.0,
+                         'both estimators counting 120')
+        warn = diags['/rs_estimator']
+        assert warn['_level'] == DiagnosticStatus.WARN, warn
+        assert warn['consistency'] == 'high' and 'NIS above its bound' in warn['_message']
+        assert warn['mode'] == 'rs'
+        fb = diags['/rs_est_fb']
+        assert fb['mode'] == 'kf' and fb['last_event'].startswith('fallback_kf'), fb
+        assert int(fb['consistency_actions']) >= 1 and int(fb['steps']) == 120
+    finally:
+        probe.node.destroy_node()
+        for p in procs:
+            p.stop()
+
+
 # -- a bag cut at an arbitrary byte ---------------------------------------------------------
 
 def run_cli(*args, timeout=120):
