@@ -152,8 +152,8 @@ def main(argv=None) -> int:
     if args.role == 'source':
         return run_source(args.rate, args.count, 2)
 
-    env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain), ROS_AUTOMATIC_DISCOVERY_RANGE=
-               'LOCALHOST', PYTHONUNBUFFERED='1')
+    env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
     env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
     os.environ.update(env)
     import rclpy
