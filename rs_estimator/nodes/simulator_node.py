@@ -16,6 +16,7 @@ import sys
 import time
 from typing import Optional, Sequence
 
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
@@ -59,12 +60,22 @@ class SimulatorNode(Node):
         self._wall0 = None
         self.exit_code = 0
         self._done_at = None
+        self.add_on_set_parameters_callback(self._on_set_parameters)
         period = min(0.01, 1.0 / self._wall_rate)
         self._timer = self.create_timer(period, self._tick)
         self.get_logger().info(
             f'plant N={cfg.model.n_states}, P={cfg.model.n_outputs}, seed={cfg.seed}, '
             f'{cfg.rate:g} Hz x{cfg.rate_factor:g}; y on {mc.topic} ({mc.type} '
             f'{list(mc.fields)}), x on {cfg.ground_truth_topic}')
+
+    @staticmethod
+    def _on_set_parameters(params):
+        # The plant is fixed for a run (a reproducible sequence from its seed).
+        names = [p.name for p in params if p.name != 'use_sim_time']
+        if names:
+            return SetParametersResult(successful=False, reason=f'the simulator parameters '
+                                       f'are fixed for a run: {", ".join(names)}')
+        return SetParametersResult(successful=True)
 
     def _start(self) -> bool:
         cfg = self.config
