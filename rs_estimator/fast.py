@@ -43,7 +43,8 @@ from typing import Optional
 import numpy as np
 
 from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
-                                  RiskSensitiveFilter, posterior, risk_sensitive_cov)
+                                  RiskSensitiveFilter, posterior, predictor_admissible,
+                                  risk_sensitive_cov)
 from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix
 
 DEFAULT_RTOL = 1e-14
@@ -445,6 +446,11 @@ class FastStepper:
         self._ss = (Sigma, s.P_prop, s.P_pred, S)
         # At θ = 0 the reference's predictor is A x̂_k itself (bit-equal to the KF's).
         self._rs = self._is_rs and self._ref.theta != 0.0
+        # Where the predictor's condition fails the reference restarts it from A x̂_k each
+        # step, which is the θ = 0 path here.
+        self._pred_ok = not self._rs or predictor_admissible(
+            s.P_prop, m.A, m.BBt, self._ref.theta, np.linalg.cholesky(self._ref.Q))
+        self._rs = self._rs and self._pred_ok
         if self._rs:
             # Banavar-Speyer predictor (Remark 3): z_k = A(z_k-1 + Gu + M(y - C(z_k-1 + Gu))).
             Mg = s.P_prop @ m.C.T @ np.linalg.inv(m.DDt)
@@ -516,7 +522,8 @@ class FastStepper:
                 x_pred = x_pred + m.G @ self._cur[ns + 1 + P:]
             y = self._cur[ns + 1:ns + 1 + P].copy()
         return FilterState(k=k, x=x, P=Sigma, P_prop=P_prop, z=z, x_pred=x_pred,
-                           P_pred=P_pred, innovation=y - m.C @ x_pred, S=S)
+                           P_pred=P_pred, innovation=y - m.C @ x_pred, S=S,
+                           prediction_ok=self._pred_ok)
 
     def _sync(self) -> KalmanFilter:
         if self._fast:

@@ -99,6 +99,16 @@ def risk_sensitive_cov(Sigma: np.ndarray, theta, Q_chol: np.ndarray, k: int = 0)
     return _sym(Sigma + th * (_T(X) @ X))
 
 
+def predictor_admissible(P_prop, A, BBt, theta: float, Q_chol) -> bool:
+    """Whether R_k+1^-1 - θQ >= 0, with R_k+1 = A P̃_k A' + BB': the predictive estimate
+    x̂_k+1|k has a finite cost only inside this set (a stronger condition than Theorem 1's),
+    and its recursion diverges outside it. The boundary itself (e.g. Simon's θ = 0.5 example,
+    a dead-beat predictor) is kept, to round-off."""
+    R_next = _sym(A @ P_prop @ A.T + BBt)
+    M = _sym(np.eye(Q_chol.shape[-1]) - theta * (Q_chol.T @ R_next @ Q_chol))
+    return bool(np.min(np.linalg.eigvalsh(M)) >= -1e-9)
+
+
 def existence_margin(Sigma: np.ndarray, theta, Q: np.ndarray):
     """Smallest eigenvalue of Σ^-1 - θQ (Theorem 1 needs it > 0); an array over batches."""
     th = np.asarray(theta, dtype=float)[..., None, None]
@@ -169,6 +179,7 @@ class FilterState:
     P_pred: np.ndarray
     innovation: Optional[np.ndarray] = None
     S: Optional[np.ndarray] = None
+    prediction_ok: bool = True
 
 
 @dataclass(frozen=True)
@@ -270,9 +281,10 @@ class KalmanFilter:
         """The covariance (2.15) carries forward; the KF propagates Σ itself."""
         return Sigma
 
-    def _predictor(self, x: np.ndarray, xp: np.ndarray, y, P_prop: np.ndarray) -> np.ndarray:
-        """z_k, the next prediction before G u_k; for the KF simply A x̂_k."""
-        return self._model.A @ x
+    def _predictor(self, x: np.ndarray, xp: np.ndarray, y, P_prop: np.ndarray):
+        """(z_k, ok): the next prediction before G u_k, and whether its cost is finite; for
+        the KF simply A x̂_k."""
+        return self._model.A @ x, True
 
     def step(self, y=None, u=None) -> np.ndarray:
         """Incorporate y_k (None: predict only) after applying u_k-1; return x̂_k.
@@ -304,15 +316,22 @@ class KalmanFilter:
             nu = y - m.C @ x_pred
             x = x_pred + K @ nu
         P_prop = self._propagation_cov(Sigma, k)
-        z = self._predictor(x, xp, y, P_prop)
+        z, prediction_ok = self._predictor(x, xp, y, P_prop)
         self._state = FilterState(k=k, x=x, P=Sigma, P_prop=P_prop, z=z,
-                                  x_pred=x_pred, P_pred=P_pred, innovation=nu, S=S)
+                                  x_pred=x_pred, P_pred=P_pred, innovation=nu, S=S,
+                                  prediction_ok=prediction_ok)
         return x
 
     def prediction(self, u=None) -> np.ndarray:
         """One-step prediction x̂_k+1|k given u_k (KF: A x̂_k + G u_k)."""
         Gu = self._model.input_term(u)
         return self._state.z if Gu is None else self._state.z + Gu
+
+    @property
+    def prediction_ok(self) -> bool:
+        """False when the predictive estimate's cost is infinite at this step (RS only; it then
+        restarts from A x̂_k): R_k+1^-1 - θQ is not positive definite."""
+        return self._state.prediction_ok
 
     def prediction_cov(self) -> np.ndarray:
         """Covariance carried into the next step: A P̃_k A' + BB' (RS: R_k+1 of (2.15))."""
@@ -414,10 +433,14 @@ class RiskSensitiveFilter(KalmanFilter):
         # At θ = 0 it is A x̂_k exactly; the KF's expression keeps the two filters bit-equal.
         m = self._model
         if self._theta == 0.0:
-            return m.A @ x
+            return m.A @ x, True
+        if not predictor_admissible(P_prop, m.A, m.BBt, self._theta, self._Q_chol):
+            # R_k+1^-1 - θQ is not > 0: the predictor's cost is infinite and its recursion
+            # unstable (it diverges within ~100 steps), so it restarts from A x̂_k, flagged.
+            return m.A @ x, False
         if y is None:
-            return m.A @ xp
-        return m.A @ (xp + P_prop @ m.C.T @ np.linalg.solve(m.DDt, y - m.C @ xp))
+            return m.A @ xp, True
+        return m.A @ (xp + P_prop @ m.C.T @ np.linalg.solve(m.DDt, y - m.C @ xp)), True
 
     def existence_margin(self) -> float:
         """Smallest eigenvalue of R_k^-1 + C'D^-1C - θQ at the latest step (> 0 required)."""
