@@ -289,6 +289,7 @@ class Pipeline:
         self._nis_window = deque(maxlen=self._window)
         self._nis_sum = 0.0
         self._nis_count = 0
+        self._high_run = 0           # consecutive windowed tests above the upper bound
         self._consistency = 'filling'
         self._last_nis: Optional[float] = None
         self._last_estimate: Optional[Estimate] = None
@@ -566,15 +567,43 @@ class Pipeline:
         if self.config.adaptation.feedback and est.ready:
             try:
                 model = est.model_with_estimates(self._model)
-                self._check_model_admissible(model)
-            except (ModelError, ConfigError) as exc:
+            except ModelError as exc:
                 self._counters['feedback_rejected'] += 1
                 self.last_event = f'feedback_rejected: {exc}'
                 return
+            self._keep_theta_admissible(model)
             for f in self._filters.values():
                 f.set_model(model)
             self._model = model
             self._invalidate()
+
+    def _keep_theta_admissible(self, model: LinearGaussianModel):
+        """Before an adapted model goes into the filters: if θ would violate Theorem 1 at the
+        next step under it, clamp θ below that step's bound and say so (issue 7, item 3).
+
+        One step's check, O(N³): the next a-priori R_k+1 = Â P̃_k Â' + BB' under the new model
+        and its Σ_k+1 give the bound 1/λ_max(L'Σ_k+1 L) (Q = LL') directly, no bisection.
+        """
+        rs = self._rs
+        if rs.theta <= 0.0 or rs.k < 0 or 'rs' not in self._stepped_modes():
+            return
+        s = rs.state
+        R_next = 0.5 * (model.A @ s.P_prop @ model.A.T + model.BBt)
+        R_next = R_next + R_next.T
+        _, Sigma_next, _ = posterior(R_next, model.C, model.DDt)
+        bound = max_theta_for(Sigma_next, np.linalg.cholesky(self._Q))
+        if rs.theta < 0.95 * bound:
+            return
+        old_theta, new_theta = rs.theta, 0.9 * bound
+        try:
+            rs.set_risk(new_theta)
+        except ExistenceError:
+            rs.set_risk(0.0)
+            new_theta = 0.0
+        self._counters['theta_clamped'] += 1
+        self.last_event = (f'theta_clamped: under the adapted model the largest admissible θ '
+                           f'at step {s.k + 1} is {bound:.6g}; θ {old_theta:.6g} clamped to '
+                           f'{new_theta:.6g}')
 
     def _estimate(self, stamp_ns, y, u, nis, gated) -> Estimate:
         filt = self._filters[self._mode]
@@ -618,6 +647,7 @@ class Pipeline:
             self._nis_sum = math.fsum(win)     # an exact re-sum bounds the running drift
         total = self._nis_sum
         self._consistency = 'high' if total > hi else ('low' if total < lo else 'ok')
+        self._high_run = self._high_run + 1 if self._consistency == 'high' else 0
         if self._consistency != 'high' or self._action == 'none':
             return
         self._counters['consistency_actions'] += 1
@@ -811,15 +841,19 @@ class Pipeline:
             d['C_hat'] = est.C_hat.ravel().tolist()
         level, messages = 'OK', []
         if self._consistency == 'high':
-            level = 'WARN'
-            messages.append('NIS above its bound: filter overconfident or diverging')
-        if self._counters['theta_clamped']:
+            # Failed for twice the window in a row: every sample of a whole window has been
+            # in failing tests twice over, so it is no burst of outliers but the filter.
+            persistent = self._high_run >= 2 * self._window
+            level = 'ERROR' if persistent else 'WARN'
+            messages.append('NIS above its bound' + (f' for {self._high_run} consecutive steps'
+                            if persistent else '') + ': filter overconfident or diverging')
+        if self._counters['theta_clamped'] and level == 'OK':
             level = 'WARN'
             messages.append('theta was clamped to keep Theorem 1')
         if self.rejected_total:
             messages.append(f'{self.rejected_total} messages rejected')
         if self._adaptation_error:
-            level = 'WARN'
+            level = 'WARN' if level == 'OK' else level
             messages.append(f'adaptation: {self._adaptation_error}')
         if filt.k < 0:
             messages.append('waiting for measurements')
