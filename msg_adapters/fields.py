@@ -93,6 +93,19 @@ def parse_spec(text: str, type_name: str, topic: str = '?') -> FieldSpec:
                      size=None if stop is None else stop - start)
 
 
+_NUMERIC_KINDS = frozenset('fiu')
+
+
+def _numeric(values) -> np.ndarray:
+    """Values as a 1-D float64 array, or TypeError: no string is parsed as a number ('1e3'),
+    no bool, object (an int beyond float64) or nested sequence (a list in a scalar field)
+    passes -- rclpy messages cannot hold them, but fakes and dynamic types can."""
+    arr = np.asarray(values)
+    if arr.dtype.kind not in _NUMERIC_KINDS or arr.ndim != 1:
+        raise TypeError(f'not a flat numeric sequence: {values!r:.80}')
+    return arr if arr.dtype == np.float64 else arr.astype(np.float64)
+
+
 @dataclass(frozen=True)
 class MessageReader:
     """``read(msg) -> (stamp_ns or None, y)`` for one topic, compiled once.
@@ -126,18 +139,18 @@ def compile_reader(type_name: str, fields: Sequence[str], topic: str = '?') -> M
 
             def read(msg):
                 t = get(msg)
-                return t[0] * 1_000_000_000 + t[1], np.array(t[2:], dtype=float)
+                return t[0] * 1_000_000_000 + t[1], _numeric(t[2:])
         else:
             if len(paths) == 1:
                 get1 = operator.attrgetter(paths[0])
 
                 def read(msg):
-                    return None, np.array((get1(msg),), dtype=float)
+                    return None, _numeric((get1(msg),))
             else:
                 get = operator.attrgetter(*paths)
 
                 def read(msg):
-                    return None, np.array(get(msg), dtype=float)
+                    return None, _numeric(get(msg))
     else:
         parts = []
         for s in specs:
@@ -157,9 +170,8 @@ def compile_reader(type_name: str, fields: Sequence[str], topic: str = '?') -> M
                 stamp = sec * 1_000_000_000 + nsec
             if single:
                 g, sl = parts[0]
-                return stamp, np.asarray(g(msg)[sl], dtype=float).reshape(-1)
-            chunks = [np.asarray(g(msg) if sl is None else g(msg)[sl], dtype=float).reshape(-1)
-                      for g, sl in parts]
+                return stamp, _numeric(g(msg)[sl])
+            chunks = [_numeric((g(msg),) if sl is None else g(msg)[sl]) for g, sl in parts]
             return stamp, np.concatenate(chunks)
     return MessageReader(topic=topic, type_name=type_name, specs=specs, size=size,
                          stamped=stamped, read=read)

@@ -745,6 +745,14 @@ def load_simulator_config(path_or_mapping,
             segments = [(0, damaged)]
         else:
             segments.append((k_damage, damaged))
+    if values['simulator.steps'] == 0:
+        # An unstable plant run without end overflows to inf; a bounded run is an experiment.
+        for k, m in segments:
+            if m.spectral_radius > 1.0:
+                raise ConfigError(
+                    f'parameter model.A (from step {k}) has spectral radius '
+                    f'{m.spectral_radius:.6g} > 1 and simulator.steps = 0 (unlimited): x_k '
+                    f'would overflow; set simulator.steps to bound the run')
     x0 = np.asarray(values['simulator.x0'], dtype=float).reshape(-1)
     if x0.size == 0:
         x0 = np.zeros(n)

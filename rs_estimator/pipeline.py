@@ -61,6 +61,9 @@ in the Riccati products would overflow."""
 
 MODES = ('kf', 'rs')
 
+# What reading a message or its stamp can raise on fakes and dynamically typed messages.
+_MALFORMED = (AttributeError, TypeError, ValueError, IndexError, OverflowError)
+
 
 # -- chi-square quantiles without scipy (runtime dependencies stay numpy + pyyaml) ------------
 
@@ -268,7 +271,10 @@ class Pipeline:
         alpha = 1.0 - config.consistency.probability
         self._nis_bounds = (chi2_ppf(alpha / 2.0, dof), chi2_ppf(1.0 - alpha / 2.0, dof))
         self._action = config.consistency.action
-        self._counters = {'received': 0, 'steps': 0, 'control_received': 0, 'control_stale': 0,
+        # Every measurement is received, then used or rejected with a reason: received = used
+        # + rejected (less control_*); control_received = control_used + rejected control_*.
+        self._counters = {'received': 0, 'used': 0, 'steps': 0, 'control_received': 0,
+                          'control_used': 0, 'control_stale': 0,
                           'resets': 0, 'theta_clamped': 0, 'feedback_rejected': 0,
                           'consistency_actions': 0}
         self.rejected: Dict[str, int] = {}
@@ -381,10 +387,10 @@ class Pipeline:
         sensor.received += 1
         try:
             header_stamp, values = sensor.read(msg)
-        except (AttributeError, TypeError, ValueError, IndexError) as exc:
+            stamp = self._stamp(topic, header_stamp, sensor.stamped, stamp_ns)
+        except _MALFORMED as exc:
             self._reject('malformed', f'{topic}: {type(exc).__name__}: {exc}')
             return []
-        stamp = self._stamp(topic, header_stamp, sensor.stamped, stamp_ns)
         if stamp is None:
             return []
         if self._check_values(topic, values, sensor.stop - sensor.start) is not None:
@@ -401,11 +407,13 @@ class Pipeline:
         self._y[sensor.start:sensor.stop] = values
         self._have[topic] = True
         if topic != self._primary:
+            self._counters['used'] += 1       # held for the next step of the primary
             return []
         for other in self._others:
             if not self._have[other.topic]:
                 self._reject('incomplete_step', f'{topic}: no value yet from {other.name!r}')
                 return []
+        self._counters['used'] += 1
         return [self._step(stamp)]
 
     def on_control(self, topic: str, msg, stamp_ns: Optional[int] = None):
@@ -416,11 +424,10 @@ class Pipeline:
             return
         try:
             header_stamp, u = self._control_read(msg)
-        except (AttributeError, TypeError, ValueError, IndexError) as exc:
+            stamp = self._stamp(topic, header_stamp, header_stamp is not None, stamp_ns)
+        except _MALFORMED as exc:
             self._reject('control_malformed', f'{topic}: {type(exc).__name__}: {exc}')
             return
-        stamped = header_stamp is not None
-        stamp = self._stamp(topic, header_stamp, stamped, stamp_ns)
         if stamp is None:
             return
         if self._check_values(topic, u, self._control_size) is not None:
@@ -432,6 +439,7 @@ class Pipeline:
                 return
         self._control_last_stamp = stamp
         self._control = (stamp, u)
+        self._counters['control_used'] += 1
 
     def _input_at(self, stamp_ns: int, count: bool = True) -> Optional[np.ndarray]:
         """The latest input, or zero (counted) if older than control.timeout."""
@@ -474,6 +482,7 @@ class Pipeline:
                 self._filters[m].state = state
                 self._filter_step(m, None, u)
             self._reject('gated', f'NIS {nis:.6g} > χ²_{self._p} quantile {self._gate:.6g}')
+            self._counters['used'] -= 1        # counted as rejected instead
             gated = True
         self._counters['steps'] += 1
         self._last_step_ns = stamp_ns

@@ -127,7 +127,12 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
     Exit codes: 0 clean shutdown, 2 invalid configuration (the message names the parameter).
     """
     args = list(sys.argv if argv is None else argv)
-    ros_args_free = rclpy.utilities.remove_ros_args(args)
+    try:
+        ros_args_free = rclpy.utilities.remove_ros_args(args)
+    except Exception as exc:  # RCLInvalidROSArgsError: e.g. a params file rcl cannot parse
+        print(f'{prog}: invalid arguments: {" ".join(str(exc).split())}', file=sys.stderr,
+              flush=True)
+        return 2
     parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument('--executor', choices=('events', 'single'), default='events',
                         help='rclpy executor (events: rclpy.experimental.EventsExecutor)')
