@@ -173,8 +173,8 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
             latest['A'] = decode_indexed(msg).get('A')
 
         node.create_subscription(JointState, sim_cfg.ground_truth_topic, on_truth, qos)
-        for name in (RS_NAME, KF_NAME):
-            node.create_subscription(JointState, f'/{name}/state', on_state(name), qos)
+        state_subs = [node.create_subscription(JointState, f'/{name}/state', on_state(name),
+                                               qos) for name in (RS_NAME, KF_NAME)]
         node.create_subscription(JointState, f'/{RS_NAME}/model', on_model, qos)
 
         def spawn(name, exe, ros_args):
@@ -183,6 +183,16 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
 
         spawn(RS_NAME, 'estimator_node', ['--params-file', graph])
         spawn(KF_NAME, 'estimator_node', ['-r', f'__node:={KF_NAME}', '--params-file', graph])
+        # The simulator waits for the estimators' subscriptions; start it once their outputs
+        # have matched ours too, so no estimate is published before we listen.
+        deadline = time.monotonic() + 60.0
+        while not all(sub.get_publisher_count() >= 1 for sub in state_subs):
+            for c in children:
+                if c.proc.poll() is not None:
+                    raise RuntimeError(f'{c.name} exited with {c.proc.returncode}:\n{c.tail()}')
+            if time.monotonic() > deadline:
+                raise RuntimeError('the estimators did not come up within 60 s')
+            rclpy.spin_once(node, timeout_sec=0.05)
         spawn(SIM_NAME, 'simulator_node', ['--params-file', graph])
         print(f'{"t [s]":>6} {"k":>6}  ' + '  '.join(f'{s:>10}' for s in names)
               + f'  {"RMS err KF":>22}  {"RMS err RS":>22}  {"W^m KF":>9} {"W^m RS":>9}  Â',
