@@ -226,6 +226,7 @@ class KalmanFilter:
         if P0 is not None:
             self._P0 = as_matrix(self._prior_name, P0, rows=self._x0.shape[0],
                                  cols=self._x0.shape[0])
+        self._memo = None
         self._state = FilterState(k=-1, x=self._x0.copy(), P=self._P0.copy(),
                                   P_prop=self._P0.copy(), z=self._x0.copy(),
                                   x_pred=self._x0.copy(), P_pred=self._P0.copy())
@@ -241,6 +242,7 @@ class KalmanFilter:
                 f'new model has N={model.n_states}, P={model.n_outputs}; the filter has '
                 f'N={self._model.n_states}, P={self._model.n_outputs}')
         self._model = model
+        self._memo = None
 
     @property
     def state(self) -> FilterState:
@@ -281,10 +283,9 @@ class KalmanFilter:
         """The covariance (2.15) carries forward; the KF propagates Σ itself."""
         return Sigma
 
-    def _predictor(self, x: np.ndarray, xp: np.ndarray, y, P_prop: np.ndarray):
-        """(z_k, ok): the next prediction before G u_k, and whether its cost is finite; for
-        the KF simply A x̂_k."""
-        return self._model.A @ x, True
+    def _predictor(self, x: np.ndarray, xp: np.ndarray, y, M, ok: bool) -> np.ndarray:
+        """z_k, the next prediction before G u_k; for the KF simply A x̂_k."""
+        return self._model.A @ x
 
     def step(self, y=None, u=None) -> np.ndarray:
         """Incorporate y_k (None: predict only) after applying u_k-1; return x̂_k.
@@ -296,31 +297,63 @@ class KalmanFilter:
         k = s.k + 1
         Gu = m.input_term(u)
         if k == 0:
-            x_pred, P_pred, xp = s.x_pred, s.P_pred, s.z
+            x_pred, xp = s.x_pred, s.z
         else:
             x_pred = m.A @ s.x
-            P_pred = _sym(m.A @ s.P_prop @ m.A.T + m.BBt)
             xp = s.z
             if Gu is not None:
                 x_pred = x_pred + Gu
                 xp = xp + Gu
         if y is None:
-            x, Sigma, nu, S = x_pred, P_pred, None, None
+            P_pred, Sigma, P_prop, extra = self._covariances(s, k, measured=False)
+            x, nu, S = x_pred, None, None
         else:
             y = np.asarray(y, dtype=float).reshape(-1)
             if y.shape[0] != m.n_outputs:
                 raise ValueError(f'y has length {y.shape[0]}, the model has P={m.n_outputs}')
             if not np.all(np.isfinite(y)):
                 raise ValueError(f'y has non-finite entries: {y.tolist()}')
-            K, Sigma, S = posterior(P_pred, m.C, m.DDt)
+            P_pred, Sigma, P_prop, (K, S, M, prediction_ok) = self._covariances(s, k)
             nu = y - m.C @ x_pred
             x = x_pred + K @ nu
-        P_prop = self._propagation_cov(Sigma, k)
-        z, prediction_ok = self._predictor(x, xp, y, P_prop)
+        if y is None:
+            M, prediction_ok = extra[2], extra[3]
+        z = self._predictor(x, xp, y, M, prediction_ok)
         self._state = FilterState(k=k, x=x, P=Sigma, P_prop=P_prop, z=z,
                                   x_pred=x_pred, P_pred=P_pred, innovation=nu, S=S,
                                   prediction_ok=prediction_ok)
         return x
+
+    def _covariances(self, s: FilterState, k: int, measured: bool = True):
+        """(P_pred, Σ, P̃, (K, S, M, prediction_ok)) of step k: the data-independent half.
+
+        The Riccati recursion does not depend on y, so once (2.15) reaches its fixed point the
+        transition repeats bit for bit; the last one is memoised (keyed on the incoming P̃ by
+        value, cleared when the model, θ or Q change) and reused, which makes the steady-state
+        step cheap while its results stay identical to a recomputation.
+        """
+        m = self._model
+        memo = self._memo
+        if memo is not None and k > 0 and memo[0] == measured and (
+                memo[1] is s.P_prop or np.array_equal(memo[1], s.P_prop)):
+            return memo[2]
+        P_pred = s.P_pred if k == 0 else _sym(m.A @ s.P_prop @ m.A.T + m.BBt)
+        if measured:
+            K, Sigma, S = posterior(P_pred, m.C, m.DDt)
+        else:
+            K, Sigma, S = None, P_pred, None
+        P_prop = self._propagation_cov(Sigma, k)
+        M, prediction_ok = self._predictor_gain(P_prop)
+        if np.array_equal(P_prop, s.P_prop):
+            P_prop = s.P_prop        # the fixed point: the next step's key matches by identity
+        result = (P_pred, Sigma, P_prop, (K, S, M, prediction_ok))
+        if k > 0:
+            self._memo = (measured, s.P_prop, result)
+        return result
+
+    def _predictor_gain(self, P_prop: np.ndarray):
+        """(M, ok) of the predictor recursion; the KF's prediction is A x̂_k (no gain)."""
+        return None, True
 
     def prediction(self, u=None) -> np.ndarray:
         """One-step prediction x̂_k+1|k given u_k (KF: A x̂_k + G u_k)."""
@@ -336,6 +369,9 @@ class KalmanFilter:
     def prediction_cov(self) -> np.ndarray:
         """Covariance carried into the next step: A P̃_k A' + BB' (RS: R_k+1 of (2.15))."""
         m = self._model
+        memo = self._memo
+        if memo is not None and memo[1] is self._state.P_prop:
+            return memo[2][0]            # the same expression, already evaluated
         return _sym(m.A @ self._state.P_prop @ m.A.T + m.BBt)
 
     # -- batch -----------------------------------------------------------------------------
@@ -424,31 +460,50 @@ class RiskSensitiveFilter(KalmanFilter):
             P_prop = risk_sensitive_cov(s.P, theta, Q_chol, s.k)
             self._state = FilterState(**{**s.__dict__, 'P_prop': P_prop})
         self._theta, self._Q, self._Q_chol = theta, Q, Q_chol
+        self._memo = None
 
     def _propagation_cov(self, Sigma, k):
         return risk_sensitive_cov(Sigma, self._theta, self._Q_chol, k)
 
-    def _predictor(self, x, xp, y, P_prop):
-        # Banavar & Speyer's predictor: θ in the gain (Σ^-1 - θQ)^-1 C'D^-1, its own recursion.
-        # At θ = 0 it is A x̂_k exactly; the KF's expression keeps the two filters bit-equal.
-        m = self._model
+    def _predictor_gain(self, P_prop):
         if self._theta == 0.0:
-            return m.A @ x, True
+            return None, True
+        m = self._model
         if not predictor_admissible(P_prop, m.A, m.BBt, self._theta, self._Q_chol):
-            # R_k+1^-1 - θQ is not > 0: the predictor's cost is infinite and its recursion
-            # unstable (it diverges within ~100 steps), so it restarts from A x̂_k, flagged.
-            return m.A @ x, False
+            return None, False
+        # Banavar & Speyer's gain (Σ^-1 - θQ)^-1 C'D^-1: θ in the gain, unlike (2.14).
+        return P_prop @ m.C.T @ np.linalg.inv(m.DDt), True
+
+    def _predictor(self, x, xp, y, M, ok):
+        # At θ = 0 the predictor is A x̂_k exactly (bit-equal to the KF's). Where R_k+1^-1 - θQ
+        # is not >= 0 its cost is infinite and its recursion unstable (it diverged within ~100
+        # steps), so it restarts from A x̂_k, flagged in prediction_ok.
+        m = self._model
+        if M is None:
+            return m.A @ x
         if y is None:
-            return m.A @ xp, True
-        return m.A @ (xp + P_prop @ m.C.T @ np.linalg.solve(m.DDt, y - m.C @ xp)), True
+            return m.A @ xp
+        return m.A @ (xp + M @ (y - m.C @ xp))
+
+    def _margins(self):
+        # Σ_k is the same object on every steady-state step, so eigen-solves are done once.
+        Sigma = self._state.P
+        cached = self.__dict__.get('_margin_memo')
+        if cached is None or cached[0] is not Sigma or cached[1] != self._theta \
+                or cached[2] is not self._Q:
+            cached = (Sigma, self._theta, self._Q,
+                      existence_margin(Sigma, self._theta, self._Q),
+                      max_theta_for(Sigma, self._Q_chol))
+            self._margin_memo = cached
+        return cached[3], cached[4]
 
     def existence_margin(self) -> float:
         """Smallest eigenvalue of R_k^-1 + C'D^-1C - θQ at the latest step (> 0 required)."""
-        return existence_margin(self._state.P, self._theta, self._Q)
+        return self._margins()[0]
 
     def max_theta_now(self) -> float:
         """The largest θ the current Σ_k admits (the bound for this step only)."""
-        return max_theta_for(self._state.P, self._Q_chol)
+        return self._margins()[1]
 
     def prediction_margin(self) -> float:
         """Smallest eigenvalue of R_k+1^-1 - θQ: the predictive estimate's cost is finite only

@@ -184,30 +184,6 @@ class _Sensor:
     received: int = 0
 
 
-class _Steady:
-    """The frozen Riccati of one filter: (2.15) has reached a fixed point R_k+1 = R_k.
-
-    Entered only when R_k repeats *bit for bit*, so every quantity the reference step would
-    compute from R_k (K, Σ, S, the propagated covariance) is this one, and the fast step below
-    repeats the reference step's own state arithmetic: the estimates are identical, not close.
-    """
-
-    __slots__ = ('K', 'Sigma', 'S', 'S_inv', 'P_prop', 'P_pred', 'M', 'margin', 'max_theta')
-
-    def __init__(self, filt: KalmanFilter, state: FilterState):
-        m = filt.model
-        self.K, self.Sigma, self.S = posterior(state.P_pred, m.C, m.DDt)
-        self.P_prop = state.P_prop
-        self.P_pred = state.P_pred
-        self.S_inv = np.linalg.inv(self.S)
-        # The Banavar-Speyer gain (Σ^-1 - θQ)^-1 C'D^-1 of the predictor (Remark 3).
-        self.M = state.P_prop @ m.C.T @ np.linalg.inv(m.DDt)
-        self.margin = self.max_theta = None
-        if isinstance(filt, RiskSensitiveFilter):
-            self.margin = filt.existence_margin()
-            self.max_theta = filt.max_theta_now()
-
-
 def _matrix_like(name: str, value, n: int, m: int) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
     if arr.size != n * m:
@@ -234,8 +210,6 @@ class Pipeline:
         self._rs = RiskSensitiveFilter(config.model, theta=fc.theta, Q=fc.Q, x0=fc.x0,
                                        R0=fc.P0)
         self._filters = {'kf': self._kf, 'rs': self._rs}
-        self._steady: Dict[str, Optional[_Steady]] = {'kf': None, 'rs': None}
-        self._last_R: Dict[str, Optional[np.ndarray]] = {'kf': None, 'rs': None}
         self._mode = fc.mode
         self._Q = fc.Q
         self._sensors: Dict[str, _Sensor] = {}
@@ -469,15 +443,9 @@ class Pipeline:
         gated = False
         for m in self._stepped_modes():
             self._filter_step(m, y, u)
-        st = self._steady[self._mode]
-        if st is not None:
-            nu = filt.state.innovation
-            nis = float(nu @ st.S_inv @ nu)
-        else:
-            nis = filt.nis
+        nis = filt.nis
         if self._gate is not None and nis is not None and nis > self._gate:
             # Undo the update of every stepped filter and predict only: the time still advanced.
-            self._invalidate()
             for m, state in before.items():
                 self._filters[m].state = state
                 self._filter_step(m, None, u)
@@ -493,50 +461,10 @@ class Pipeline:
             self._watch(nis)
         return est
 
-    def _invalidate(self):
-        """Leave the steady-state path: the Riccati is no longer at its fixed point."""
-        self._steady = {'kf': None, 'rs': None}
-        self._last_R = {'kf': None, 'rs': None}
-
-    def _fast_step(self, filt: KalmanFilter, st: _Steady, y: np.ndarray, u):
-        """The reference step (filters.KalmanFilter.step) with R_k at its fixed point: the
-        same arithmetic for x̂_k (bit for bit), without recomputing K, Σ and (2.15); the RS
-        predictor uses the precomputed gain (equal to round-off, ~1e-16 relative)."""
-        m = filt.model
-        s = filt.state
-        x_pred = m.A @ s.x
-        xp = s.z
-        if u is not None and m.G is not None:
-            Gu = m.input_term(u)
-            x_pred = x_pred + Gu
-            xp = xp + Gu
-        nu = y - m.C @ x_pred
-        x = x_pred + st.K @ nu
-        if filt is self._rs:
-            z = m.A @ (xp + st.M @ (y - m.C @ xp))
-        else:
-            z = m.A @ x
-        filt.state = FilterState(k=s.k + 1, x=x, P=st.Sigma, P_prop=st.P_prop, z=z,
-                                 x_pred=x_pred, P_pred=st.P_pred, innovation=nu, S=st.S)
-
     def _filter_step(self, mode: str, y, u):
         filt = self._filters[mode]
-        st = self._steady[mode]
-        if st is not None:
-            if y is not None:
-                self._fast_step(filt, st, y, u)
-                return
-            self._invalidate()
         try:
             filt.step(y, u)
-            if y is None:
-                self._last_R[mode] = None
-                return
-            R = filt.state.P_pred
-            last = self._last_R[mode]
-            if last is not None and filt.state.k >= 1 and np.array_equal(R, last):
-                self._steady[mode] = _Steady(filt, filt.state)
-            self._last_R[mode] = R
             return
         except ExistenceError as exc:
             if mode != 'rs':
@@ -544,7 +472,6 @@ class Pipeline:
             error = exc
         # Theorem 1 failed on this step (the model changed under θ): clamp θ below the step's
         # bound, say so, and redo the step; the atomic step left the state unchanged.
-        self._invalidate()
         for _ in range(3):
             bound = error.max_theta if error.max_theta is not None else 0.0
             new_theta = 0.9 * bound if np.isfinite(bound) else 0.0
@@ -584,7 +511,6 @@ class Pipeline:
             for f in self._filters.values():
                 f.set_model(model)
             self._model = model
-            self._invalidate()
 
     def _keep_theta_admissible(self, model: LinearGaussianModel):
         """Before an adapted model goes into the filters: if θ would violate Theorem 1 at the
@@ -619,14 +545,10 @@ class Pipeline:
         s = filt.state
         u_next = self._input_at(stamp_ns, count=False)
         margin = max_theta = None
-        st = self._steady[self._mode]
-        if st is not None:
-            margin, max_theta, P_next = st.margin, st.max_theta, st.P_pred
-        else:
-            P_next = filt.prediction_cov()
-            if self._mode == 'rs':
-                margin = filt.existence_margin()
-                max_theta = filt.max_theta_now()
+        P_next = filt.prediction_cov()
+        if self._mode == 'rs':
+            margin = filt.existence_margin()
+            max_theta = filt.max_theta_now()
         if self._estimator is not None:
             A_hat, C_hat = self._estimator.A_hat, self._estimator.C_hat
         else:
@@ -672,7 +594,6 @@ class Pipeline:
     # -- run-time changes ---------------------------------------------------------------------
     def reset(self, reason: str = 'requested'):
         """Filters back to their prior, estimator to Â_0/Ĉ_0, step assembly cleared."""
-        self._invalidate()
         for f in self._filters.values():
             f.set_model(self._model0)
             f.reset()
@@ -686,7 +607,6 @@ class Pipeline:
 
     def _transfer(self, src: KalmanFilter, dst: KalmanFilter):
         """Carry x̂_k, Σ_k, k from one filter to the other; recompute what (2.15) carries."""
-        self._invalidate()
         s = src.state
         if s.k < 0:
             dst.reset()
@@ -785,7 +705,6 @@ class Pipeline:
                     f'{(model.n_states, model.n_outputs, model.n_inputs)}')
         self._check_model_admissible(model, theta, Q)
         # Everything validated: apply.
-        self._invalidate()
         if model is not self._model:
             for f in self._filters.values():
                 f.set_model(model)
