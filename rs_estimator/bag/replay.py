@@ -189,6 +189,26 @@ def _tv_then_steady(F_tv, V, x_init, F_steady):
     return out
 
 
+def _restarted_predictor(X, Y, Gu, A, F, G_y, ok, idx, n_tv, x0):
+    """The Banavar-Speyer predictor where some steps fail R_k+1^-1 - θQ >= 0: there the
+    reference step restarts it from A x̂_k (filters.RiskSensitiveFilter._predictor)."""
+    T = X.shape[0]
+    Z = np.empty_like(X)
+    z = x0
+    for k in range(T):
+        i = idx[k]
+        if k >= n_tv and not ok[i]:
+            Z[k:] = X[k:] @ A.T          # the steady state restarts every step
+            break
+        if not ok[i]:
+            z = A @ X[k]
+        else:
+            xp = z if k == 0 else z + Gu[k]
+            z = F[i] @ xp + G_y[i] @ Y[k]
+        Z[k] = z
+    return Z
+
+
 def batch_filter_run(config, Y: np.ndarray, U_step: Optional[np.ndarray] = None):
     """(x, P, x_pred, P_pred, nis) of the pipeline's filter over Y (T, P), as arrays.
 
@@ -196,6 +216,7 @@ def batch_filter_run(config, Y: np.ndarray, U_step: Optional[np.ndarray] = None)
     G) and used by the prediction x̂_k+1|k that step publishes.
     """
     from rs_estimator.fast import filter_time_major, gain_sequence
+    from rs_estimator.filters import predictor_admissible
     fc = config.filter
     m = config.model
     rs = fc.mode == 'rs'
@@ -229,8 +250,13 @@ def batch_filter_run(config, Y: np.ndarray, U_step: Optional[np.ndarray] = None)
         if use_u:
             # step k >= 1 predicts from z_k-1 + G u: z_k = F_k (z_k-1 + G u) + A M_k y_k
             V[1:] += np.einsum('kij,kj->ki', F[idx[1:]], Gu[1:])
-        # step 0 starts from z = x0 without a prediction: z_0 = A (x0 + M_0 (y_0 - C x0))
-        Z = _tv_then_steady(F[:n_tv], V, fc.x0, F[-1])
+        ok = np.array([predictor_admissible(Pp, A, m.BBt, theta, np.linalg.cholesky(fc.Q))
+                       for Pp in seq.P_prop])
+        if ok.all():
+            # step 0 starts from z = x0 without a prediction: z_0 = A (x0 + M_0 (y_0 - C x0))
+            Z = _tv_then_steady(F[:n_tv], V, fc.x0, F[-1])
+        else:
+            Z = _restarted_predictor(X, Y, Gu, A, F, G_y, ok, idx, n_tv, fc.x0)
         x_pred = Z + Gu
     else:
         x_pred = X @ A.T + Gu
