@@ -21,7 +21,7 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/rs-experiment example1
+	$(VENV)/bin/rs-demo
 
 test: $(STAMP)
 	$(PY) -m flake8 rs_estimator msg_adapters test bench setup.py

@@ -197,9 +197,6 @@ def test_unstable_A_is_a_valid_estimator_model():
     assert np.all(np.isfinite(p.filter.P)) and np.max(np.abs(p.filter.P)) < 1e3
 
 
-@pytest.mark.xfail(strict=True, reason='load_simulator_config accepts a plant with spectral '
-                   'radius > 1 and simulator.steps = 0 (unlimited): x_k overflows to inf after '
-                   'a few thousand samples and the simulator publishes non-finite measurements')
 def test_simulator_rejects_an_unbounded_unstable_plant():
     with pytest.raises(ConfigError, match=r'model\.A.*spectral radius'):
         load_simulator_config({'model.A': [1.5], 'model.B': [1.0], 'model.C': [1.0],
@@ -278,10 +275,6 @@ def test_node_exits_non_zero_on_malformed_yaml(tmp_path, ros_domain):
 
 
 @pytest.mark.ros
-@pytest.mark.xfail(strict=True, reason='a params file rcl cannot parse raises '
-                   'RCLInvalidROSArgsError out of rclpy.utilities.remove_ros_args in '
-                   'rs_estimator.nodes.common.run: a Python traceback and exit 1 instead of '
-                   'one line and exit 2')
 def test_node_malformed_yaml_is_one_clear_line(tmp_path, ros_domain):
     path = write(tmp_path, 'rs_estimator:\n  ros__parameters:\n    filter.mode: [rs\n')
     proc = start_node(path, ros_domain)

@@ -221,9 +221,6 @@ def test_action_is_a_run_time_parameter():
     assert p.diagnostics()['resets'] >= 1
 
 
-@pytest.mark.xfail(strict=True, reason="Pipeline.diagnostics() never reports ERROR: a filter "
-                   "whose windowed NIS stays above its bound for a whole window (W consecutive "
-                   "tests) is still only WARN")
 def test_persistent_inconsistency_is_error():
     p = Pipeline(config(consistency__window=20))
     run(p, inconsistent_data(80))
@@ -286,9 +283,6 @@ def test_theta_clamped_when_the_model_changes_under_it():
     assert np.all(np.isfinite(est.x))
 
 
-@pytest.mark.xfail(strict=True, reason='a refused feedback model (θ inadmissible on the adapted '
-                   'model) is only counted (feedback_rejected): Pipeline.diagnostics() stays OK '
-                   'and θ is not clamped, so the filter silently stays on the old model')
 def test_theta_near_the_bound_on_the_adapted_model_is_clamped_and_warned(adapted_run):
     p, _, theta, b_true = adapted_run
     d = p.diagnostics()
@@ -296,10 +290,6 @@ def test_theta_near_the_bound_on_the_adapted_model_is_clamped_and_warned(adapted
     assert d['theta'] < theta and d['theta_clamped'] >= 1
 
 
-@pytest.mark.xfail(strict=True, reason='the Banavar-Speyer predictor recursion (RiskSensitive'
-                   'Filter._predictor) is unstable when θ is admissible for Theorem 1 but '
-                   'prediction_margin() < 0: Estimate.x_pred (~/prediction) overflows to inf/NaN '
-                   'within ~100 steps while x and P stay finite')
 @pytest.mark.filterwarnings('ignore::RuntimeWarning')
 def test_prediction_stays_finite_for_every_admissible_theta():
     model = LinearGaussianModel(A=0.9, B=1.0, C=1.0, D=0.5)
@@ -310,10 +300,6 @@ def test_prediction_stays_finite_for_every_admissible_theta():
     assert all(np.all(np.isfinite(e.x_pred)) for e in ests)
 
 
-@pytest.mark.xfail(strict=True, reason='with adaptation.feedback every step re-checks the fed-back'
-                   ' model through config.check_risk, which runs the full existence_bound '
-                   'bisection (about 0.25 s per step on this machine, 25x a 100 Hz budget) even '
-                   'when θ is far inside the bound')
 def test_feedback_check_does_not_bisect_every_step(monkeypatch):
     """Counts the bisections (the real one is replaced by a counter, so this is quick)."""
     import rs_estimator.config as config_module

@@ -160,10 +160,6 @@ def test_large_but_admissible_measurement_keeps_filter_finite():
     assert_accounting(p)
 
 
-@pytest.mark.xfail(strict=True, reason='an int too large for a float64 (a fake or dynamically '
-                   'typed message) raises OverflowError out of MessageReader.read; '
-                   'Pipeline.on_measurement catches only AttributeError/TypeError/ValueError/'
-                   'IndexError')
 def test_integer_overflow_in_a_field_is_counted():
     p = Pipeline(config())
     feed(p, good_stream(3))
@@ -171,9 +167,6 @@ def test_integer_overflow_in_a_field_is_counted():
     assert p.rejected == {'malformed': 1}
 
 
-@pytest.mark.xfail(strict=True, reason='a non-finite header stamp (NaN/inf seconds, possible on '
-                   'fakes and dynamically typed messages) raises ValueError/OverflowError from '
-                   'int() in Pipeline._stamp, which is outside the try block')
 @pytest.mark.parametrize('sec', [float('nan'), float('inf')])
 def test_non_finite_header_stamp_is_counted(sec):
     p = Pipeline(config())
@@ -351,10 +344,6 @@ def test_text_or_object_in_a_scalar_field_is_malformed():
     assert p.rejected == {'malformed': 2} and p.filter.k == -1
 
 
-@pytest.mark.xfail(strict=True, reason='a list in a scalar field gives a (1, 2) array that '
-                   'passes the length check (shape[0] == 1); Pipeline.on_measurement then '
-                   'raises ValueError at self._y[...] = values, after it already moved the '
-                   "sensor's last stamp")
 def test_list_in_a_scalar_field_is_rejected():
     p, ref = Pipeline(config()), Pipeline(config())
     assert p.on_measurement('/y', v3(T0, [1.0, 2.0])) == []
@@ -364,9 +353,6 @@ def test_list_in_a_scalar_field_is_rejected():
     assert_same_state(p, ref)
 
 
-@pytest.mark.xfail(strict=True, reason="MessageReader.read converts with np.array(..., "
-                   "dtype=float), which parses a numeric string ('1e3' -> 1000.0): a "
-                   "dynamically typed message with a string in a numeric field is used")
 def test_numeric_string_in_a_field_is_not_parsed():
     p = Pipeline(config())
     assert p.on_measurement('/y', v3(T0, '1e3')) == []
@@ -392,9 +378,6 @@ def test_multi_sensor_incomplete_step_is_counted():
     np.testing.assert_array_equal(p.last_estimate.y, [1.5, 2.0])
 
 
-@pytest.mark.xfail(strict=True, reason="no 'used' counter: Pipeline.diagnostics() cannot close "
-                   "used + rejected == received when a secondary sensor's accepted messages "
-                   "(held for the next primary step) are neither steps nor rejections")
 def test_accounting_identity_is_reported_with_several_sensors():
     cfg = config(model__A=[0.9, 0.0, 0.0, 0.8], model__B=[1.0, 0.0, 0.0, 1.0],
                  model__C=[1.0, 0.0, 0.0, 1.0], model__D=[0.5, 0.0, 0.0, 0.5],
@@ -419,7 +402,7 @@ garbage_value = st.one_of(
     st.text(alphabet='abcxyz_ ', max_size=4), st.booleans(), st.just(object()))
 # With sequences in scalar fields too (see test_list_in_a_scalar_field_is_rejected).
 garbage_value_full = st.one_of(garbage_value, st.lists(finite, max_size=3))
-# Stamps as ints (a string or float sec is a separate hazard, see the xfails above).
+# Stamps as ints (a string or float sec is a separate hazard, see the tests above).
 stamp_sec = st.one_of(st.integers(min_value=-5, max_value=400), st.just(100), st.just(0))
 
 
@@ -472,9 +455,6 @@ def test_fuzz_fake_messages(messages):
                                'stale_stamp', 'wrong_length'}
 
 
-@pytest.mark.xfail(strict=True, reason='the full garbage set includes sequences in scalar '
-                   'fields, which escape Pipeline.on_measurement as ValueError (see '
-                   'test_list_in_a_scalar_field_is_rejected)')
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(fake_message(garbage_value_full), min_size=1, max_size=40))
 def test_fuzz_fake_messages_with_sequences(messages):
