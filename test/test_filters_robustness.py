@@ -60,30 +60,43 @@ def test_plain_form_fails_where_joseph_form_holds():
     assert np.linalg.cond(Sigma) > 1e6
 
 
+def soak_cases():
+    """(labels, θ per case, stacked model matrices): KF and RS at 98 % of the existence bound
+    on both ill-conditioned models."""
+    ma, mb = ill_conditioned_measurement_model(), nearly_unobservable_model()
+    bounds = [existence_bound(m, R0=np.eye(3)) for m in (ma, mb)]
+    labels = ['KF ill-cond. measurement', 'KF nearly unobservable',
+              f'RS θ=0.98·{bounds[0]:.4g} ill-cond.', f'RS θ=0.98·{bounds[1]:.4g} unobs.']
+    models = [ma, mb, ma, mb]
+    theta = np.array([0.0, 0.0, 0.98 * bounds[0], 0.98 * bounds[1]])
+    stacked = {name: np.stack([getattr(m, name) for m in models])
+               for name in ('A', 'BBt', 'C', 'DDt')}
+    return labels, theta, stacked
+
+
+def soak(steps: int, every: int):
+    """Run the Riccati half of the step (the part that can lose definiteness) stacked over the
+    soak cases; yield (k, Σ, R, P̃) every ``every`` steps and at the last one."""
+    _, theta, M = soak_cases()
+    At = np.swapaxes(M['A'], -1, -2)
+    R = np.broadcast_to(np.eye(3), (len(theta), 3, 3))
+    for k in range(steps):
+        _, Sigma, _ = posterior(R, M['C'], M['DDt'])
+        P_prop = risk_sensitive_cov(Sigma, theta, np.eye(3), k)
+        R = _sym(M['A'] @ P_prop @ At + M['BBt'])
+        if k % every == 0 or k == steps - 1:
+            yield k, Sigma, R, P_prop
+
+
 @pytest.mark.slow
 def test_carried_covariances_stay_spd_over_a_long_run():
     """KF and RS (θ at 98 % of the existence bound) on both ill-conditioned models, stacked."""
-    ma, mb = ill_conditioned_measurement_model(), nearly_unobservable_model()
-    bounds = [existence_bound(m, R0=np.eye(3)) for m in (ma, mb)]
-    models = [ma, mb, ma, mb]
-    theta = np.array([0.0, 0.0, 0.98 * bounds[0], 0.98 * bounds[1]])
-    A = np.stack([m.A for m in models])
-    At = np.swapaxes(A, -1, -2)
-    BBt = np.stack([m.BBt for m in models])
-    C = np.stack([m.C for m in models])
-    DDt = np.stack([m.DDt for m in models])
-    Q_chol = np.eye(3)
-    R = np.broadcast_to(np.eye(3), (4, 3, 3))
     worst_cond = np.zeros(4)
-    for k in range(200_000):
-        _, Sigma, _ = posterior(R, C, DDt)
-        P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
-        R = _sym(A @ P_prop @ At + BBt)
-        if k % 5000 == 0 or k == 199_999:
-            for name, M in (('Σ', Sigma), ('R', R), ('P̃', P_prop)):
-                assert is_spd(M), f'{name} not SPD at step {k}'
-            eig = np.linalg.eigvalsh(Sigma)
-            worst_cond = np.maximum(worst_cond, eig[:, -1] / eig[:, 0])
+    for k, Sigma, R, P_prop in soak(200_000, 5000):
+        for name, M in (('Σ', Sigma), ('R', R), ('P̃', P_prop)):
+            assert is_spd(M), f'{name} not SPD at step {k}'
+        eig = np.linalg.eigvalsh(Sigma)
+        worst_cond = np.maximum(worst_cond, eig[:, -1] / eig[:, 0])
     assert np.all(np.isfinite(R))
     assert worst_cond.max() > 1e6, 'the models must really be ill-conditioned'
 
