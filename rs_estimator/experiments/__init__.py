@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import sys
 from typing import Optional, Sequence
 
 COMMANDS = {
@@ -28,7 +27,3 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         module.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
     args = parser.parse_args(argv)
     return int(modules[args.command].run(args) or 0)
-
-
-if __name__ == '__main__':
-    sys.exit(main())

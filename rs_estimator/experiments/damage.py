@@ -210,10 +210,3 @@ def run(args) -> int:
         if args.plot:
             print(f'plot written to {args.plot}')
     return 0
-
-
-if __name__ == '__main__':
-    import argparse
-    p = argparse.ArgumentParser(prog='damage')
-    add_arguments(p)
-    sys.exit(run(p.parse_args()))
