@@ -89,7 +89,10 @@ def _solve_right(M: np.ndarray, Og: np.ndarray, max_condition: float):
     """M Og^-1 with a conditioning guard; returns (estimate or None, reason)."""
     if not np.all(np.isfinite(Og)):
         return None, 'Ô has non-finite entries'
-    cond = float(np.linalg.cond(Og))
+    # Ô is a sum of outer products (plus covariances): symmetric, so its 2-norm condition
+    # number is λ_max/λ_min, from eigvalsh at a fraction of the SVD's cost (every step).
+    lam = np.linalg.eigvalsh(Og)
+    cond = float(lam[-1] / lam[0]) if lam[0] > 0.0 else np.inf
     if not np.isfinite(cond) or cond > max_condition:
         return None, (f'Ô is singular or ill-conditioned (cond {cond:.3g} > max_condition '
                       f'{max_condition:.3g}); estimate not updated')
