@@ -27,7 +27,7 @@ def _modules(package, skip=()):
         if '__init__.py' not in filenames:
             continue
         for name in sorted(filenames):
-            if not name.endswith('.py'):
+            if not name.endswith('.py') or name == '__main__.py':   # runs a command on import
                 continue
             mod = [package] + parts + ([] if name == '__init__.py' else [name[:-3]])
             found.append('.'.join(mod))
