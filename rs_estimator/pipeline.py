@@ -50,10 +50,7 @@ from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
                                   RiskSensitiveFilter, max_theta_for, posterior)
 from rs_estimator.model import LinearGaussianModel, ModelError, check_symmetric
 
-try:  # the online adaptive estimator (3.3)-(3.6); optional so the filters run without it
-    from rs_estimator.estimation import AdaptiveEstimator
-except ImportError:  # pragma: no cover - only while the estimation module is absent
-    AdaptiveEstimator = None
+from rs_estimator.estimation import AdaptiveEstimator, filter_step_terms
 
 MAX_ABS = 1e12
 """Measurements larger in magnitude are rejected: no sensor reports them, and squaring them
@@ -230,12 +227,9 @@ class Pipeline:
         self._estimator = None
         self._adaptation_error = ''
         if ac.enabled:
-            if AdaptiveEstimator is None:
-                self._adaptation_error = 'rs_estimator.estimation is not available'
-            else:
-                self._estimator = AdaptiveEstimator(
-                    config.model, estimate=ac.estimate, statistics=ac.statistics,
-                    forgetting=ac.forgetting, warmup=ac.warmup)
+            self._estimator = AdaptiveEstimator(
+                config.model, estimate=ac.estimate, statistics=ac.statistics,
+                forgetting=ac.forgetting, warmup=ac.warmup)
         self._driver = ac.driver if self._estimator is not None else None
         self._p = config.model.n_outputs
         self._gate = chi2_ppf(config.gating.probability, self._p) \
@@ -495,8 +489,14 @@ class Pipeline:
         prev = before[self._driver]
         s = driver.state
         x_prev = prev.x if prev.k >= 0 else None
+        terms = {}
+        if x_prev is not None and est.statistics == 'covariance':
+            # The exact cross term of Ĵ needs this step's x̂_k|k-1 (with its input) and
+            # smoother gain under the A the driver used, which feedback may have changed.
+            x_pred, L = filter_step_terms(prev, s, driver.model.A)
+            terms = {'x_pred': x_pred, 'smoother_gain': L}
         try:
-            est.update(x_prev, s.x, y, P_prev=prev.P if prev.k >= 0 else None, P=s.P)
+            est.update(x_prev, s.x, y, P_prev=prev.P if prev.k >= 0 else None, P=s.P, **terms)
         except (ValueError, np.linalg.LinAlgError) as exc:
             self._adaptation_error = f'{type(exc).__name__}: {exc}'
             return

@@ -9,7 +9,7 @@ import pytest
 from scipy import stats
 
 from rs_estimator.config import ConfigError, load_config
-from rs_estimator.estimation import AdaptiveEstimator
+from rs_estimator.estimation import AdaptiveEstimator, filter_step_terms
 from rs_estimator.filters import FilterState, KalmanFilter, RiskSensitiveFilter, batch_filter
 from rs_estimator.pipeline import Pipeline, chi2_ppf
 from rs_estimator.plant import simulate
@@ -74,16 +74,14 @@ def test_equals_batch_filter_with_known_input(data, mode, theta):
     filt = RiskSensitiveFilter(model, theta=theta, Q=Q) if mode == 'rs' else KalmanFilter(model)
     run = filt.run(Y, U)
     np.testing.assert_array_equal(np.array([e.P for e in ests]), run.P)
-    # x̂ and Σ are bit-equal (the steady-state path repeats the reference arithmetic); NIS and
-    # the RS predictor use precomputed S^-1 and gain there, equal to round-off.
-    np.testing.assert_allclose(np.array([e.nis for e in ests]), run.nis, rtol=1e-13, atol=0)
+    # The pipeline runs the filter's own step, so NIS is the same computation too.
+    np.testing.assert_array_equal(np.array([e.nis for e in ests]), run.nis)
     # x̂_k+1|k with the input known at step k (u_k arrives after y_k: the latest is u_k-1)
     U_known = np.vstack([np.zeros((1, 1)), U[:-1]])
     filt.reset()
     for k in range(len(Y)):
         filt.step(Y[k], None if k == 0 else U[k - 1])
-        np.testing.assert_allclose(ests[k].x_pred, filt.prediction(U_known[k]), rtol=0,
-                                   atol=1e-13)
+        np.testing.assert_array_equal(ests[k].x_pred, filt.prediction(U_known[k]))
     assert pipe.diagnostics()['rejected_total'] == 0
 
 
@@ -303,3 +301,30 @@ def test_unstamped_sensor_before_the_clock_runs_is_rejected():
     assert pipe.on_measurement('/pos', NS(data=1.0), 0) == []     # sim time, no /clock yet
     assert pipe.rejected == {'zero_stamp': 1}
     assert pipe.on_measurement('/pos', NS(data=1.0), 7)[0].stamp_ns == 7
+
+
+def test_covariance_statistics_use_the_steps_own_prediction_and_smoother_gain(data):
+    """With a known input the cross term of Ĵ needs x̂_k|k-1 = A x̂_k-1 + G u_k-1: the
+    estimator's fallback (A x̂_k-1, no input) would be wrong, so the pipeline passes the
+    step's own terms (estimation.filter_step_terms)."""
+    model, Y, U = data
+    _, pipe = make(filter__mode='kf', adaptation__enabled=True, adaptation__driver='kf',
+                   adaptation__statistics='covariance', adaptation__warmup=5,
+                   adaptation__estimate='A', control__topic='/u', control__timeout=0.0)
+    ests = feed(pipe, Y[:100], U)
+    kf = KalmanFilter(model)
+    est = AdaptiveEstimator(model, estimate='A', statistics='covariance', warmup=5)
+    naive = AdaptiveEstimator(model, estimate='A', statistics='covariance', warmup=5)
+    for k in range(100):
+        prev = kf.state
+        kf.step(Y[k], None if k == 0 else U[k - 1])
+        s = kf.state
+        if k == 0:
+            est.update(None, s.x, Y[k], P=s.P)
+            naive.update(None, s.x, Y[k], P=s.P)
+        else:
+            x_pred, L = filter_step_terms(prev, s, model.A)
+            est.update(prev.x, s.x, Y[k], P_prev=prev.P, P=s.P, x_pred=x_pred, smoother_gain=L)
+            naive.update(prev.x, s.x, Y[k], P_prev=prev.P, P=s.P)
+        np.testing.assert_array_equal(ests[k].A_hat, est.A_hat)
+    assert not np.allclose(naive.A_hat, est.A_hat, rtol=0, atol=1e-9)
