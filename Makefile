@@ -16,6 +16,9 @@ venv: $(STAMP)
 
 $(STAMP): requirements.txt requirements-dev.txt setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	# A venv's bundled pip (23.x on CPython 3.11) installs editable via the deprecated
+	# setup.py develop, which rejects setup.cfg's ament [develop] section: pin a current one.
+	$(PY) -m pip install -q --disable-pip-version-check pip==26.3
 	$(PY) -m pip install -q --disable-pip-version-check -r requirements-dev.txt
 	$(PY) -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation -e .
 	touch $(STAMP)
