@@ -368,9 +368,13 @@ class Pipeline:
             if last - stamp > self._jump_ns:
                 self.reset(f'time_jump: {topic} stamp went back {(last - stamp) / 1e9:.6g} s '
                            f'(threshold {self._jump_ns / 1e9:.6g} s)')
-            else:
+            elif sensor.stamped and self._use_header:
                 self._reject('stale_stamp', f'{topic}: stamp {stamp} <= previous {last}')
                 return []
+            else:
+                # Stamped by its receive time: a new message that arrived before the clock
+                # moved on (under use_sim_time, before the next /clock message) is still new.
+                stamp = last + 1
         sensor.last_stamp_ns = stamp
         self._y[sensor.start:sensor.stop] = values
         self._have[topic] = True

@@ -328,3 +328,22 @@ def test_covariance_statistics_use_the_steps_own_prediction_and_smoother_gain(da
             naive.update(prev.x, s.x, Y[k], P_prev=prev.P, P=s.P)
         np.testing.assert_array_equal(ests[k].A_hat, est.A_hat)
     assert not np.allclose(naive.A_hat, est.A_hat, rtol=0, atol=1e-9)
+
+
+def test_unstamped_messages_within_one_clock_tick_are_both_used():
+    """A std_msgs/Float64 sensor is stamped by its receive time; under use_sim_time two
+    messages can arrive before the next /clock message. Both are new data: both are used
+    (stamped 1 ns apart), where a header-stamped duplicate is rejected as stale."""
+    _, pipe = make(measurements__pos__type='std_msgs/msg/Float64',
+                   measurements__pos__fields=['data'])
+    t = T0_NS
+    out = pipe.on_measurement('/pos', NS(data=0.5), t)
+    out += pipe.on_measurement('/pos', NS(data=0.7), t)
+    out += pipe.on_measurement('/pos', NS(data=0.9), t + DT_NS)
+    assert [e.stamp_ns for e in out] == [t, t + 1, t + DT_NS]
+    d = pipe.diagnostics()
+    assert d['used'] == 3 and d['rejected_total'] == 0
+    _, stamped = make()
+    stamped.on_measurement('/pos', vec_msg(t, 0.5))
+    assert stamped.on_measurement('/pos', vec_msg(t, 0.7)) == []
+    assert stamped.diagnostics()['rejected.stale_stamp'] == 1

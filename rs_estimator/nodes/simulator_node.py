@@ -82,6 +82,11 @@ class SimulatorNode(Node):
         if self._meas_pub.get_subscription_count() < cfg.wait_for_subscribers or \
                 self._truth_pub.get_subscription_count() < cfg.wait_for_truth_subscribers:
             return False
+        # A use_sim_time subscriber stamps by /clock: samples it gets before its /clock
+        # subscription matches have no time and are rejected, so wait for that match too.
+        if self._clock_pub is not None and \
+                self._clock_pub.get_subscription_count() < cfg.wait_for_subscribers:
+            return False
         self._t0_ns = cfg.start_time_ns or self.get_clock().now().nanoseconds
         self._wall0 = time.monotonic()
         return True
