@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
@@ -158,13 +159,23 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
             pass
         code = int(getattr(node, 'exit_code', 0))
     finally:
+        # A second SIGINT/SIGTERM (a supervisor stopping a node that is already finishing)
+        # must not interrupt the teardown or kill the interpreter on its way out: it would
+        # turn a clean exit into a traceback or a death by signal (-2).
+        _ignore_stop_signals()
         if node is not None:
             try:
                 node.destroy_node()
             except Exception:  # shutdown already tore the context down
                 pass
         rclpy.try_shutdown()
+        _ignore_stop_signals()      # try_shutdown restores the handlers rclpy replaced
     return code
+
+
+def _ignore_stop_signals():
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
 
 
 def string_list(values) -> List[str]:
