@@ -346,6 +346,9 @@ class KalmanFilter:
         M, prediction_ok = self._predictor_gain(P_prop)
         if np.array_equal(P_prop, s.P_prop):
             P_prop = s.P_prop        # the fixed point: the next step's key matches by identity
+        for arr in (P_pred, Sigma, P_prop, K, S, M):
+            if arr is not None:
+                arr.setflags(write=False)    # shared by later steps: never edited in place
         result = (P_pred, Sigma, P_prop, (K, S, M, prediction_ok))
         if k > 0:
             self._memo = (measured, s.P_prop, result)
