@@ -15,7 +15,6 @@ import argparse
 import math
 import os
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -25,6 +24,7 @@ import numpy as np
 import yaml
 
 from rs_estimator.config import ConfigError, load_config, load_simulator_config
+from rs_estimator.processes import ChildProcess
 
 SIM_NAME = 'gauss_markov_simulator'
 RS_NAME = 'rs_estimator'
@@ -65,31 +65,6 @@ def write_graph_config(config_path: str, out_dir: str) -> str:
     with open(path, 'w', encoding='utf-8') as f:
         yaml.dump(out, f, Dumper=_NoAliases)
     return path
-
-
-class Child:
-    def __init__(self, name: str, cmd: List[str], env: dict, log_dir: str):
-        self.name = name
-        self.log_path = os.path.join(log_dir, f'{name}.log')
-        self._log = open(self.log_path, 'w')
-        # Own session: a terminal Ctrl-C reaches only the demo, which stops children in order.
-        self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-
-    def stop(self, timeout: float = 10.0) -> Optional[int]:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5.0)
-        self._log.close()
-        return self.proc.returncode
-
-    def tail(self, lines: int = 20) -> str:
-        with open(self.log_path, encoding='utf-8', errors='replace') as f:
-            return ''.join(f.readlines()[-lines:])
 
 
 class _Stats:
@@ -137,7 +112,7 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
     os.environ.update({k: env[k] for k in ('ROS_DOMAIN_ID', 'ROS_AUTOMATIC_DISCOVERY_RANGE',
                                            'AMENT_PREFIX_PATH')})
     bindir = os.path.dirname(sys.executable)
-    children: List[Child] = []
+    children: List[ChildProcess] = []
 
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -178,8 +153,9 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
         node.create_subscription(JointState, f'/{RS_NAME}/model', on_model, qos)
 
         def spawn(name, exe, ros_args):
-            children.append(Child(name, [os.path.join(bindir, exe), '--ros-args', *ros_args],
-                                  env, tmp))
+            children.append(ChildProcess(
+                name, [os.path.join(bindir, exe), '--ros-args', *ros_args], env,
+                os.path.join(tmp, f'{name}.log')))
 
         spawn(RS_NAME, 'estimator_node', ['--params-file', graph])
         spawn(KF_NAME, 'estimator_node', ['-r', f'__node:={KF_NAME}', '--params-file', graph])

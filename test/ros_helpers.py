@@ -6,61 +6,30 @@ Every wait is bounded; nothing sleeps a fixed time to let discovery happen.
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
 import sys
 import time
 from typing import Callable, List, Optional, Sequence
 
 from conftest import ros_environment
 
+from rs_estimator.processes import ChildProcess
+
 BIN = os.path.dirname(sys.executable)
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG_DIR = os.path.join(REPO, 'config')
 
 
-class NodeProcess:
+class NodeProcess(ChildProcess):
     """A node started as its own process in a test's ROS domain; output kept in a file."""
 
     def __init__(self, executable: str, domain_id: int, ros_args: Sequence[str] = (),
                  args: Sequence[str] = (), log_dir: Optional[str] = None):
-        self.name = executable
         cmd = [os.path.join(BIN, executable), *args]
         if ros_args:
             cmd += ['--ros-args', *ros_args]
-        self.cmd = cmd
         log_dir = log_dir or os.environ.get('TMPDIR', '/tmp')
-        self.log_path = os.path.join(log_dir, f'{executable}-{os.getpid()}-{id(self)}.log')
-        self._log = open(self.log_path, 'w+')
-        self.proc = subprocess.Popen(cmd, env=ros_environment(domain_id), stdout=self._log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def output(self) -> str:
-        self._log.flush()
-        with open(self.log_path) as f:
-            return f.read()
-
-    def wait(self, timeout: float) -> Optional[int]:
-        try:
-            return self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            return None
-
-    def stop(self, sig=signal.SIGINT, timeout: float = 10.0) -> int:
-        """Signal this process (by PID) and wait; SIGKILL it if it does not exit in time."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5.0)
-        self._log.close()
-        return self.proc.returncode
+        super().__init__(executable, cmd, ros_environment(domain_id),
+                         os.path.join(log_dir, f'{executable}-{os.getpid()}-{id(self)}.log'))
 
 
 def spin_until(node, predicate: Callable[[], bool], timeout: float, executor=None,
