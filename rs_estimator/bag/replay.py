@@ -189,6 +189,21 @@ def _tv_then_steady(F_tv, V, x_init, F_steady):
     return out
 
 
+def _decode_topic(blk, names, spec, order, cfg0):
+    """(stamps, y, bag order) of ``spec.topic``'s messages in one block, () when the block
+    has none, or None when the array codec cannot decode them."""
+    ids = [c for c, t in names.items() if t == spec.topic]
+    idx = np.nonzero(np.isin(blk.channel, ids))[0]
+    if not idx.shape[0]:
+        return ()
+    try:
+        cols = cdr.decode_block(spec.type, blk, idx)
+    except (cdr.Unsupported, cdr.CdrError):
+        return None
+    return (_stamps_from(cols, blk.log_time[idx], cfg0, spec.type), _y_from(cols, spec),
+            order[idx])
+
+
 def _restarted_predictor(X, Y, Gu, A, F, G_y, ok, idx, n_tv, x0):
     """The Banavar-Speyer predictor where some steps fail R_k+1^-1 - θQ >= 0: there the
     reference step restarts it from A x̂_k (filters.RiskSensitiveFilter._predictor)."""
@@ -424,27 +439,15 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
                 checked = True
             # the bag order of every message, to find the input each step holds
             order = n_in - len(blk) + np.arange(len(blk))
-            ids = [c for c, t in names.items() if t == mc.topic]
-            idx = np.nonzero(np.isin(blk.channel, ids))[0]
-            if idx.shape[0]:
-                try:
-                    cols = cdr.decode_block(mc.type, blk, idx)
-                except (cdr.Unsupported, cdr.CdrError):
-                    return None
-                Ss.append(_stamps_from(cols, blk.log_time[idx], cfg0, mc.type))
-                Ys.append(_y_from(cols, mc))
-                Qs.append(order[idx])
+            topics = [(mc, (Ss, Ys, Qs))]
             if cc.enabled:
-                cids = [c for c, t in names.items() if t == cc.topic]
-                cidx = np.nonzero(np.isin(blk.channel, cids))[0]
-                if cidx.shape[0]:
-                    try:
-                        ccols = cdr.decode_block(cc.type, blk, cidx)
-                    except (cdr.Unsupported, cdr.CdrError):
-                        return None
-                    USs.append(_stamps_from(ccols, blk.log_time[cidx], cfg0, cc.type))
-                    Us.append(_y_from(ccols, cc))
-                    UQs.append(order[cidx])
+                topics.append((cc, (USs, Us, UQs)))
+            for spec, outs in topics:
+                part = _decode_topic(blk, names, spec, order, cfg0)
+                if part is None:
+                    return None  # a type the array codec cannot take: decode generically
+                for out, value in zip(outs, part):
+                    out.append(value)
             if has_truth:
                 _truth_from(names, types, blk, truth_topic, truth_parts)
             bar.update(n_in // 2)
