@@ -42,8 +42,9 @@ from typing import Optional
 
 import numpy as np
 
-from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
-                                  RiskSensitiveFilter, posterior, predictor_admissible,
+from rs_estimator.filters import (_sym, ExistenceError, existence_margin, FilterState,
+                                  KalmanFilter, max_theta_for, posterior,
+                                  predictor_admissible, RiskSensitiveFilter,
                                   risk_sensitive_cov)
 from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix
 
@@ -431,6 +432,7 @@ class FastStepper:
     # -- mode switching ----------------------------------------------------------------
     def _leave_fast(self):
         self._fast = False
+        self._cached = None
         self._scalar = False
         self.__dict__.pop('step_scalar', None)
         self._updates = 0       # measurement updates in a row under the current setup
@@ -451,12 +453,19 @@ class FastStepper:
         self._pred_ok = not self._rs or predictor_admissible(
             s.P_prop, m.A, m.BBt, self._ref.theta, np.linalg.cholesky(self._ref.Q))
         self._rs = self._rs and self._pred_ok
+        Fz = Kz = Hz = None
         if self._rs:
             # Banavar-Speyer predictor (Remark 3): z_k = A(z_k-1 + Gu + M(y - C(z_k-1 + Gu))).
             Mg = s.P_prop @ m.C.T @ np.linalg.inv(m.DDt)
             Fz, Kz = m.A @ (eye - Mg @ m.C), m.A @ Mg
             Hz = None if m.G is None else Fz @ m.G
         self._entry = s          # materialised as-is until the first fast step
+        self._cached = None
+        # What the reference derives from the fixed covariances, evaluated once as it does.
+        self._S_inv = np.linalg.inv(S)
+        self._s_scalar = float(S[0, 0]) if P == 1 else None
+        self._P_next = _sym(m.A @ s.P_prop @ m.A.T + m.BBt)
+        self._margin_values = None
         self._k0 = self._k = s.k
         self._n_in = m.n_inputs
         self._scalar = N == 1 and P == 1 and self._n_in <= 1
@@ -469,32 +478,54 @@ class FastStepper:
                 coef, float(s.x[0]), float(s.z[0]), self._n_in > 0)
             self.step_scalar = self._kernel
         else:
-            # One matrix on the stacked [x; z; check; y; u] so that a step is one product; the
-            # check row sums every input, so a non-finite y shows up in one element.
-            ns = 2 * N if self._rs else N
-            width = ns + 1 + P + self._n_in
-            Zn = np.zeros((N, N))
-            rows = [np.hstack([F] + ([Zn] if self._rs else []) + [np.zeros((N, 1)), K] +
-                              ([H] if H is not None else []))]
-            if self._rs:
-                rows.append(np.hstack([Zn, Fz, np.zeros((N, 1)), Kz] +
-                                      ([Hz] if Hz is not None else [])))
-            rows.append(np.ones((1, width)))
-            self._M = np.ascontiguousarray(np.vstack(rows))
-            self._ns = ns
-            # Three rotating buffers: ``_cur`` holds [x_k-1; y_k], ``_out`` holds x_k, and the
-            # step writes x_k+1 into ``_free``; a failed step touches neither of the first two.
-            self._out = np.zeros(width)
-            self._out[:N] = s.x
-            if self._rs:
-                self._out[N:ns] = s.z
-            self._cur = np.zeros(width)
-            self._free = np.zeros(width)
-            self._yshape = (P,)
+            self._build_vector_map(m, F, K, H, Fz, Kz, Hz, s)
         self._fast = True
 
+    def _build_vector_map(self, m, F, K, H, Fz, Kz, Hz, s: FilterState):
+        """One matrix maps the stacked input [x̂_k-1; z_k-1; y_k; u_k-1] to everything a step
+        reports, so that a step is one product and reading its results is slicing::
+
+            [x̂_k; z_k; x̂_k|k-1; ν_k] = M [x̂_k-1; z_k-1; y_k; u_k-1]
+
+        z_k is the reference's predictor before G u_k: A x̂_k for the KF (written as
+        (A F) x̂_k-1 + (A K) y_k + (A H) u_k-1) or the Banavar-Speyer recursion.
+        """
+        N, P, n_in = self._N, self._P, self._n_in
+        A, C, G = m.A, m.C, m.G
+        if not self._rs:
+            Fz, Kz, Hz = None, A @ K, None if H is None else A @ H
+        o_xp, o_nu = 2 * N, 3 * N
+        o_y = o_nu + P
+        o_u = o_y + P
+        width = o_u + n_in
+        M = np.zeros((o_y, width))
+        M[:N, :N], M[:N, o_y:o_u] = F, K
+        if self._rs:
+            M[N:o_xp, N:o_xp] = Fz
+        else:
+            M[N:o_xp, :N] = A @ F
+        M[N:o_xp, o_y:o_u] = Kz
+        M[o_xp:o_nu, :N] = A
+        M[o_nu:o_y, :N] = -(C @ A)
+        M[o_nu:o_y, o_y:o_u] = np.eye(P)
+        if n_in:
+            M[:N, o_u:] = H
+            M[N:o_xp, o_u:] = Hz
+            M[o_xp:o_nu, o_u:] = G
+            M[o_nu:o_y, o_u:] = -(C @ G)
+        self._M = M
+        self._offsets = (o_xp, o_nu, o_y, o_u)
+        self._ones = np.ones(P + n_in)      # one product sums y and u: finite or not
+        # Two buffers: ``_out`` holds step k's results (and receives y_k+1, u_k), the step
+        # writes step k+1's into ``_free``; a failed step leaves ``_out``'s results intact.
+        self._out = np.zeros(width)
+        self._out[:N] = s.x
+        self._out[N:o_xp] = s.z
+        self._free = np.zeros(width)
+        self._yshape = (P,)
+
     def _materialise(self) -> FilterState:
-        """The FilterState the reference filter would hold now."""
+        """The FilterState the reference filter would hold now (built once per step)."""
         if not self._fast:
             return self._ref.state
         m = self._ref.model
@@ -504,26 +535,27 @@ class FastStepper:
             if n == 0:
                 return self._entry
             k = self._k0 + n
+            if self._cached is not None and self._cached.k == k:
+                return self._cached
             x = np.array([x])
             z = np.array([z]) if self._rs else m.A @ x
             x_pred = m.A @ np.array([xprev])
             if u is not None and self._n_in:
                 x_pred = x_pred + m.G[:, 0] * u
-            y = np.array([y])
-        elif self._entry is not None:
-            return self._entry
+            nu = np.array([y]) - m.C @ x_pred
         else:
-            N, ns, P = self._N, self._ns, self._P
-            k = self._k
-            x = self._out[:N].copy()
-            z = self._out[N:ns].copy() if self._rs else m.A @ x
-            x_pred = m.A @ self._cur[:N]
-            if self._u is not None and self._n_in:
-                x_pred = x_pred + m.G @ self._cur[ns + 1 + P:]
-            y = self._cur[ns + 1:ns + 1 + P].copy()
-        return FilterState(k=k, x=x, P=Sigma, P_prop=P_prop, z=z, x_pred=x_pred,
-                           P_pred=P_pred, innovation=y - m.C @ x_pred, S=S,
-                           prediction_ok=self._pred_ok)
+            if self._entry is not None:
+                return self._entry
+            if self._cached is not None:
+                return self._cached
+            N = self._N
+            o_xp, o_nu, o_y, _ = self._offsets
+            b = self._out[:o_y].copy()      # private: the views below are never written
+            k, x, z, x_pred, nu = self._k, b[:N], b[N:2 * N], b[o_xp:o_nu], b[o_nu:o_y]
+        self._cached = FilterState(k=k, x=x, P=Sigma, P_prop=P_prop, z=z, x_pred=x_pred,
+                                   P_pred=P_pred, innovation=nu, S=S,
+                                   prediction_ok=self._pred_ok)
+        return self._cached
 
     def _sync(self) -> KalmanFilter:
         if self._fast:
@@ -563,27 +595,26 @@ class FastStepper:
             y = np.asarray(y, dtype=float).reshape(-1)
             if y.shape[0] != self._P:
                 raise ValueError(f'y has length {y.shape[0]}, the model has P={self._P}')
-        ns, P = self._ns, self._P
+        _, _, o_y, o_u = self._offsets
         out = self._out
-        out[ns + 1:ns + 1 + P] = y
+        out[o_y:o_u] = y
         if self._n_in:
             if u is None:
-                out[ns + 1 + P:] = 0.0
+                out[o_u:] = 0.0
             else:
                 ub = np.asarray(u, dtype=float).reshape(-1)
                 if ub.shape[0] != self._n_in:
                     raise ModelError(f'u has length {ub.shape[0]}, G expects {self._n_in}')
-                out[ns + 1 + P:] = ub
+                out[o_u:] = ub
+        if not math.isfinite(self._ones @ out[o_y:]):
+            raise ValueError(f'y or u has non-finite entries: y={np.asarray(y).tolist()}, '
+                             f'u={None if u is None else np.asarray(u).tolist()}')
         free = self._free
-        np.matmul(self._M, out, out=free[:ns + 1])
-        if not math.isfinite(free[ns]):
-            raise ValueError(f'y has non-finite entries: {np.asarray(y).tolist()}')
-        self._free = self._cur
-        self._cur = out
+        np.matmul(self._M, out, out=free[:o_y])
+        self._free = out
         self._out = free
-        self._u = u
         self._k += 1
-        self._entry = None
+        self._entry = self._cached = None
         return free[:self._N].copy()
 
     # -- the reference filter's interface ------------------------------------------------
@@ -597,9 +628,13 @@ class FastStepper:
         """True while the fixed-gain update is in use."""
         return self._fast
 
+    # In the steady state these read the step's results (built once per step) and what was
+    # derived from the fixed covariances on entry, without handing the step back.
     @property
     def k(self) -> int:
-        return self._materialise().k if self._fast else self._ref.k
+        if not self._fast:
+            return self._ref.k
+        return self._k0 + self._kernel_state()[5] if self._scalar else self._k
 
     @property
     def x(self) -> np.ndarray:
@@ -608,6 +643,64 @@ class FastStepper:
     @property
     def state(self) -> FilterState:
         return self._materialise()
+
+    @property
+    def model(self) -> LinearGaussianModel:
+        return self._ref.model
+
+    @property
+    def theta(self) -> float:
+        return self._ref.theta
+
+    @property
+    def Q(self) -> np.ndarray:
+        return self._ref.Q
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._ss[0] if self._fast else self._ref.P
+
+    @property
+    def innovation(self) -> Optional[np.ndarray]:
+        return self._materialise().innovation if self._fast else self._ref.innovation
+
+    @property
+    def prediction_ok(self) -> bool:
+        return self._pred_ok if self._fast else self._ref.prediction_ok
+
+    @property
+    def nis(self) -> Optional[float]:
+        """ν'S^-1ν with S^-1 of the fixed S (P = 1: ν(ν/s), as the reference's solve)."""
+        if not self._fast:
+            return self._ref.nis
+        nu = self._materialise().innovation
+        if self._s_scalar is not None:
+            return float(nu[0] * (nu[0] / self._s_scalar))
+        return float(nu @ (self._S_inv @ nu))
+
+    def prediction(self, u=None) -> np.ndarray:
+        if not self._fast:
+            return self._ref.prediction(u)
+        z = self._materialise().z
+        Gu = self._ref.model.input_term(u)
+        return z if Gu is None else z + Gu
+
+    def prediction_cov(self) -> np.ndarray:
+        return self._P_next if self._fast else self._ref.prediction_cov()
+
+    def _fixed_margins(self):
+        if self._margin_values is None:
+            ref, Sigma = self._ref, self._ss[0]
+            self._margin_values = (existence_margin(Sigma, ref.theta, ref.Q),
+                                   max_theta_for(Sigma, np.linalg.cholesky(ref.Q)))
+        return self._margin_values
+
+    def existence_margin(self) -> float:
+        """RS only: as ``RiskSensitiveFilter.existence_margin`` (Σ is fixed when steady)."""
+        return self._fixed_margins()[0] if self._fast else self._ref.existence_margin()
+
+    def max_theta_now(self) -> float:
+        return self._fixed_margins()[1] if self._fast else self._ref.max_theta_now()
 
     @state.setter
     def state(self, state: FilterState):

@@ -63,6 +63,35 @@ def test_stepper_equals_reference_step(N, P, with_input, theta):
 
 
 @pytest.mark.parametrize('N,P,with_input,theta', CASES)
+def test_stepper_accessors_equal_reference_at_every_step(N, P, with_input, theta):
+    """What the pipeline reads after each step, through the switch to the fixed gain."""
+    model = random_model(N, P, with_input, seed=0)
+    T = 250
+    U = inputs(model, T)
+    Y = simulate(model, T, seed=5, U=U).y
+    ref, fast = make(model, theta), FastStepper(make(model, theta))
+    was_steady = False
+    for k in range(T):
+        u = None if U is None or k == 0 else U[k - 1]
+        u_next = None if U is None else U[k]
+        fast.step(Y[k], u)
+        ref.step(Y[k], u)
+        was_steady |= fast.steady
+        assert fast.k == ref.k == k
+        for got, want in ((fast.x, ref.x), (fast.P, ref.P), (fast.innovation, ref.innovation),
+                          (fast.prediction(u_next), ref.prediction(u_next)),
+                          (fast.prediction_cov(), ref.prediction_cov())):
+            np.testing.assert_allclose(got, want, rtol=0, atol=TOL)
+        assert abs(fast.nis - ref.nis) <= 1e-10 * max(1.0, ref.nis)
+        assert fast.prediction_ok == ref.prediction_ok
+        if theta:
+            assert fast.existence_margin() == pytest.approx(ref.existence_margin(), rel=1e-9)
+            assert fast.max_theta_now() == pytest.approx(ref.max_theta_now(), rel=1e-9)
+        assert fast.state is fast.state, 'a step is materialised once'
+    assert was_steady and fast.steady
+
+
+@pytest.mark.parametrize('N,P,with_input,theta', CASES)
 def test_batch_equals_reference_filter(N, P, with_input, theta):
     model = random_model(N, P, with_input, seed=1)
     T = 400
@@ -128,7 +157,7 @@ def test_bad_measurement_leaves_the_state_unchanged(N):
         fast.step(y)
     assert fast.steady
     before = fast.state
-    for bad in ([np.nan], [np.inf], [1.0, 2.0]):
+    for bad in ([np.nan], [np.inf], [-np.inf], [1.0, 2.0]):
         with pytest.raises(ValueError):
             fast.step(np.array(bad))
         after = fast.state
