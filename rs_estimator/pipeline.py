@@ -46,6 +46,7 @@ import numpy as np
 
 from msg_adapters import compile_reader
 from rs_estimator.config import ConfigError, EstimatorConfig, build_model, check_risk
+from rs_estimator.fast import FastStepper
 from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
                                   RiskSensitiveFilter, max_theta_for, posterior)
 from rs_estimator.model import LinearGaussianModel, ModelError, check_symmetric
@@ -203,9 +204,11 @@ class Pipeline:
         fc = config.filter
         self._model0 = config.model
         self._model = config.model
-        self._kf = KalmanFilter(config.model, x0=fc.x0, P0=fc.P0)
-        self._rs = RiskSensitiveFilter(config.model, theta=fc.theta, Q=fc.Q, x0=fc.x0,
-                                       R0=fc.P0)
+        # Each filter runs its own step (the reference) until the Riccati (2.15) converges,
+        # then the fixed-gain step of the same filter (rs_estimator.fast, equal to ~1e-13).
+        self._kf = FastStepper(KalmanFilter(config.model, x0=fc.x0, P0=fc.P0))
+        self._rs = FastStepper(RiskSensitiveFilter(config.model, theta=fc.theta, Q=fc.Q,
+                                                   x0=fc.x0, R0=fc.P0))
         self._filters = {'kf': self._kf, 'rs': self._rs}
         self._mode = fc.mode
         self._Q = fc.Q
@@ -286,8 +289,9 @@ class Pipeline:
         return self._model
 
     @property
-    def filter(self) -> KalmanFilter:
-        """The active filter object (its ``state`` is the running estimate)."""
+    def filter(self) -> FastStepper:
+        """The active filter (a :class:`~rs_estimator.fast.FastStepper` over the KF or RS
+        filter; its ``state`` is the running estimate)."""
         return self._filters[self._mode]
 
     @property
@@ -437,7 +441,10 @@ class Pipeline:
         y = self._y.copy()
         filt = self._filters[self._mode]
         u = self._input_at(stamp_ns) if filt.k >= 0 else None
-        before = {m: self._filters[m].state for m in self._stepped_modes()}
+        # The state before the step, to undo a gated update or feed the estimator; a steady
+        # stepper holds it already materialised (the previous step's outputs read it).
+        before = {m: self._filters[m].state for m in self._stepped_modes()} \
+            if self._gate is not None or self._estimator is not None else {}
         gated = False
         for m in self._stepped_modes():
             self._filter_step(m, y, u)
@@ -609,7 +616,7 @@ class Pipeline:
         self.last_reset_reason = reason
         self.last_event = f'reset: {reason}'
 
-    def _transfer(self, src: KalmanFilter, dst: KalmanFilter):
+    def _transfer(self, src: FastStepper, dst: FastStepper):
         """Carry x̂_k, Σ_k, k from one filter to the other; recompute what (2.15) carries."""
         s = src.state
         if s.k < 0:

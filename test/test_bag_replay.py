@@ -44,6 +44,11 @@ def _truth(plant_params, T, U=None):
     return np.array(X), np.array(Y)
 
 
+# Replay steps the node's pipeline: each filter's reference step until the Riccati
+# converges, then its fixed gain (rs_estimator.fast), equal to the reference to ~1e-13.
+FAST = dict(rtol=1e-12, atol=1e-12)
+
+
 def _reference(cfg, Y, theta, U=None):
     m = cfg.model
     return batch_filter(m.A, m.BBt, m.C, m.DDt, Y, theta=theta, Q=cfg.filter.Q,
@@ -70,7 +75,7 @@ def _read_states(path, topic):
     return np.array(xs), np.array(stamps)
 
 
-def test_step_engine_equals_batch_filter_exactly(sim_bag, tmp_path):
+def test_step_engine_equals_batch_filter(sim_bag, tmp_path):
     X, Y = _truth(PLANT, T)
     vs = variants(FILTER, compare=['kf', 'rs'])
     out = str(tmp_path / 'out')
@@ -79,13 +84,15 @@ def test_step_engine_equals_batch_filter_exactly(sim_bag, tmp_path):
     for r, theta in zip(res.results, (0.0, 0.5)):
         ref = _reference(vs[0].config, Y, theta)
         assert np.array_equal(r.y[:, 0], Y[:, 0])
-        assert np.array_equal(r.x, ref), r.label                 # bit for bit
+        # the node's step path: the reference step, then its fixed gain (~1e-13)
+        np.testing.assert_allclose(r.x, ref, err_msg=r.label, **FAST)
         # the scores printed are (2.7) and the output error on these estimates
-        assert r.cost == measured_cost(X, ref)
-        assert r.output_error == output_error(Y, ref, vs[0].config.model.C)
+        assert r.cost == measured_cost(X, r.x)
+        assert r.output_error == output_error(Y, r.x, vs[0].config.model.C)
+        assert r.cost == pytest.approx(measured_cost(X, ref), rel=1e-12)
         # and the output bag carries the same numbers, read by rosbags
         pos, stamps = _read_states(out, f'/{r.label}/state')
-        assert np.array_equal(pos[:, 0], ref[:, 0])
+        assert np.array_equal(pos[:, 0], r.x[:, 0])
         assert np.array_equal(stamps, 10_000_000_000 + np.arange(T) * 10_000_000)
     # RS beats KF on Example 1's mismatched model for this record (as in Table 1)
     assert res.results[1].cost < res.results[0].cost
@@ -124,7 +131,7 @@ def test_two_state_model_with_control(tmp_path):
     batch = replay(out, vs, engine='batch', progress=False)
     for a, b, theta in zip(step.results, batch.results, (0.0, 0.05)):
         ref = _reference(vs[0].config, Y, theta, U)
-        assert np.array_equal(a.x, ref)                    # the pipeline, bit for bit
+        np.testing.assert_allclose(a.x, ref, **FAST)       # the pipeline
         for name in ('x', 'P', 'x_pred', 'P_pred'):
             np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0,
                                        atol=1e-12)
@@ -154,14 +161,12 @@ def test_bag_written_by_rosbags_is_replayed(tmp_path):
         assert res.error is None
         for r, theta in zip(res.results, (0.0, 0.5)):
             ref = _reference(vs[0].config, Y[:, None], theta)
-            if engine == 'step':
-                assert np.array_equal(r.x, ref)
-            else:
-                np.testing.assert_allclose(r.x, ref, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(r.x, ref, **FAST)
     # a bare .mcap (no metadata.yaml) replays the same
     mcap = next(path.glob('*.mcap'))
     res = replay(str(mcap), vs[:1], engine='step', progress=False)
-    assert np.array_equal(res.results[0].x, _reference(vs[0].config, Y[:, None], 0.0))
+    np.testing.assert_allclose(res.results[0].x, _reference(vs[0].config, Y[:, None], 0.0),
+                               **FAST)
 
 
 def test_missing_topic_and_wrong_type(sim_bag, tmp_path):
@@ -207,7 +212,7 @@ def test_truncated_bag_processes_everything_before_the_cut(sim_bag, tmp_path):
     r = res.results[0]
     n = r.x.shape[0]
     assert 0 < n < T
-    assert np.array_equal(r.x, _reference(vs[0].config, Y[:n], 0.5))
+    np.testing.assert_allclose(r.x, _reference(vs[0].config, Y[:n], 0.5), **FAST)
     pos, _ = _read_states(tmp_path / 'o', '/rs_estimator/state')
     assert pos.shape[0] == n                 # the output bag is complete and closed
     # the CLI reports it and exits 1

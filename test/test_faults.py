@@ -276,7 +276,9 @@ def test_parameter_change_during_a_burst_is_atomic(tmp_path, ros_domain, rclpy_c
         P = np.array([state_x_P(m)[1] for m in probe.states])
         X = np.array([state_x_P(m)[0] for m in probe.states])
         before = reference_rs(Y, THETA)
-        changed = np.nonzero(P != before.P[:, 0, 0])[0]
+        # The node's fixed steady gain agrees with the reference to ~1e-13; θ 0.5 -> 1.0
+        # moves Σ by far more than that.
+        changed = np.nonzero(np.abs(P - before.P[:, 0, 0]) > 1e-9)[0]
         assert changed.size, 'the θ change never took effect'
         k_star = int(changed[0])
         print(f"θ change applied between steps {k_star - 1} and {k_star} "

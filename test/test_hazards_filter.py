@@ -19,6 +19,10 @@ from rs_estimator.model import LinearGaussianModel
 from rs_estimator.pipeline import Pipeline, chi2_ppf
 from rs_estimator.plant import simulate
 
+# The pipeline's filters switch to their fixed steady gain (rs_estimator.fast) once the
+# Riccati converges: equal to the reference step to ~1e-13.
+FAST = dict(rtol=1e-12, atol=1e-12)
+
 SEC = 1_000_000_000
 DT = 10_000_000
 MODEL = LinearGaussianModel(A=0.9, B=1.0, C=1.0, D=0.5)
@@ -76,7 +80,7 @@ def test_gate_skips_the_update_of_an_outlier_and_counts_it():
     # Reference: the core KF with a predict-only step at k = 30.
     kf = KalmanFilter(cfg.model, x0=cfg.filter.x0, P0=cfg.filter.P0)
     ref = [kf.step(None if k == 30 else y).copy() for k, y in enumerate(Y)]
-    np.testing.assert_allclose(np.array([e.x for e in ests]), np.array(ref), rtol=0, atol=0)
+    np.testing.assert_allclose(np.array([e.x for e in ests]), np.array(ref), **FAST)
 
 
 def test_without_the_gate_the_outlier_drags_the_estimate():
@@ -201,7 +205,7 @@ def test_fallback_state_continuity_against_a_hand_switch():
     kf.state = FilterState(**{**s.__dict__, 'P_prop': s.P, 'z': cfg.model.A @ s.x})
     ests = run(p, Y[20:], k0=20)
     ref = [kf.step(y).copy() for y in Y[20:]]
-    np.testing.assert_array_equal(np.array([e.x for e in ests]), np.array(ref))
+    np.testing.assert_allclose(np.array([e.x for e in ests]), np.array(ref), **FAST)
 
 
 def test_consistency_reset_action():
@@ -271,7 +275,7 @@ def test_theta_clamped_when_the_model_changes_under_it():
     run(p, simulate(MODEL, 30, seed=4).y)
     worse = LinearGaussianModel(A=3.0, B=3.0, C=1.0, D=0.5)
     p.filter.set_model(worse)
-    probe = type(p.filter)(worse, theta=theta, Q=p.Q)
+    probe = RiskSensitiveFilter(worse, theta=theta, Q=p.Q)
     probe.state = p.filter.state
     with pytest.raises(ExistenceError):              # the unprotected step fails
         probe.step(0.1)

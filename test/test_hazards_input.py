@@ -284,7 +284,8 @@ def test_burst_after_silence_equals_the_core_filter():
     Y = np.array([[x] for _, x in first + burst])
     fc = cfg.filter
     ref = RiskSensitiveFilter(cfg.model, theta=fc.theta, Q=fc.Q, x0=fc.x0, R0=fc.P0).run(Y)
-    np.testing.assert_array_equal(np.array([e.x for e in ests]), ref.x)
+    # (the pipeline's fixed steady gain agrees with the reference step to ~1e-13)
+    np.testing.assert_allclose(np.array([e.x for e in ests]), ref.x, rtol=1e-12, atol=1e-12)
     assert [e.stamp_ns for e in ests] == [s for s, _ in first + burst]
     assert_accounting(p)
 

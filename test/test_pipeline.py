@@ -14,6 +14,10 @@ from rs_estimator.filters import FilterState, KalmanFilter, RiskSensitiveFilter,
 from rs_estimator.pipeline import Pipeline, chi2_ppf
 from rs_estimator.plant import simulate
 
+# The pipeline steps each filter through rs_estimator.fast.FastStepper: the reference step
+# until the Riccati converges, then its fixed gain, equal to the reference to ~1e-13.
+FAST = dict(rtol=1e-12, atol=1e-12)
+
 DT_NS = 10_000_000
 T0_NS = 5 * 10 ** 9
 Q = np.diag([1.0, 0.1])
@@ -70,18 +74,17 @@ def test_equals_batch_filter_with_known_input(data, mode, theta):
     X = np.array([e.x for e in ests])
     ref = batch_filter(model.A, model.BBt, model.C, model.DDt, Y, theta=theta, Q=Q,
                        x0=np.zeros(2), P0=np.eye(2), G=model.G, U=U)
-    np.testing.assert_array_equal(X, ref)
+    np.testing.assert_allclose(X, ref, **FAST)
     filt = RiskSensitiveFilter(model, theta=theta, Q=Q) if mode == 'rs' else KalmanFilter(model)
     run = filt.run(Y, U)
-    np.testing.assert_array_equal(np.array([e.P for e in ests]), run.P)
-    # The pipeline runs the filter's own step, so NIS is the same computation too.
-    np.testing.assert_array_equal(np.array([e.nis for e in ests]), run.nis)
+    np.testing.assert_allclose(np.array([e.P for e in ests]), run.P, **FAST)
+    np.testing.assert_allclose(np.array([e.nis for e in ests]), run.nis, rtol=1e-10, atol=0)
     # x̂_k+1|k with the input known at step k (u_k arrives after y_k: the latest is u_k-1)
     U_known = np.vstack([np.zeros((1, 1)), U[:-1]])
     filt.reset()
     for k in range(len(Y)):
         filt.step(Y[k], None if k == 0 else U[k - 1])
-        np.testing.assert_array_equal(ests[k].x_pred, filt.prediction(U_known[k]))
+        np.testing.assert_allclose(ests[k].x_pred, filt.prediction(U_known[k]), **FAST)
     assert pipe.diagnostics()['rejected_total'] == 0
 
 
@@ -283,10 +286,10 @@ def test_adaptive_estimates_equal_the_estimator_on_the_filter_states(data):
         x = rs.step(Y[k])
         est.update(x_prev, x, Y[k])
         x_prev = x
-        np.testing.assert_array_equal(ests[k].A_hat, est.A_hat)
+        np.testing.assert_allclose(ests[k].A_hat, est.A_hat, **FAST)
     assert pipe.diagnostics()['adaptation_ready'] is True
     # The KF is the active filter; the RS filter only drives the estimator.
-    np.testing.assert_array_equal(ests[-1].x, KalmanFilter(model).filter(Y[:100])[-1])
+    np.testing.assert_allclose(ests[-1].x, KalmanFilter(model).filter(Y[:100])[-1], **FAST)
 
 
 @pytest.mark.parametrize('p', [0.001, 0.025, 0.5, 0.975, 0.9999, 1 - 1e-9])
@@ -326,7 +329,7 @@ def test_covariance_statistics_use_the_steps_own_prediction_and_smoother_gain(da
             x_pred, L = filter_step_terms(prev, s, model.A)
             est.update(prev.x, s.x, Y[k], P_prev=prev.P, P=s.P, x_pred=x_pred, smoother_gain=L)
             naive.update(prev.x, s.x, Y[k], P_prev=prev.P, P=s.P)
-        np.testing.assert_array_equal(ests[k].A_hat, est.A_hat)
+        np.testing.assert_allclose(ests[k].A_hat, est.A_hat, **FAST)
     assert not np.allclose(naive.A_hat, est.A_hat, rtol=0, atol=1e-9)
 
 
