@@ -3,6 +3,7 @@ from this process with plain rclpy (no code of this package on the reading side 
 documented message layouts) against the core library's batch filter."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -399,3 +400,72 @@ def test_lifecycle_mode_configures_and_activates(ros_domain, tmp_path):
         rclpy.try_shutdown()
         code = proc.stop()
     assert code == 0, proc.output()
+
+
+def test_late_subscribers_get_every_prediction_and_the_model(ros_domain, tmp_path):
+    """Outputs are published only while subscribed (lazy): a subscriber that joins mid-run
+    gets every prediction from its first one on, and ~/model (no adaptation, so it changes
+    only with a parameter set) is sent at the next step, not only with the diagnostics."""
+    import rclpy
+    from geometry_msgs.msg import Vector3Stamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    params = dict(ESTIMATOR, **{'filter.mode': 'rs', 'filter.theta': THETA,
+                                'diagnostics.period': 3600.0})
+    path = tmp_path / 'late.yaml'
+    path.write_text(_dump({'rs_estimator': {'ros__parameters': params}}))
+    est = NodeProcess('estimator_node', ros_domain, ['--params-file', str(path)])
+    rclpy.init()
+    node = rclpy.create_node('test_late_probe')
+    try:
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        pub = node.create_publisher(Vector3Stamped, '/test/pos', qos)
+        states, preds, models = [], [], []
+        state_sub = node.create_subscription(JointState, '/rs_estimator/state', states.append,
+                                             qos)
+        wait_matched(node, pub, 1, 30.0, [est])
+        wait_matched(node, state_sub, 1, 30.0, [est])
+        msg = Vector3Stamped()
+        k = [0]
+
+        def publish():
+            t = 5_000_000_000 + k[0] * 10_000_000
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t, 1_000_000_000)
+            msg.vector.x = math.sin(0.1 * k[0])
+            pub.publish(msg)
+            k[0] += 1
+
+        for _ in range(20):
+            publish()
+        spin_until(node, lambda: len(states) >= 20, 20.0, what='20 states')
+        subs = [node.create_subscription(JointState, '/rs_estimator/prediction',
+                                         preds.append, qos),
+                node.create_subscription(JointState, '/rs_estimator/model', models.append,
+                                         qos)]
+        for s in subs:
+            wait_matched(node, s, 1, 30.0, [est])
+        # The node's side of the match may lag ours: step until both outputs arrive.
+        deadline = time.monotonic() + 20.0
+        while not (preds and models):
+            assert time.monotonic() < deadline, 'no prediction or model after subscribing'
+            publish()
+            spin_until(node, lambda: len(states) >= k[0], 10.0, what='the state')
+        first = _stamp(preds[0])
+        for _ in range(30):
+            publish()
+        spin_until(node, lambda: len(states) >= k[0], 20.0, what=f'{k[0]} states')
+        spin_until(node, lambda: _stamp(preds[-1]) == _stamp(states[-1]), 10.0,
+                   what='the last prediction')
+        state_stamps = [_stamp(m) for m in states]
+        assert state_stamps == [5_000_000_000 + i * 10_000_000 for i in range(k[0])]
+        # every step from the first prediction on has its prediction, none skipped
+        assert [_stamp(m) for m in preds] == [s for s in state_stamps if s >= first]
+        model = dict(zip(models[0].name, models[0].position))
+        A = np.reshape(ESTIMATOR['model.A'], (2, 2))
+        assert [model[f'A[{i},{j}]'] for i in range(2) for j in range(2)] == A.ravel().tolist()
+        assert model['C[0,0]'] == 1.0 and model['C[0,1]'] == 0.0
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        est.stop()

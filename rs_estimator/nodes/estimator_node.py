@@ -6,7 +6,8 @@ No filter mathematics here.
 
 Topics: the configured sensors (``measurements.<name>.topic``) and optional control topic in;
 ``~/state``, ``~/prediction``, ``~/model`` (sensor_msgs/JointState, layouts in
-:mod:`msg_adapters.outputs`) and ``/diagnostics`` out. Service ``~/reset`` (std_srvs/Trigger).
+:mod:`msg_adapters.outputs`; each published while it has a subscriber) and ``/diagnostics``
+out. Service ``~/reset`` (std_srvs/Trigger).
 Run-time parameters: ``filter.mode``, ``filter.theta``, ``filter.Q``, ``model.A/B/C/D/G``,
 ``consistency.action``; an inadmissible change is rejected with its reason, nothing changes.
 """
@@ -152,11 +153,17 @@ class _EstimatorMixin:
 
     # -- output ----------------------------------------------------------------------------
     def _publish(self, est):
+        # Lazy publishing: an output nobody subscribes to is not filled or serialised (1.4 µs
+        # to ask against ~8 µs to publish). Outputs are volatile, so no subscriber misses
+        # anything it could have received; the model is sent once one appears.
         layout = self._state_layout
-        self._state_pub.publish(layout.fill(self._state_msg, est.stamp_ns, est.x, est.P, True))
-        if self._pred_pub is not None:
-            self._pred_pub.publish(layout.fill(self._pred_msg, est.stamp_ns, est.x_pred,
-                                               est.P_pred, True))
+        if self._state_pub.get_subscription_count():
+            self._state_pub.publish(layout.fill(self._state_msg, est.stamp_ns, est.x, est.P,
+                                                True))
+        pred = self._pred_pub
+        if pred is not None and pred.get_subscription_count():
+            pred.publish(layout.fill(self._pred_msg, est.stamp_ns, est.x_pred, est.P_pred,
+                                     True))
         if self._model_pub is not None:
             # Â, Ĉ change every step only while the adaptive estimator runs; otherwise they
             # are published when they change (a parameter set) and with the diagnostics.
@@ -164,8 +171,9 @@ class _EstimatorMixin:
                 self._publish_model(est.stamp_ns, est.A_hat, est.C_hat)
 
     def _publish_model(self, stamp_ns, A, C):
-        self._model_pub.publish(self._model_layout.fill(self._model_msg, stamp_ns, A, C))
-        self._model_dirty = False
+        if self._model_pub.get_subscription_count():
+            self._model_pub.publish(self._model_layout.fill(self._model_msg, stamp_ns, A, C))
+            self._model_dirty = False
 
     def _publish_diagnostics(self):
         now = self.get_clock().now().nanoseconds
