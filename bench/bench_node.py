@@ -2,14 +2,20 @@
 node, in the same run, on the same input stream (issue 6, item 5). Prints numbers and
 ratios; asserts nothing.
 
-Processes (one ROS domain, loopback): a *source* publishes Vector3Stamped on /bench/in
-(stamped with the wall clock at publish); an *echo* node republishes each message unchanged;
-``estimator_node`` filters it and publishes ~/state, ~/prediction, ~/model. This process
-receives /bench/echo and /rs_estimator/state, so both paths see the very same messages.
+Processes (one ROS domain, loopback): a *source* publishes Vector3Stamped (stamped with the
+wall clock at publish) on /bench/echo_in, where an *echo* node republishes each message
+unchanged on /bench/echo, or on /bench/in, which ``estimator_node`` filters and answers on
+~/state (~/prediction and ~/model have no subscriber here). This process receives both
+outputs. Each phase drives one path at a time with the same stream (same values, same
+pacing), so the two paths never compete for the two cores.
 
-- latency: 1 kHz, round trip source -> node -> this process (p50, p99), node minus echo;
+- latency: 1 kHz, round trip source -> echo or node -> this process (p50, p99);
 - throughput: the source publishes at each rate (10 kHz ...), reliable QoS, depth 1000;
-  received count (loss) and achieved rate for both paths.
+  received count (loss) for both paths.
+
+The source paces itself by sleeping (above 2 kHz it does not spin between messages: a
+spinning source took a whole core from the paths it measures) and publishes in bursts when
+it falls behind, so the mean rate is the one asked for.
 
     .venv/bin/python bench/bench_node.py [--domain 19] [--rates 10000,20000] [--seconds 2]
 """
@@ -56,7 +62,7 @@ def run_echo():
     rclpy.init()
     node = rclpy.create_node('bench_echo')
     pub = node.create_publisher(Vector3Stamped, '/bench/echo', _qos())
-    node.create_subscription(Vector3Stamped, '/bench/in', pub.publish, _qos())
+    node.create_subscription(Vector3Stamped, '/bench/echo_in', pub.publish, _qos())
     ex = EventsExecutor()
     ex.add_node(node)
     try:
@@ -68,13 +74,13 @@ def run_echo():
     return 0
 
 
-def run_source(rate: float, count: int, subscribers: int):
-    """Publish ``count`` messages at ``rate`` once ``subscribers`` have matched."""
+def run_source(rate: float, count: int, topic: str, subscribers: int = 1):
+    """Publish ``count`` messages at ``rate`` on ``topic`` once ``subscribers`` matched."""
     import rclpy
     from geometry_msgs.msg import Vector3Stamped
     rclpy.init()
     node = rclpy.create_node('bench_source')
-    pub = node.create_publisher(Vector3Stamped, '/bench/in', _qos())
+    pub = node.create_publisher(Vector3Stamped, topic, _qos())
     deadline = time.monotonic() + 60.0
     while pub.get_subscription_count() < subscribers:
         if time.monotonic() > deadline:
@@ -87,14 +93,18 @@ def run_source(rate: float, count: int, subscribers: int):
     t0 = time.perf_counter()
     rng = np.random.default_rng(0)
     values = rng.standard_normal(count).tolist()
+    spin = rate <= 2000.0
     for i in range(count):
         target = t0 + i * period
-        while True:
-            now = time.perf_counter()
-            if now >= target:
-                break
-            if target - now > 2e-4:
-                time.sleep(target - now - 1e-4)
+        now = time.perf_counter()
+        if target > now:
+            if not spin:
+                time.sleep(target - now)
+            else:
+                if target - now > 2e-4:
+                    time.sleep(target - now - 1e-4)
+                while time.perf_counter() < target:
+                    pass
         stamp = time.time_ns()
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
         msg.vector.x = values[i]
@@ -129,6 +139,31 @@ def _write_config(path):
 ''')
 
 
+def _drain(node, received, count, src, timeout):
+    """Spin until ``count`` arrived, or the source ended and nothing came for 2 s."""
+    state = {'n': -1, 't': time.monotonic()}
+
+    def done():
+        if len(received) >= count:
+            return True
+        now = time.monotonic()
+        if len(received) != state['n']:
+            state['n'], state['t'] = len(received), now
+        return src.poll() is not None and now - state['t'] > 2.0
+
+    _spin_loop(node, done, timeout)
+
+
+def _cpu_s(pid=None) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc)."""
+    if pid is None:
+        t = os.times()
+        return t.user + t.system
+    with open(f'/proc/{pid}/stat') as f:
+        fields = f.read().rsplit(')', 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
 def _percentiles(lat_ns):
     if not lat_ns:
         return float('nan'), float('nan')
@@ -145,12 +180,13 @@ def main(argv=None) -> int:
     parser.add_argument('--latency-count', type=int, default=2000)
     parser.add_argument('--rate', type=float, default=1000.0)
     parser.add_argument('--count', type=int, default=1000)
+    parser.add_argument('--topic', default='/bench/in')
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
     args = parser.parse_args(argv)
     if args.role == 'echo':
         return run_echo()
     if args.role == 'source':
-        return run_source(args.rate, args.count, 2)
+        return run_source(args.rate, args.count, args.topic)
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
@@ -174,6 +210,7 @@ def main(argv=None) -> int:
     procs = [spawn('echo', [sys.executable, me, '--role', 'echo']),
              spawn('estimator', [os.path.join(BIN, 'estimator_node'), '--executor',
                                  args.executor, '--ros-args', '--params-file', cfg])]
+    path_pid = {'echo': procs[0].pid, 'node': procs[1].pid}
     rclpy.init()
     node = rclpy.create_node('bench_main')
     got = {'echo': [], 'node': []}
@@ -200,27 +237,34 @@ def main(argv=None) -> int:
             for r in args.rates.split(',') if r]
         rows = []
         for phase, rate, count in phases:
-            for lst in got.values():
+            res, cpu = {}, {}
+            for path, topic in (('echo', '/bench/echo_in'), ('node', '/bench/in')):
+                lst = got[path]
                 lst.clear()
-            src = spawn(f'source-{phase}-{int(rate)}',
-                        [sys.executable, me, '--role', 'source', '--rate', str(rate),
-                         '--count', str(count)])
-            t_start = time.monotonic()
-            _spin_loop(node, lambda: all(len(v) >= count for v in got.values()) or (
-                src.poll() is not None and time.monotonic() - t_start > 1.0 and
-                src.returncode != 0), count / rate + 30.0)
-            src.wait(timeout=30)
-            rows.append((phase, rate, count, {k: list(v) for k, v in got.items()}))
+                pid = path_pid[path]
+                c0 = (_cpu_s(pid), _cpu_s())
+                src = spawn(f'source-{phase}-{int(rate)}-{path}',
+                            [sys.executable, me, '--role', 'source', '--rate', str(rate),
+                             '--count', str(count), '--topic', topic])
+                _drain(node, lst, count, src, count / rate + 60.0)
+                src.wait(timeout=30)
+                res[path] = list(lst)
+                # CPU per message sent: where the time goes when a path falls behind.
+                cpu[path] = ((_cpu_s(pid) - c0[0]) / count * 1e6,
+                             (_cpu_s() - c0[1]) / count * 1e6)
+            rows.append((phase, rate, count, res, cpu))
         print()
-        print('| phase | rate [msg/s] | sent | path | received | lost | p50 [ms] | p99 [ms] |')
-        print('|---|---|---|---|---|---|---|---|')
+        print('| phase | rate [msg/s] | sent | path | received | lost | p50 [ms] | p99 [ms] | '
+              'path CPU [µs/msg] | receiver CPU [µs/msg] |')
+        print('|---|---|---|---|---|---|---|---|---|---|')
         summary = []
-        for phase, rate, count, res in rows:
+        for phase, rate, count, res, cpu in rows:
             for path in ('echo', 'node'):
                 lat = res[path]
                 p50, p99 = _percentiles(lat)
                 print(f'| {phase} | {rate:.0f} | {count} | {path} | {len(lat)} | '
-                      f'{count - len(lat)} | {p50:.3f} | {p99:.3f} |')
+                      f'{count - len(lat)} | {p50:.3f} | {p99:.3f} | {cpu[path][0]:.0f} | '
+                      f'{cpu[path][1]:.0f} |')
             e50, e99 = _percentiles(res['echo'])
             n50, n99 = _percentiles(res['node'])
             summary.append((phase, rate, len(res['echo']) / count, len(res['node']) / count,
