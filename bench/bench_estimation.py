@@ -281,7 +281,8 @@ def run(quick=False):
                     cov = stats == 'covariance'
                     for lam in (1.0, 0.98):
                         kw = dict(estimate=estimate, statistics=stats, forgetting=lam)
-                        before, after = BaselineEstimator(model, **kw), AdaptiveEstimator(model, **kw)
+                        before = BaselineEstimator(model, **kw)
+                        after = AdaptiveEstimator(model, **kw)
                         for data in (steps, rs_steps):
                             before.reset()
                             after.reset()

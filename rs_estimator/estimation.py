@@ -41,6 +41,8 @@ whenever the substituted model would violate Theorem 1's existence condition at 
 
 from __future__ import annotations
 
+import contextvars
+import math
 from dataclasses import dataclass
 from typing import List, Optional, Sequence
 
@@ -85,19 +87,85 @@ def _check_forgetting(forgetting) -> float:
     return lam
 
 
+# The per-step path (the node calls AdaptiveEstimator.update once per measurement) spends
+# most of its time in numpy's Python wrappers, not in arithmetic. np.linalg.eigvalsh/solve
+# call these gufuncs with the same signature after checks we have already made, so the
+# results are bit-identical. Like np.linalg, the calls run with floating-point errors ignored
+# (set through the context variable np.errstate sets, without its cost); on a LAPACK failure
+# (NaN output) the public function is called again so that it raises LinAlgError as before.
+try:
+    from numpy._core._ufunc_config import _extobj_contextvar, _make_extobj
+    from numpy.linalg import _umath_linalg
+    _EIGVALSH, _SOLVE = _umath_linalg.eigvalsh_lo, _umath_linalg.solve
+    _FP_STATE, _FP_QUIET = _extobj_contextvar, _make_extobj(all='ignore')
+except (ImportError, AttributeError):     # pragma: no cover - another numpy layout
+    def _EIGVALSH(a, signature=None):
+        return np.linalg.eigvalsh(a)
+
+    def _SOLVE(a, b, signature=None):
+        return np.linalg.solve(a, b)
+
+    _FP_STATE, _FP_QUIET = contextvars.ContextVar('rs_estimator_unused'), None
+
+_F8 = np.dtype(float)
+_INF = float('inf')
+
+
+def _plain(a, shape) -> bool:
+    """True if ``a`` is already what _vector/_square return for it (no conversion)."""
+    return a.__class__ is np.ndarray and a.dtype is _F8 and a.shape == shape
+
+
+def _finite(a: np.ndarray) -> bool:
+    # One Python-float sum instead of isfinite + all: NaN and inf propagate through it; a sum
+    # that overflows only sends us to the exact test.
+    return math.isfinite(sum(a.ravel('K').tolist())) or bool(np.isfinite(a).all())
+
+
 def _solve_right(M: np.ndarray, Og: np.ndarray, max_condition: float):
     """M Og^-1 with a conditioning guard; returns (estimate or None, reason)."""
-    if not np.all(np.isfinite(Og)):
+    if not _finite(Og):
         return None, 'Ô has non-finite entries'
-    # Ô is a sum of outer products (plus covariances): symmetric, so its 2-norm condition
-    # number is λ_max/λ_min, from eigvalsh at a fraction of the SVD's cost (every step).
-    lam = np.linalg.eigvalsh(Og)
-    cond = float(lam[-1] / lam[0]) if lam[0] > 0.0 else np.inf
-    if not np.isfinite(cond) or cond > max_condition:
+    one = Og.shape[0] == 1
+    if one:
+        # eigvalsh of [[o]] is [o]: cond = o/o.
+        o = Og.item()
+        cond = o / o if o > 0.0 else _INF
+    else:
+        # Ô is a sum of outer products (plus covariances): symmetric, so its 2-norm
+        # condition number is λ_max/λ_min, from eigvalsh at a fraction of the SVD's cost.
+        token = _FP_STATE.set(_FP_QUIET)
+        try:
+            lam = _EIGVALSH(Og, signature='d->d')
+        finally:
+            _FP_STATE.reset(token)
+        lo, hi = lam.item(0), lam.item(-1)
+        if lo != lo:                    # no convergence: np.linalg raises LinAlgError
+            lam = np.linalg.eigvalsh(Og)
+            lo, hi = float(lam[0]), float(lam[-1])
+        cond = hi / lo if lo > 0.0 else _INF
+    if not math.isfinite(cond) or cond > max_condition:
         return None, (f'Ô is singular or ill-conditioned (cond {cond:.3g} > max_condition '
                       f'{max_condition:.3g}); estimate not updated')
-    est = np.linalg.solve(Og.T, M.T).T
-    if not np.all(np.isfinite(est)):
+    if one:
+        # What LAPACK's 1x1 solve computes with OpenBLAS: a division for one right-hand side,
+        # a multiplication by the reciprocal for several (otherwise the two differ by an ulp).
+        # In Python floats, which overflow to inf silently like LAPACK under np.linalg.
+        m = M.ravel().tolist()
+        if len(m) == 1:
+            est = np.array([[m[0] / o]])
+        else:
+            r = 1.0 / o
+            est = np.array([[v * r] for v in m])
+    else:
+        token = _FP_STATE.set(_FP_QUIET)
+        try:
+            est = _SOLVE(Og.T, M.T, signature='dd->d').T
+        finally:
+            _FP_STATE.reset(token)
+        if est.item(0) != est.item(0):  # NaN-filled: singular (raises) or a NaN solution
+            est = np.linalg.solve(Og.T, M.T).T
+    if not _finite(est):
         return None, 'estimate would be non-finite; not updated'
     return est, ''
 
@@ -248,16 +316,40 @@ class AdaptiveEstimator:
         n, p = self.model.n_states, self.model.n_outputs
         self._A = self._A0.copy()
         self._C = self._C0.copy()
-        self._J = np.zeros((n, n))
-        self._OA = np.zeros((n, n))
-        self._T = np.zeros((p, n))
-        self._OC = np.zeros((n, n))
+        # Ĵ, Ô^A, T̂, Ô^C are row blocks of one owned buffer, updated in place, so that one
+        # multiply applies λ to all of them; _W holds the new outer products, _U their left
+        # factors [x̂_k; x̂_k-1 | y_k; x̂_k].
+        self._S = np.zeros((3 * n + p, n))
+        self._W = np.zeros((3 * n + p, n))
+        self._U = np.zeros(3 * n + p)
+        self._bind_views()
         self._pairs = 0
         self._states = 0
         self._k = 0
         self._A_ready = not self.estimates_A
         self._C_ready = not self.estimates_C
         self.last_reason = 'no data yet'
+
+    _VIEWS = ('_J', '_OA', '_T', '_OC', '_SA', '_SC', '_WJ', '_WO', '_WA', '_WC', '_Ux',
+              '_Uxp', '_Uy', '_Ux2', '_UA', '_UC')
+
+    def _bind_views(self):
+        n, p = self.model.n_states, self.model.n_outputs
+        S, W, U = self._S, self._W, self._U
+        a, c = 2 * n, 2 * n + p
+        self._J, self._OA, self._T, self._OC = S[:n], S[n:a], S[a:c], S[c:]
+        self._SA, self._SC = S[:a], S[a:]
+        self._WJ, self._WO, self._WA, self._WC = W[:n], W[n:a], W[:a], W[a:]
+        self._Ux, self._Uxp, self._Uy, self._Ux2 = U[:n], U[n:a], U[a:c], U[c:]
+        self._UA, self._UC = U[:a, None], U[a:, None]
+
+    def __getstate__(self):
+        # Views would be copied apart from the buffer they alias; rebuild them instead.
+        return {k: v for k, v in self.__dict__.items() if k not in self._VIEWS}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._bind_views()
 
     # read-only views
     @property
@@ -306,6 +398,99 @@ class AdaptiveEstimator:
         accumulated); a singular or ill-conditioned Ô, or the warm-up, leaves the estimate
         unchanged with the reason in :attr:`last_reason` ('' after a successful update).
         """
+        m = self.model
+        n, p = m.n_states, m.n_outputs
+        estimate = self.estimate
+        eA, eC = estimate in ('A', 'both'), estimate in ('C', 'both')
+        cov = self.statistics == 'covariance'
+        need_pair = x_prev is not None and eA
+        # Fast path: float64 arrays of the right shapes are what the validation would return
+        # unchanged, and one sum (NaN/inf propagate) shows that they are finite. Anything else
+        # — including a sum that overflowed — goes through the full validation, which raises
+        # with the name of the offending argument or returns the converted arrays.
+        vn, mn = (n,), (n, n)
+        ok = _plain(x, vn) and _plain(y, (p,))
+        if ok:
+            total = sum(x.tolist()) + sum(y.tolist())
+            if x_prev is not None:
+                ok = _plain(x_prev, vn)
+                if ok:
+                    total += sum(x_prev.tolist())
+            if ok and cov:
+                ok = _plain(P, mn)
+                if ok:
+                    total += sum(P.ravel('K').tolist())
+                if ok and need_pair:
+                    ok = (_plain(P_prev, mn) and _plain(x_pred, vn)
+                          and _plain(smoother_gain, mn))
+                    if ok:
+                        total += (sum(P_prev.ravel('K').tolist()) + sum(x_pred.tolist())
+                                  + sum(smoother_gain.ravel('K').tolist()))
+            ok = ok and math.isfinite(total)
+        if ok:
+            xp = x_prev
+        else:
+            xp, x, y, P_prev, P, x_pred, smoother_gain = self._validated(
+                x_prev, x, y, P_prev, P, x_pred, smoother_gain, A_filter)
+        lam = self.forgetting
+        decay = lam != 1.0
+        # Accumulate (everything validated above, so an update is all-or-nothing). In place,
+        # in the original order of operations: (λ M + new outer product) + covariance term.
+        self._k += 1
+        if decay:
+            if need_pair and eC:
+                self._S *= lam
+            elif need_pair:
+                self._SA *= lam
+            elif eC:
+                self._SC *= lam
+        if eC:
+            self._Uy[...] = y
+            self._Ux2[...] = x
+            np.multiply(self._UC, x, out=self._WC)
+            self._SC += self._WC
+            if cov:
+                self._OC += P
+            self._states += 1
+        if need_pair:
+            if cov:
+                x_smooth = xp + smoother_gain @ (x - x_pred)
+                np.multiply(x[:, None], x_smooth, out=self._WJ)
+                np.multiply(xp[:, None], xp, out=self._WO)
+                self._SA += self._WA
+                self._J += P @ smoother_gain.T
+                self._OA += P_prev
+            else:
+                self._Ux[...] = x
+                self._Uxp[...] = xp
+                np.multiply(self._UA, xp, out=self._WA)
+                self._SA += self._WA
+            self._pairs += 1
+        reasons = []
+        if eA:
+            if self._pairs < self.warmup:
+                reasons.append(f'warm-up: {self._pairs} of {self.warmup} state pairs')
+            elif need_pair:
+                A, reason = _solve_right(self._J, self._OA, self.max_condition)
+                if A is None:
+                    reasons.append('A: ' + reason)
+                else:
+                    self._A, self._A_ready = A, True
+        if eC:
+            if self._states < self.warmup:
+                reasons.append(f'warm-up: {self._states} of {self.warmup} states')
+            else:
+                C, reason = _solve_right(self._T, self._OC, self.max_condition)
+                if C is None:
+                    reasons.append('C: ' + reason)
+                else:
+                    self._C, self._C_ready = C, True
+        self.last_reason = '; '.join(dict.fromkeys(reasons)) if reasons else ''
+        return self._A.copy()
+
+    def _validated(self, x_prev, x, y, P_prev, P, x_pred, smoother_gain, A_filter):
+        """The full validation of :meth:`update`'s arguments: converted arrays, or
+        ValueError naming the argument."""
         where = 'AdaptiveEstimator.update'
         m = self.model
         n, p = m.n_states, m.n_outputs
@@ -330,43 +515,7 @@ class AdaptiveEstimator:
                         smoother_gain = np.linalg.solve(R, Af @ P_prev).T
                 x_pred = _vector('x_pred', x_pred, n, where)
                 smoother_gain = _square('smoother_gain', smoother_gain, n, where)
-        lam = self.forgetting
-        # Accumulate (everything validated above, so an update is all-or-nothing).
-        self._k += 1
-        if self.estimates_C:
-            self._T = lam * self._T + np.outer(y, x)
-            self._OC = lam * self._OC + np.outer(x, x) + (P if cov else 0.0)
-            self._states += 1
-        if need_pair:
-            if cov:
-                x_smooth = xp + smoother_gain @ (x - x_pred)
-                self._J = lam * self._J + np.outer(x, x_smooth) + P @ smoother_gain.T
-                self._OA = lam * self._OA + np.outer(xp, xp) + P_prev
-            else:
-                self._J = lam * self._J + np.outer(x, xp)
-                self._OA = lam * self._OA + np.outer(xp, xp)
-            self._pairs += 1
-        reasons = []
-        if self.estimates_A:
-            if self._pairs < self.warmup:
-                reasons.append(f'warm-up: {self._pairs} of {self.warmup} state pairs')
-            elif need_pair:
-                A, reason = _solve_right(self._J, self._OA, self.max_condition)
-                if A is None:
-                    reasons.append('A: ' + reason)
-                else:
-                    self._A, self._A_ready = A, True
-        if self.estimates_C:
-            if self._states < self.warmup:
-                reasons.append(f'warm-up: {self._states} of {self.warmup} states')
-            else:
-                C, reason = _solve_right(self._T, self._OC, self.max_condition)
-                if C is None:
-                    reasons.append('C: ' + reason)
-                else:
-                    self._C, self._C_ready = C, True
-        self.last_reason = '; '.join(dict.fromkeys(reasons))
-        return self.A_hat
+        return xp, x, y, P_prev, P, x_pred, smoother_gain
 
     def model_with_estimates(self, model: Optional[LinearGaussianModel] = None
                              ) -> LinearGaussianModel:
@@ -387,7 +536,14 @@ class AdaptiveEstimator:
 def filter_step_terms(prev: FilterState, state: FilterState, A: np.ndarray):
     """x̂_k|k-1 and the one-step smoother gain L_k = P̃_k-1 A' R_k^-1 of a filter step that
     went from ``prev`` to ``state`` with transition matrix ``A`` (for 'covariance' stats)."""
-    L = np.linalg.solve(state.P_pred, A @ prev.P_prop).T
+    AP = A @ prev.P_prop
+    token = _FP_STATE.set(_FP_QUIET)
+    try:
+        L = _SOLVE(state.P_pred, AP, signature='dd->d').T
+    finally:
+        _FP_STATE.reset(token)
+    if L.item(0) != L.item(0):          # NaN-filled: singular P_pred raises LinAlgError
+        L = np.linalg.solve(state.P_pred, AP).T
     return state.x_pred, L
 
 

@@ -1,6 +1,8 @@
 """Tests for rs_estimator.estimation: ELS (3.2), the adaptive estimator (3.3)-(3.6) and the
 multi-pass estimator of Example 2, against least squares, closed forms and own loops."""
 
+import warnings
+
 import numpy as np
 import pytest
 from scipy.optimize import brentq
@@ -358,3 +360,283 @@ def test_steps_to_converge():
     assert steps_to_converge(A_hat, 0.9, 0.05)[0] == 2
     assert steps_to_converge(A_hat, 0.9, 0.001)[0] == 5
     assert steps_to_converge(A_hat[:, :3], 0.2, 0.01)[0] == -1
+
+
+# -- the per-step update against the closed-form batch estimate -----------------------------
+
+def _six_state_model():
+    rng = np.random.default_rng(60)
+    A = rng.standard_normal((6, 6))
+    A *= 0.9 / np.max(np.abs(np.linalg.eigvals(A)))
+    return LinearGaussianModel(A, 0.5 * rng.standard_normal((6, 6)) + 0.5 * np.eye(6),
+                               rng.standard_normal((3, 6)), 0.7 * np.eye(3))
+
+
+MODELS = {1: TRUE, 2: TWO, 6: _six_state_model()}
+GAP = 37        # a step without x_prev (a gap): only the C statistics move there
+
+
+def _filtered_history(model, T, theta):
+    """Per step what the pipeline hands to update: a KF (θ = 0) or RS filter run."""
+    Y = simulate(model, T, seed=31).y
+    f = make_filter(model, theta)
+    hist = []
+    for k in range(T):
+        prev = f.state
+        f.step(Y[k])
+        s = f.state
+        if prev.k < 0 or k == GAP:
+            hist.append(dict(x_prev=None, x=s.x, y=Y[k], P_prev=None, P=s.P))
+        else:
+            L = np.linalg.solve(s.P_pred, model.A @ prev.P_prop).T
+            hist.append(dict(x_prev=prev.x, x=s.x, y=Y[k], P_prev=prev.P, P=s.P,
+                             x_pred=s.x_pred, smoother_gain=L))
+    return hist
+
+
+def _closed_form(hist, lam, cov):
+    """Ĵ_k, Ô^A_k, T̂_k, Ô^C_k as λ-weighted sums over the whole history (einsum over stored
+    arrays), after every step (Ĵ, Ô^A None before the first pair)."""
+    X = np.array([h['x'] for h in hist])
+    Y = np.array([h['y'] for h in hist])
+    Ps = np.array([h['P'] for h in hist])
+    pairs = [h for h in hist if h['x_prev'] is not None]
+    Xp = np.array([h['x_prev'] for h in pairs])
+    Xa = np.array([h['x'] for h in pairs])
+    if cov:
+        Pp = np.array([h['P_prev'] for h in pairs])
+        Pa = np.array([h['P'] for h in pairs])
+        Ls = np.array([h['smoother_gain'] for h in pairs])
+        Xs = Xp + np.einsum('kij,kj->ki', Ls, Xa - np.array([h['x_pred'] for h in pairs]))
+        cross = np.einsum('kij,klj->kil', Pa, Ls)           # P_k L_k'
+    else:
+        Xs = Xp
+    out, n_pairs = [], 0
+    for k, h in enumerate(hist):
+        n_pairs += h['x_prev'] is not None
+        w = lam ** np.arange(k, -1, -1.0)                    # λ^(k-i), i = 0..k
+        T_ = np.einsum('k,ki,kj->ij', w, Y[:k + 1], X[:k + 1])
+        OC = np.einsum('k,ki,kj->ij', w, X[:k + 1], X[:k + 1])
+        if cov:
+            OC = OC + np.einsum('k,kij->ij', w, Ps[:k + 1])
+        J = OA = None
+        if n_pairs:
+            wa = lam ** np.arange(n_pairs - 1, -1, -1.0)    # decayed on pair steps only
+            J = np.einsum('k,ki,kj->ij', wa, Xa[:n_pairs], Xs[:n_pairs])
+            OA = np.einsum('k,ki,kj->ij', wa, Xp[:n_pairs], Xp[:n_pairs])
+            if cov:
+                J = J + np.einsum('k,kij->ij', wa, cross[:n_pairs])
+                OA = OA + np.einsum('k,kij->ij', wa, Pp[:n_pairs])
+        out.append((J, OA, T_, OC, n_pairs))
+    return out
+
+
+def _close(a, b, rtol):
+    return np.max(np.abs(a - b)) <= rtol * np.max(np.abs(b))
+
+
+@pytest.mark.parametrize('n', [1, 2, 6])
+@pytest.mark.parametrize('statistics', ['plugin', 'covariance'])
+@pytest.mark.parametrize('lam', [1.0, 0.98])
+@pytest.mark.parametrize('estimate', ['both', 'A', 'C'])
+def test_update_equals_closed_form_batch_estimate_at_every_step(n, statistics, lam, estimate):
+    model = MODELS[n]
+    theta = 0.0 if statistics == 'plugin' else 0.3 * uniform_theta_bound(model) + 0.01
+    hist = _filtered_history(model, 120, theta)
+    warmup = 8
+    est = AdaptiveEstimator(model, estimate=estimate, statistics=statistics, forgetting=lam,
+                            warmup=warmup, A0=0.5 * np.eye(n), C0=np.ones_like(model.C))
+    ref = _closed_form(hist, lam, statistics == 'covariance')
+    for k, (h, (J, OA, T_, OC, n_pairs)) in enumerate(zip(hist, ref)):
+        A = est.update(**h)
+        np.testing.assert_array_equal(A, est.A_hat)
+        if estimate in ('A', 'both'):
+            if n_pairs >= warmup:
+                A_ref = np.linalg.solve(OA.T, J.T).T         # Â_k = Ĵ_k Ô^A_k^-1
+                assert _close(A, A_ref, 1e-10), (k, A, A_ref)
+            else:
+                np.testing.assert_array_equal(A, 0.5 * np.eye(n))
+                assert f'warm-up: {n_pairs} of {warmup} state pairs' in est.last_reason
+        else:
+            np.testing.assert_array_equal(A, 0.5 * np.eye(n))
+        if estimate in ('C', 'both'):
+            if k + 1 >= warmup:
+                C_ref = np.linalg.solve(OC.T, T_.T).T        # Ĉ_k = T̂_k Ô^C_k^-1
+                assert _close(est.C_hat, C_ref, 1e-10), (k, est.C_hat, C_ref)
+            else:
+                np.testing.assert_array_equal(est.C_hat, np.ones_like(model.C))
+                assert f'warm-up: {k + 1} of {warmup} states' in est.last_reason
+        else:
+            np.testing.assert_array_equal(est.C_hat, np.ones_like(model.C))
+        if k + 1 >= warmup + 1:
+            assert est.last_reason == '' and est.ready
+    assert est.k == len(hist)
+
+
+@pytest.mark.parametrize('statistics', ['plugin', 'covariance'])
+def test_converted_inputs_give_the_same_estimates_as_float_arrays(statistics):
+    """Lists, (N, 1) columns and integer arrays take the full validation; float64 (N,) arrays
+    the fast path: the same numbers in, the same estimates out (bit for bit but for the
+    memory layout of L, which changes the summation order of L @ v in BLAS)."""
+    hist = _filtered_history(TWO, 40, 0.0)
+    fast = AdaptiveEstimator(TWO, estimate='both', statistics=statistics, warmup=3)
+    slow = AdaptiveEstimator(TWO, estimate='both', statistics=statistics, warmup=3)
+    for h in hist:
+        fast.update(**h)
+        conv = {k: (None if v is None else
+                    v.reshape(-1, 1) if v.ndim == 1 and k != 'y' else v.tolist())
+                for k, v in h.items()}
+        slow.update(**conv)
+        exact = statistics == 'plugin'
+        for a, b in ((fast.A_hat, slow.A_hat), (fast.C_hat, slow.C_hat)):
+            assert np.array_equal(a, b) if exact else _close(a, b, 1e-13)
+        assert fast.last_reason == slow.last_reason
+    ints = AdaptiveEstimator(TRUE, estimate='both', warmup=1)
+    flts = AdaptiveEstimator(TRUE, estimate='both', warmup=1)
+    for k in range(1, 6):
+        ints.update(np.array([k]), np.array([k + 1]), np.array([2 * k]))
+        flts.update(np.array([k], float), np.array([k + 1], float), np.array([2 * k], float))
+        np.testing.assert_array_equal(ints.A_hat, flts.A_hat)
+        np.testing.assert_array_equal(ints.C_hat, flts.C_hat)
+
+
+@pytest.mark.parametrize('arg', ['x_prev', 'x', 'y', 'P_prev', 'P', 'x_pred', 'smoother_gain'])
+@pytest.mark.parametrize('bad', [np.nan, np.inf])
+def test_non_finite_two_state_input_raises_and_accumulates_nothing(arg, bad):
+    hist = _filtered_history(TWO, 12, 0.0)
+    est = AdaptiveEstimator(TWO, estimate='both', statistics='covariance', warmup=2)
+    for h in hist[:6]:
+        est.update(**h)
+    before, A0, C0, k0 = est.statistics_arrays, est.A_hat, est.C_hat, est.k
+    h = dict(hist[6])
+    h[arg] = h[arg].copy()
+    h[arg].reshape(-1)[-1] = bad
+    with pytest.raises(ValueError, match=f'update: {arg} has non-finite'):
+        est.update(**h)
+    assert est.k == k0
+    for key, value in est.statistics_arrays.items():
+        np.testing.assert_array_equal(value, before[key])
+    np.testing.assert_array_equal(est.A_hat, A0)
+    np.testing.assert_array_equal(est.C_hat, C0)
+    with pytest.raises(ValueError, match='x has length 3, expected 2'):
+        est.update(**dict(hist[6], x=np.zeros(3)))
+    with pytest.raises(ValueError, match=r'P has shape \(2, 3\)'):
+        est.update(**dict(hist[6], P=np.zeros((2, 3))))
+    assert est.k == k0
+
+
+def test_huge_finite_inputs_are_accepted_and_overflow_is_reported():
+    """A finite input whose sum overflows is not mistaken for NaN/inf: it is accumulated,
+    and the overflowed Ô refuses the estimate with the reason, as the checks say."""
+    est = AdaptiveEstimator(TWO, estimate='A', warmup=1, A0=0.3 * np.eye(2))
+    with pytest.warns(RuntimeWarning, match='overflow'):       # x̂ x̂' overflows, as before
+        est.update(np.array([1e308, 1e308]), np.array([1e308, -1e308]), np.zeros(2))
+    assert est.k == 1
+    assert est.last_reason == 'A: Ô has non-finite entries'
+    np.testing.assert_array_equal(est.A_hat, 0.3 * np.eye(2))
+
+
+def _guarded_estimator(n, max_condition, P_prev, x):
+    """One covariance-mode step with x_prev = 0, x_pred = 0, L = I: then Ô^A = P_prev exactly
+    and Ĵ = x x' + P (P = I), so the condition number of Ô is the one of P_prev."""
+    est = AdaptiveEstimator(MODELS[n], estimate='A', statistics='covariance', warmup=1,
+                            max_condition=max_condition, A0=0.25 * np.eye(n))
+    est.update(np.zeros(n), x, np.zeros(MODELS[n].n_outputs), P_prev=P_prev, P=np.eye(n),
+               x_pred=np.zeros(n), smoother_gain=np.eye(n))
+    return est
+
+
+@pytest.mark.parametrize('n', [2, 6])
+def test_conditioning_guard_refuses_exactly_above_max_condition(n):
+    mc = 1e6
+    x = np.linspace(0.5, 1.5, n)
+    for c, refused in ((np.nextafter(mc, np.inf), True), (mc, False),
+                       (np.nextafter(mc, 0.0), False), (0.5 * mc, False), (2 * mc, True)):
+        Og = np.diag(np.r_[c, np.linspace(1.0, 2.0, n - 1)])
+        lam = np.linalg.eigvalsh(Og)
+        assert lam[-1] / lam[0] == c            # diagonal: eigvalsh is exact
+        est = _guarded_estimator(n, mc, Og, x)
+        if refused:
+            assert est.last_reason == (f'A: Ô is singular or ill-conditioned (cond {c:.3g} > '
+                                       f'max_condition {mc:.3g}); estimate not updated')
+            np.testing.assert_array_equal(est.A_hat, 0.25 * np.eye(n))
+            assert not est.ready
+        else:
+            assert est.last_reason == '' and est.ready
+            ref = np.linalg.solve(Og.T, (np.outer(x, x) + np.eye(n)).T).T
+            assert _close(est.A_hat, ref, 1e-12)
+    # A full (rotated) Ô: the decision is the one of eigvalsh's λ_max/λ_min, both sides.
+    Q, _ = np.linalg.qr(np.random.default_rng(5).standard_normal((n, n)))
+    for factor, refused in ((1 + 1e-6, True), (1 - 1e-6, False)):
+        d = np.r_[mc * factor, np.ones(n - 1)]
+        Og = _sym_exact(Q @ np.diag(d) @ Q.T)
+        lam = np.linalg.eigvalsh(Og)
+        assert (lam[-1] / lam[0] > mc) == refused
+        est = _guarded_estimator(n, mc, Og, x)
+        assert ('ill-conditioned' in est.last_reason) == refused
+        assert est.ready != refused
+    # an indefinite Ô (a non-PSD P_prev) is refused as singular, whatever its |λ| ratio
+    est = _guarded_estimator(n, mc, np.diag(np.r_[-1.0, np.ones(n - 1)]), x)
+    assert 'cond inf' in est.last_reason and not est.ready
+    # eigvalsh reads the lower triangle; a non-symmetric P_prev can make the full Ô singular
+    # behind a well-conditioned lower triangle: np.linalg's LinAlgError, as before, and no
+    # stray floating-point warning
+    Og = np.eye(n)
+    Og[1, 0], Og[0, 1] = 0.5, 2.0
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        with pytest.raises(np.linalg.LinAlgError, match='Singular matrix'):
+            _guarded_estimator(n, mc, Og, x)
+
+
+def _sym_exact(M):
+    return np.tril(M) + np.tril(M, -1).T
+
+
+def test_conditioning_guard_one_state():
+    for o, refused in ((1e-300, False), (0.0, True), (-1e-3, True), (2.0, False)):
+        est = _guarded_estimator(1, 1e6, np.array([[o]]), np.array([0.7]))
+        assert ('cond inf > max_condition' in est.last_reason) == refused
+        if not refused:
+            # 1 / 1e-300 * (0.49 + 1) is finite; the estimate is formed
+            np.testing.assert_allclose(est.A_hat, [[1.49 / o]], rtol=1e-15)
+    est = _guarded_estimator(1, 1e6, np.array([[1e-310]]), np.array([0.7]))
+    assert est.last_reason == 'A: estimate would be non-finite; not updated'
+
+
+def test_deepcopy_and_pickle_keep_the_statistics_working():
+    import copy
+    import pickle
+    hist = _filtered_history(TWO, 30, 0.0)
+    est = AdaptiveEstimator(TWO, estimate='both', statistics='covariance', warmup=3)
+    for h in hist[:15]:
+        est.update(**h)
+    twins = [copy.deepcopy(est), pickle.loads(pickle.dumps(est))]
+    for h in hist[15:]:
+        for e in [est] + twins:
+            e.update(**h)
+    for t in twins:
+        np.testing.assert_array_equal(t.A_hat, est.A_hat)
+        np.testing.assert_array_equal(t.C_hat, est.C_hat)
+        for key, value in t.statistics_arrays.items():
+            np.testing.assert_array_equal(value, est.statistics_arrays[key])
+
+
+def test_filter_step_terms_is_the_smoother_gain_and_raises_on_singular_P_pred():
+    from rs_estimator.estimation import filter_step_terms
+    kf = KalmanFilter(TWO, P0=np.eye(2))
+    y = simulate(TWO, 5, seed=2).y
+    for k in range(5):
+        prev = kf.state
+        kf.step(y[k])
+        if k:
+            x_pred, L = filter_step_terms(prev, kf.state, TWO.A)
+            ref = prev.P_prop @ TWO.A.T @ np.linalg.inv(kf.state.P_pred)
+            np.testing.assert_allclose(L, ref, rtol=1e-12)
+            np.testing.assert_array_equal(x_pred, kf.state.x_pred)
+    import dataclasses
+    singular = dataclasses.replace(kf.state, P_pred=np.zeros((2, 2)))
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')          # np.linalg's error, and no stray warning
+        with pytest.raises(np.linalg.LinAlgError, match='Singular matrix'):
+            filter_step_terms(prev, singular, TWO.A)
