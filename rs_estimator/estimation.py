@@ -122,52 +122,59 @@ def _finite(a: np.ndarray) -> bool:
     return math.isfinite(sum(a.ravel('K').tolist())) or bool(np.isfinite(a).all())
 
 
+_ILL = ('Ô is singular or ill-conditioned (cond {:.3g} > max_condition {:.3g}); '
+        'estimate not updated')
+
+
 def _solve_right(M: np.ndarray, Og: np.ndarray, max_condition: float):
     """M Og^-1 with a conditioning guard; returns (estimate or None, reason)."""
+    if Og.shape[0] == 1:
+        return _solve_right_one(M.ravel().tolist(), Og.item(), max_condition)
     if not _finite(Og):
         return None, 'Ô has non-finite entries'
-    one = Og.shape[0] == 1
-    if one:
-        # eigvalsh of [[o]] is [o]: cond = o/o.
-        o = Og.item()
-        cond = o / o if o > 0.0 else _INF
-    else:
+    token = _FP_STATE.set(_FP_QUIET)
+    try:
         # Ô is a sum of outer products (plus covariances): symmetric, so its 2-norm
         # condition number is λ_max/λ_min, from eigvalsh at a fraction of the SVD's cost.
-        token = _FP_STATE.set(_FP_QUIET)
-        try:
-            lam = _EIGVALSH(Og, signature='d->d')
-        finally:
-            _FP_STATE.reset(token)
+        lam = _EIGVALSH(Og, signature='d->d')
         lo, hi = lam.item(0), lam.item(-1)
-        if lo != lo:                    # no convergence: np.linalg raises LinAlgError
-            lam = np.linalg.eigvalsh(Og)
-            lo, hi = float(lam[0]), float(lam[-1])
-        cond = hi / lo if lo > 0.0 else _INF
-    if not math.isfinite(cond) or cond > max_condition:
-        return None, (f'Ô is singular or ill-conditioned (cond {cond:.3g} > max_condition '
-                      f'{max_condition:.3g}); estimate not updated')
-    if one:
-        # What LAPACK's 1x1 solve computes with OpenBLAS: a division for one right-hand side,
-        # a multiplication by the reciprocal for several (otherwise the two differ by an ulp).
-        # In Python floats, which overflow to inf silently like LAPACK under np.linalg.
-        m = M.ravel().tolist()
-        if len(m) == 1:
-            est = np.array([[m[0] / o]])
-        else:
-            r = 1.0 / o
-            est = np.array([[v * r] for v in m])
-    else:
-        token = _FP_STATE.set(_FP_QUIET)
-        try:
+        if lo == lo:
+            cond = hi / lo if lo > 0.0 else _INF
+            if not math.isfinite(cond) or cond > max_condition:
+                return None, _ILL.format(cond, max_condition)
             est = _SOLVE(Og.T, M.T, signature='dd->d').T
-        finally:
-            _FP_STATE.reset(token)
-        if est.item(0) != est.item(0):  # NaN-filled: singular (raises) or a NaN solution
-            est = np.linalg.solve(Og.T, M.T).T
+    finally:
+        _FP_STATE.reset(token)
+    if lo != lo:                        # LAPACK did not converge: np.linalg raises for it
+        np.linalg.eigvalsh(Og)
+        raise np.linalg.LinAlgError('Eigenvalues did not converge')
+    if est.item(0) != est.item(0):      # NaN-filled: singular (raises) or a NaN solution
+        est = np.linalg.solve(Og.T, M.T).T
     if not _finite(est):
         return None, 'estimate would be non-finite; not updated'
     return est, ''
+
+
+def _solve_right_one(m: list, o: float, max_condition: float):
+    """:func:`_solve_right` for N = 1 in Python floats: m the column M (k, 1), o = Ô."""
+    if not math.isfinite(o):
+        return None, 'Ô has non-finite entries'
+    cond = o / o if o > 0.0 else _INF   # eigvalsh of [[o]] is [o]
+    if not math.isfinite(cond) or cond > max_condition:
+        return None, _ILL.format(cond, max_condition)
+    # What LAPACK's 1x1 solve computes with OpenBLAS: a division for one right-hand side, a
+    # multiplication by the reciprocal for several (otherwise the two differ by an ulp).
+    # Python floats overflow to inf silently, like LAPACK under np.linalg.
+    if len(m) == 1:
+        v = m[0] / o
+        if not math.isfinite(v):
+            return None, 'estimate would be non-finite; not updated'
+        return np.array([[v]]), ''
+    r = 1.0 / o
+    vals = [v * r for v in m]
+    if not all(map(math.isfinite, vals)):
+        return None, 'estimate would be non-finite; not updated'
+    return np.array(vals).reshape(-1, 1), ''
 
 
 def uniform_theta_bound(model: LinearGaussianModel, Q=None) -> float:
@@ -331,7 +338,7 @@ class AdaptiveEstimator:
         self.last_reason = 'no data yet'
 
     _VIEWS = ('_J', '_OA', '_T', '_OC', '_SA', '_SC', '_WJ', '_WO', '_WA', '_WC', '_Ux',
-              '_Uxp', '_Uy', '_Ux2', '_UA', '_UC')
+              '_Uxp', '_Uy', '_Ux2', '_UA', '_UC', '_Sflat')
 
     def _bind_views(self):
         n, p = self.model.n_states, self.model.n_outputs
@@ -342,6 +349,7 @@ class AdaptiveEstimator:
         self._WJ, self._WO, self._WA, self._WC = W[:n], W[n:a], W[:a], W[a:]
         self._Ux, self._Uxp, self._Uy, self._Ux2 = U[:n], U[n:a], U[a:c], U[c:]
         self._UA, self._UC = U[:a, None], U[a:, None]
+        self._Sflat = S.reshape(-1)
 
     def __getstate__(self):
         # Views would be copied apart from the buffer they alias; rebuild them instead.
@@ -437,6 +445,9 @@ class AdaptiveEstimator:
         # Accumulate (everything validated above, so an update is all-or-nothing). In place,
         # in the original order of operations: (λ M + new outer product) + covariance term.
         self._k += 1
+        if n == 1:
+            return self._update_one(xp, x, y, P_prev, P, x_pred, smoother_gain, eA, eC,
+                                    need_pair, cov, lam, decay)
         if decay:
             if need_pair and eC:
                 self._S *= lam
@@ -481,6 +492,62 @@ class AdaptiveEstimator:
                 reasons.append(f'warm-up: {self._states} of {self.warmup} states')
             else:
                 C, reason = _solve_right(self._T, self._OC, self.max_condition)
+                if C is None:
+                    reasons.append('C: ' + reason)
+                else:
+                    self._C, self._C_ready = C, True
+        self.last_reason = '; '.join(dict.fromkeys(reasons)) if reasons else ''
+        return self._A.copy()
+
+    def _update_one(self, xp, x, y, P_prev, P, x_pred, L, eA, eC, need_pair, cov, lam, decay):
+        """The rest of :meth:`update` for N = 1 in Python floats: the same IEEE operations, in
+        the same order, as numpy's on 1-element arrays, without their per-call overhead."""
+        s = self._Sflat.tolist()        # Ĵ, Ô^A, T̂ (P entries), Ô^C
+        xv = x.item()
+        if eC:
+            Ts = s[2:-1]
+            oc = s[-1]
+            if decay:
+                Ts = [lam * t for t in Ts]
+                oc = lam * oc
+            Ts = [t + v * xv for t, v in zip(Ts, y.tolist())]
+            oc = oc + xv * xv
+            if cov:
+                oc = oc + P.item()
+            s[2:] = Ts + [oc]
+            self._states += 1
+        if need_pair:
+            j, oa = s[0], s[1]
+            if decay:
+                j, oa = lam * j, lam * oa
+            pv = xp.item()
+            if cov:
+                lv = L.item()
+                xs = pv + lv * (xv - x_pred.item())
+                j = j + xv * xs + P.item() * lv
+                oa = oa + pv * pv + P_prev.item()
+            else:
+                j = j + xv * pv
+                oa = oa + pv * pv
+            s[0], s[1] = j, oa
+            self._pairs += 1
+        self._Sflat[...] = s
+        reasons = []
+        mc = self.max_condition
+        if eA:
+            if self._pairs < self.warmup:
+                reasons.append(f'warm-up: {self._pairs} of {self.warmup} state pairs')
+            elif need_pair:
+                A, reason = _solve_right_one(s[:1], s[1], mc)
+                if A is None:
+                    reasons.append('A: ' + reason)
+                else:
+                    self._A, self._A_ready = A, True
+        if eC:
+            if self._states < self.warmup:
+                reasons.append(f'warm-up: {self._states} of {self.warmup} states')
+            else:
+                C, reason = _solve_right_one(s[2:-1], s[-1], mc)
                 if C is None:
                     reasons.append('C: ' + reason)
                 else:

@@ -640,3 +640,18 @@ def test_filter_step_terms_is_the_smoother_gain_and_raises_on_singular_P_pred():
         warnings.simplefilter('error')          # np.linalg's error, and no stray warning
         with pytest.raises(np.linalg.LinAlgError, match='Singular matrix'):
             filter_step_terms(prev, singular, TWO.A)
+
+
+@pytest.mark.parametrize('n', [1, 2, 6])
+@pytest.mark.parametrize('rows', [1, 3])
+def test_solve_right_is_np_linalg_solve_bit_for_bit(n, rows):
+    """The guarded solve equals the np.linalg.solve it replaces, bit for bit (for N = 1 the
+    division/reciprocal of this venv's OpenBLAS; within an ulp on any other BLAS)."""
+    from rs_estimator.estimation import _solve_right
+    rng = np.random.default_rng(10 * n + rows)
+    for _ in range(200):
+        X = rng.standard_normal((n + 3, n)) * 10.0 ** rng.uniform(-3, 3)
+        Og, M = X.T @ X, rng.standard_normal((rows, n))
+        est, reason = _solve_right(M, Og, 1e12)
+        assert reason == ''
+        np.testing.assert_array_equal(est, np.linalg.solve(Og.T, M.T).T)
