@@ -41,7 +41,6 @@ whenever the substituted model would violate Theorem 1's existence condition at 
 
 from __future__ import annotations
 
-import contextvars
 import math
 from dataclasses import dataclass
 from typing import List, Optional, Sequence
@@ -87,26 +86,6 @@ def _check_forgetting(forgetting) -> float:
     return lam
 
 
-# The per-step path (the node calls AdaptiveEstimator.update once per measurement) spends
-# most of its time in numpy's Python wrappers, not in arithmetic. np.linalg.eigvalsh/solve
-# call these gufuncs with the same signature after checks we have already made, so the
-# results are bit-identical. Like np.linalg, the calls run with floating-point errors ignored
-# (set through the context variable np.errstate sets, without its cost); on a LAPACK failure
-# (NaN output) the public function is called again so that it raises LinAlgError as before.
-try:
-    from numpy._core._ufunc_config import _extobj_contextvar, _make_extobj
-    from numpy.linalg import _umath_linalg
-    _EIGVALSH, _SOLVE = _umath_linalg.eigvalsh_lo, _umath_linalg.solve
-    _FP_STATE, _FP_QUIET = _extobj_contextvar, _make_extobj(all='ignore')
-except (ImportError, AttributeError):     # pragma: no cover - another numpy layout
-    def _EIGVALSH(a, signature=None):
-        return np.linalg.eigvalsh(a)
-
-    def _SOLVE(a, b, signature=None):
-        return np.linalg.solve(a, b)
-
-    _FP_STATE, _FP_QUIET = contextvars.ContextVar('rs_estimator_unused'), None
-
 _F8 = np.dtype(float)
 _INF = float('inf')
 
@@ -132,24 +111,14 @@ def _solve_right(M: np.ndarray, Og: np.ndarray, max_condition: float):
         return _solve_right_one(M.ravel().tolist(), Og.item(), max_condition)
     if not _finite(Og):
         return None, 'Ô has non-finite entries'
-    token = _FP_STATE.set(_FP_QUIET)
-    try:
-        # Ô is a sum of outer products (plus covariances): symmetric, so its 2-norm
-        # condition number is λ_max/λ_min, from eigvalsh at a fraction of the SVD's cost.
-        lam = _EIGVALSH(Og, signature='d->d')
-        lo, hi = lam.item(0), lam.item(-1)
-        if lo == lo:
-            cond = hi / lo if lo > 0.0 else _INF
-            if not math.isfinite(cond) or cond > max_condition:
-                return None, _ILL.format(cond, max_condition)
-            est = _SOLVE(Og.T, M.T, signature='dd->d').T
-    finally:
-        _FP_STATE.reset(token)
-    if lo != lo:                        # LAPACK did not converge: np.linalg raises for it
-        np.linalg.eigvalsh(Og)
-        raise np.linalg.LinAlgError('Eigenvalues did not converge')
-    if est.item(0) != est.item(0):      # NaN-filled: singular (raises) or a NaN solution
-        est = np.linalg.solve(Og.T, M.T).T
+    # Ô is a sum of outer products (plus covariances): symmetric, so its 2-norm condition
+    # number is λ_max/λ_min, from eigvalsh at a fraction of the SVD's cost (every step).
+    lam = np.linalg.eigvalsh(Og)
+    lo, hi = lam.item(0), lam.item(-1)
+    cond = hi / lo if lo > 0.0 else _INF
+    if not math.isfinite(cond) or cond > max_condition:
+        return None, _ILL.format(cond, max_condition)
+    est = np.linalg.solve(Og.T, M.T).T
     if not _finite(est):
         return None, 'estimate would be non-finite; not updated'
     return est, ''
@@ -603,14 +572,7 @@ class AdaptiveEstimator:
 def filter_step_terms(prev: FilterState, state: FilterState, A: np.ndarray):
     """x̂_k|k-1 and the one-step smoother gain L_k = P̃_k-1 A' R_k^-1 of a filter step that
     went from ``prev`` to ``state`` with transition matrix ``A`` (for 'covariance' stats)."""
-    AP = A @ prev.P_prop
-    token = _FP_STATE.set(_FP_QUIET)
-    try:
-        L = _SOLVE(state.P_pred, AP, signature='dd->d').T
-    finally:
-        _FP_STATE.reset(token)
-    if L.item(0) != L.item(0):          # NaN-filled: singular P_pred raises LinAlgError
-        L = np.linalg.solve(state.P_pred, AP).T
+    L = np.linalg.solve(state.P_pred, A @ prev.P_prop).T
     return state.x_pred, L
 
 

@@ -644,9 +644,9 @@ def test_filter_step_terms_is_the_smoother_gain_and_raises_on_singular_P_pred():
 
 @pytest.mark.parametrize('n', [1, 2, 6])
 @pytest.mark.parametrize('rows', [1, 3])
-def test_solve_right_is_np_linalg_solve_bit_for_bit(n, rows):
-    """The guarded solve equals the np.linalg.solve it replaces, bit for bit (for N = 1 the
-    division/reciprocal of this venv's OpenBLAS; within an ulp on any other BLAS)."""
+def test_solve_right_equals_np_linalg_solve(n, rows):
+    """The guarded solve equals np.linalg.solve (N = 1 is Python float arithmetic: the same
+    as this venv's OpenBLAS bit for bit, within an ulp of any other BLAS)."""
     from rs_estimator.estimation import _solve_right
     rng = np.random.default_rng(10 * n + rows)
     for _ in range(200):
@@ -654,4 +654,4 @@ def test_solve_right_is_np_linalg_solve_bit_for_bit(n, rows):
         Og, M = X.T @ X, rng.standard_normal((rows, n))
         est, reason = _solve_right(M, Og, 1e12)
         assert reason == ''
-        np.testing.assert_array_equal(est, np.linalg.solve(Og.T, M.T).T)
+        np.testing.assert_allclose(est, np.linalg.solve(Og.T, M.T).T, rtol=1e-15, atol=0)
