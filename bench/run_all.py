@@ -1,6 +1,6 @@
 """Run every bench and write bench/results.md (the table the README includes).
 
-    .venv/bin/python bench/run_all.py [--quick] [--only filters,montecarlo,node,replay]
+    .venv/bin/python bench/run_all.py [--quick] [--only filters,montecarlo,estimation,node,replay]
 
 Each bench runs in its own process with ``--json PATH`` (and ``--quick``). bench_filters.py
 and bench_montecarlo.py are rendered here. Other benches (bench_node.py, bench_replay.py)
@@ -23,7 +23,8 @@ import tempfile
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 BENCHES = (('filters', 'bench_filters.py'), ('montecarlo', 'bench_montecarlo.py'),
-           ('node', 'bench_node.py'), ('replay', 'bench_replay.py'))
+           ('estimation', 'bench_estimation.py'), ('node', 'bench_node.py'),
+           ('replay', 'bench_replay.py'))
 
 
 def run_bench(script: str, quick: bool, timeout: float):
@@ -207,7 +208,7 @@ def machine():
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--quick', action='store_true', help='smaller sizes (for a smoke run)')
-    ap.add_argument('--only', help='comma-separated subset: filters,montecarlo,node,replay')
+    ap.add_argument('--only', help='comma-separated subset: ' + ','.join(n for n, _ in BENCHES))
     ap.add_argument('--output', default=os.path.join(HERE, 'results.md'))
     ap.add_argument('--timeout', type=float, default=1800.0, help='per bench, seconds')
     ap.add_argument('--raw', help='also write every bench\'s JSON here')
