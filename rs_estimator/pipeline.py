@@ -306,6 +306,12 @@ class Pipeline:
     def topics(self) -> List[str]:
         return list(self._sensors)
 
+    def set_reader(self, topic: str, read):
+        """Read the sensor on ``topic`` with ``read(msg) -> (header stamp or None, values)``
+        from now on: the node hands in one that reads CDR bytes (:mod:`rs_estimator.wire`),
+        with the same results as the attribute-access reader it replaces."""
+        self._sensors[topic].read = read
+
     def stamped(self, topic: str) -> bool:
         """Whether the sensor on ``topic`` is stamped by its header (else by receive time)."""
         return self._use_header and self._sensors[topic].stamped

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import struct
 from types import SimpleNamespace
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -103,8 +103,11 @@ class _Split(Exception):
         self.pos = pos
 
 
-def _plan_decode(fields, rows: np.ndarray):
-    """Offsets of every field for the rows (all of one length), from row 0, checked on all."""
+def _plan_decode(fields, rows: np.ndarray, prefixes: Optional[list] = None):
+    """Offsets of every field for the rows (all of one length), from row 0, checked on all.
+
+    ``prefixes``, if given, receives (offset, value) of every length field read (string
+    lengths and sequence counts): the bytes that decide the layout."""
     plan = []
     pos = 4
     L = rows.shape[1]
@@ -117,6 +120,8 @@ def _plan_decode(fields, rows: np.ndarray):
             if np.any(col != col[0]):
                 raise _Split(pos)
             n = int(col[0])
+            if prefixes is not None:
+                prefixes.append((pos, n))
             pos += 4
             if prim == 'msgseq':
                 if n:
@@ -132,6 +137,8 @@ def _plan_decode(fields, rows: np.ndarray):
                     m = int(rows[0, pos:pos + 4].copy().view('<u4')[0])
                     if m < 1 or pos + 4 + m > L:
                         raise CdrError(f'bad string length {m} in field {path!r}')
+                    if prefixes is not None:
+                        prefixes.append((pos, m))
                     names.append(rows[0, pos + 4:pos + 3 + m].tobytes().decode())
                     pos += 4 + m
                 if rows.shape[0] > 1 and np.any(rows[1:, start:pos] != rows[0, start:pos]):
@@ -158,6 +165,16 @@ def _plan_decode(fields, rows: np.ndarray):
     if pos > L:
         raise CdrError(f'message is {L} bytes, its layout ends at {pos}')
     return plan
+
+
+def plan_message(type_name: str, raw) -> Tuple[list, List[Tuple[int, int]]]:
+    """The layout of one message's CDR bytes: ([(path, prim, offset, count)], the (offset,
+    value) of every length field). Raises CdrError for bytes that are not such a message."""
+    rows = np.frombuffer(raw, dtype=np.uint8).reshape(1, -1)
+    if rows.shape[1] < 4 or rows[0, 1] != 1:
+        raise CdrError(f'{type_name}: not little-endian CDR')
+    prefixes: List[Tuple[int, int]] = []
+    return _plan_decode(flat_fields(type_name), rows, prefixes), prefixes
 
 
 def _apply_plan(plan, rows: np.ndarray, out: Dict[str, np.ndarray], idx: np.ndarray, n: int):

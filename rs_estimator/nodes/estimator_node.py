@@ -24,10 +24,12 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from msg_adapters import ModelLayout, VectorCovLayout, fill_diagnostics
+from msg_adapters import compile_reader, fill_diagnostics, ModelLayout, VectorCovLayout
+from rclpy.serialization import deserialize_message
 from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config)
 from rs_estimator.nodes.common import declare, message_class, parameter_value, qos_profile, run
 from rs_estimator.pipeline import Pipeline
+from rs_estimator.wire import CdrError, RawReader, RawVectorWriter, Unsupported
 
 NODE_NAME = 'rs_estimator'
 WARN_PERIOD_S = 5.0
@@ -73,16 +75,26 @@ class _EstimatorMixin:
         frame = cfg.output.frame_id
         self._state_layout = VectorCovLayout(cfg.state_names, frame)
         self._model_layout = ModelLayout(cfg.model.n_states, cfg.model.n_outputs, frame)
-        # Messages are serialised on publish, so one instance per topic is reused.
+        # Outputs are written as CDR bytes (rs_estimator.wire) where the message definitions
+        # are installed, else filled as messages: one instance per topic, reused.
         self._state_msg, self._pred_msg, self._model_msg = JointState(), JointState(), \
             JointState()
+        try:
+            self._state_wire = RawVectorWriter(self._state_layout.names, frame)
+            self._model_wire = RawVectorWriter(self._model_layout.names, frame)
+        except (Unsupported, CdrError) as exc:
+            self.get_logger().info(f'outputs published as messages ({exc})')
+            self._state_wire = self._model_wire = None
         self._subs = []
         for mc in cfg.measurements:
             cls = message_class(mc.type)
             needs_clock = not self.pipeline.stamped(mc.topic)
+            raw = self._raw_reader(mc, cls)
+            if raw is not None:
+                self.pipeline.set_reader(mc.topic, raw.read)
             self._subs.append(self.create_subscription(
                 cls, mc.topic, self._measurement_callback(mc.topic, needs_clock),
-                qos_profile(mc.qos)))
+                qos_profile(mc.qos), raw=raw is not None))
         if cfg.control.enabled:
             cls = message_class(cfg.control.type)
             topic = cfg.control.topic
@@ -104,6 +116,24 @@ class _EstimatorMixin:
             f'θ={cfg.filter.theta:g}; sensors: '
             + ', '.join(f'{m.name} on {m.topic} ({m.type} {list(m.fields)})'
                         for m in cfg.measurements))
+
+    def _raw_reader(self, mc, cls):
+        """A reader of the sensor's CDR bytes, or None (then rclpy builds the messages)."""
+        typed = compile_reader(mc.type, mc.fields, mc.topic).read
+
+        def fallback(raw):
+            # a message whose layout the byte reader cannot plan: let rclpy decode it; what
+            # rclpy cannot decode is counted as malformed like any unreadable message
+            try:
+                msg = deserialize_message(raw, cls)
+            except Exception as exc:    # rclpy raises its own error types here
+                raise CdrError(f'{mc.topic}: {type(exc).__name__}: {exc}') from None
+            return typed(msg)
+        try:
+            return RawReader(mc.type, mc.fields, mc.topic, fallback=fallback)
+        except Unsupported as exc:
+            self.get_logger().info(f'{mc.topic}: messages decoded by rclpy ({exc})')
+            return None
 
     def _teardown(self):
         for sub in self._subs:
@@ -156,23 +186,29 @@ class _EstimatorMixin:
         # Lazy publishing: an output nobody subscribes to is not filled or serialised (1.4 µs
         # to ask against ~8 µs to publish). Outputs are volatile, so no subscriber misses
         # anything it could have received; the model is sent once one appears.
-        layout = self._state_layout
         if self._state_pub.get_subscription_count():
-            self._state_pub.publish(layout.fill(self._state_msg, est.stamp_ns, est.x, est.P,
-                                                True))
+            self._state_pub.publish(self._vector_out(self._state_msg, est.stamp_ns, est.x,
+                                                     est.P))
         pred = self._pred_pub
         if pred is not None and pred.get_subscription_count():
-            pred.publish(layout.fill(self._pred_msg, est.stamp_ns, est.x_pred, est.P_pred,
-                                     True))
+            pred.publish(self._vector_out(self._pred_msg, est.stamp_ns, est.x_pred,
+                                          est.P_pred))
         if self._model_pub is not None:
             # Â, Ĉ change every step only while the adaptive estimator runs; otherwise they
             # are published when they change (a parameter set) and with the diagnostics.
             if self._adapting or self._model_dirty:
                 self._publish_model(est.stamp_ns, est.A_hat, est.C_hat)
 
+    def _vector_out(self, msg, stamp_ns, x, P):
+        if self._state_wire is not None:
+            return self._state_wire.encode(stamp_ns, x, P)
+        return self._state_layout.fill(msg, stamp_ns, x, P, True)
+
     def _publish_model(self, stamp_ns, A, C):
         if self._model_pub.get_subscription_count():
-            self._model_pub.publish(self._model_layout.fill(self._model_msg, stamp_ns, A, C))
+            self._model_pub.publish(
+                self._model_wire.encode(stamp_ns, A, C) if self._model_wire is not None
+                else self._model_layout.fill(self._model_msg, stamp_ns, A, C))
             self._model_dirty = False
 
     def _publish_diagnostics(self):
