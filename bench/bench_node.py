@@ -3,15 +3,22 @@ node, in the same run, on the same input stream (issue 6, item 5). Prints number
 ratios; asserts nothing.
 
 Processes (one ROS domain, loopback): a *source* publishes Vector3Stamped (stamped with the
-wall clock at publish) on /bench/echo_in, where an *echo* node republishes each message
-unchanged on /bench/echo, or on /bench/in, which ``estimator_node`` filters and answers on
-~/state (~/prediction and ~/model have no subscriber here). This process receives both
-outputs. Each phase drives one path at a time with the same stream (same values, same
-pacing), so the two paths never compete for the two cores.
+wall clock at publish) to one of three paths, each answering to this process:
 
-- latency: 1 kHz, round trip source -> echo or node -> this process (p50, p99);
+- ``echo``: a trivial rclpy node that republishes each message unchanged (typed messages);
+- ``echo_raw``: the same with CDR bytes in and out (``raw=True``), the least a Python node
+  can do per message: the floor rclpy and the middleware set;
+- ``node``: ``estimator_node`` (bytes in and out, rs_estimator.wire), answering on ~/state
+  (~/prediction and ~/model have no subscriber here, so the node skips them).
+
+Each phase drives one path at a time with the same stream (same values, same pacing), so
+the paths never compete for the two cores, and every phase and path runs ``--repeats``
+times, interleaved, medians reported: this VM stops a running thread for > 0.1 ms about
+every 10 ms (measured at start), and other tenants come and go.
+
+- latency: 1 kHz, round trip source -> path -> this process (p50, p99);
 - throughput: the source publishes at each rate (10 kHz ...), reliable QoS, depth 1000;
-  received count (loss) for both paths.
+  received count (loss).
 
 The source paces itself by sleeping (above 2 kHz it does not spin between messages: a
 spinning source took a whole core from the paths it measures) and publishes in bursts when
@@ -24,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import struct
 import subprocess
 import sys
 import tempfile
@@ -53,16 +61,18 @@ def _spin_loop(node, until, timeout):
     return until()
 
 
-def run_echo():
-    """A trivial node: /bench/in -> /bench/echo, the same message."""
+def run_echo(raw: bool = False):
+    """A trivial node: the same message back, as an rclpy message (``raw``: as CDR bytes,
+    which is as little as a Python node can do per message)."""
     import rclpy
     from geometry_msgs.msg import Vector3Stamped
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
     rclpy.init()
-    node = rclpy.create_node('bench_echo')
-    pub = node.create_publisher(Vector3Stamped, '/bench/echo', _qos())
-    node.create_subscription(Vector3Stamped, '/bench/echo_in', pub.publish, _qos())
+    node = rclpy.create_node('bench_echo_raw' if raw else 'bench_echo')
+    tag = 'echo_raw' if raw else 'echo'
+    pub = node.create_publisher(Vector3Stamped, f'/bench/{tag}', _qos())
+    node.create_subscription(Vector3Stamped, f'/bench/{tag}_in', pub.publish, _qos(), raw=raw)
     ex = EventsExecutor()
     ex.add_node(node)
     try:
@@ -78,6 +88,7 @@ def run_source(rate: float, count: int, topic: str, subscribers: int = 1):
     """Publish ``count`` messages at ``rate`` on ``topic`` once ``subscribers`` matched."""
     import rclpy
     from geometry_msgs.msg import Vector3Stamped
+    from rclpy.serialization import serialize_message
     rclpy.init()
     node = rclpy.create_node('bench_source')
     pub = node.create_publisher(Vector3Stamped, topic, _qos())
@@ -88,11 +99,17 @@ def run_source(rate: float, count: int, topic: str, subscribers: int = 1):
             return 1
         rclpy.spin_once(node, timeout_sec=0.05)
     time.sleep(0.5)     # let the subscribers' readers settle after matching
-    msg = Vector3Stamped()
+    # The source is apparatus: it publishes the CDR bytes of each message (rclpy's own
+    # serialisation, done before the clock starts) with the stamp patched in at publish.
+    rng = np.random.default_rng(0)
+    frames = []
+    for v in rng.standard_normal(count).tolist():
+        msg = Vector3Stamped()
+        msg.vector.x = v
+        frames.append(bytearray(serialize_message(msg)))
+    stamp_at = struct.Struct('<iI')     # header.stamp: right after the encapsulation
     period = 1.0 / rate
     t0 = time.perf_counter()
-    rng = np.random.default_rng(0)
-    values = rng.standard_normal(count).tolist()
     spin = rate <= 2000.0
     for i in range(count):
         target = t0 + i * period
@@ -105,10 +122,9 @@ def run_source(rate: float, count: int, topic: str, subscribers: int = 1):
                     time.sleep(target - now - 1e-4)
                 while time.perf_counter() < target:
                     pass
-        stamp = time.time_ns()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-        msg.vector.x = values[i]
-        pub.publish(msg)
+        frame = frames[i]
+        stamp_at.pack_into(frame, 4, *divmod(time.time_ns(), 1_000_000_000))
+        pub.publish(bytes(frame))
     elapsed = time.perf_counter() - t0
     print(f'source: {count} messages in {elapsed:.3f} s ({count / elapsed:.0f} msg/s)',
           flush=True)
@@ -171,20 +187,41 @@ def _percentiles(lat_ns):
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
+def _stalls(seconds: float = 1.0):
+    """How often this VM stops a running thread: (stalls > 100 µs per second, longest ms)."""
+    ts = []
+    end = time.perf_counter() + seconds
+    while True:
+        t = time.perf_counter()
+        ts.append(t)
+        if t > end:
+            break
+    gaps = np.diff(np.asarray(ts))
+    return float(np.sum(gaps > 1e-4)) / seconds, float(gaps.max() * 1e3)
+
+
+PATHS = (('echo', '/bench/echo_in', 'geometry_msgs', '/bench/echo'),
+         ('echo_raw', '/bench/echo_raw_in', 'geometry_msgs', '/bench/echo_raw'),
+         ('node', '/bench/in', 'sensor_msgs', '/rs_estimator/state'))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--role', choices=('main', 'echo', 'source'), default='main')
+    parser.add_argument('--role', choices=('main', 'echo', 'echo_raw', 'source'),
+                        default='main')
     parser.add_argument('--domain', type=int, default=19)
     parser.add_argument('--rates', default='10000,20000')
     parser.add_argument('--seconds', type=float, default=2.0)
     parser.add_argument('--latency-count', type=int, default=2000)
+    parser.add_argument('--repeats', type=int, default=3,
+                        help='runs of every phase and path, interleaved; medians reported')
     parser.add_argument('--rate', type=float, default=1000.0)
     parser.add_argument('--count', type=int, default=1000)
     parser.add_argument('--topic', default='/bench/in')
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
     args = parser.parse_args(argv)
-    if args.role == 'echo':
-        return run_echo()
+    if args.role in ('echo', 'echo_raw'):
+        return run_echo(raw=args.role == 'echo_raw')
     if args.role == 'source':
         return run_source(args.rate, args.count, args.topic)
 
@@ -207,79 +244,63 @@ def main(argv=None) -> int:
         logs.append(log)
         return subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
 
-    procs = [spawn('echo', [sys.executable, me, '--role', 'echo']),
-             spawn('estimator', [os.path.join(BIN, 'estimator_node'), '--executor',
-                                 args.executor, '--ros-args', '--params-file', cfg])]
-    path_pid = {'echo': procs[0].pid, 'node': procs[1].pid}
+    procs = {'echo': spawn('echo', [sys.executable, me, '--role', 'echo']),
+             'echo_raw': spawn('echo_raw', [sys.executable, me, '--role', 'echo_raw']),
+             'node': spawn('estimator', [os.path.join(BIN, 'estimator_node'), '--executor',
+                                         args.executor, '--ros-args', '--params-file', cfg])}
     rclpy.init()
     node = rclpy.create_node('bench_main')
-    got = {'echo': [], 'node': []}
+    got = {path: [] for path, _, _, _ in PATHS}
+    stamp_at = struct.Struct('<iI')
 
     def on(name):
+        # The receiver is apparatus too: raw CDR, only the header stamp is read, so the
+        # heavier JointState costs this process no more than the echo's Vector3Stamped.
         lst = got[name]
 
-        def cb(msg):
-            lst.append(time.time_ns() - (msg.header.stamp.sec * 1_000_000_000
-                                         + msg.header.stamp.nanosec))
+        def cb(raw):
+            sec, nanosec = stamp_at.unpack_from(raw, 4)
+            lst.append(time.time_ns() - (sec * 1_000_000_000 + nanosec))
         return cb
 
-    subs = [node.create_subscription(Vector3Stamped, '/bench/echo', on('echo'), _qos()),
-            node.create_subscription(JointState, '/rs_estimator/state', on('node'), _qos())]
+    subs = [node.create_subscription(JointState if pkg == 'sensor_msgs' else Vector3Stamped,
+                                     out, on(path), _qos(), raw=True)
+            for path, _, pkg, out in PATHS]
     try:
         ok = _spin_loop(node, lambda: all(s.get_publisher_count() >= 1 for s in subs), 60.0)
         if not ok:
             print('the echo and estimator outputs did not match within 60 s')
             return 1
+        stalls, longest = _stalls()
         print(f'# node bench: domain {args.domain}, estimator executor {args.executor}, '
-              f'reliable QoS depth {DEPTH}; load average {os.getloadavg()[0]:.2f}')
+              f'reliable QoS depth {DEPTH}, {args.repeats} repeats (medians); load average '
+              f'{os.getloadavg()[0]:.2f}; this VM stalls a running thread for > 0.1 ms '
+              f'{stalls:.0f} times a second (longest {longest:.1f} ms)')
         phases = [('latency', args.rate, args.latency_count)] + [
             ('throughput', float(r), int(float(r) * args.seconds))
             for r in args.rates.split(',') if r]
-        rows = []
-        for phase, rate, count in phases:
-            res, cpu = {}, {}
-            for path, topic in (('echo', '/bench/echo_in'), ('node', '/bench/in')):
-                lst = got[path]
-                lst.clear()
-                pid = path_pid[path]
-                c0 = (_cpu_s(pid), _cpu_s())
-                src = spawn(f'source-{phase}-{int(rate)}-{path}',
-                            [sys.executable, me, '--role', 'source', '--rate', str(rate),
-                             '--count', str(count), '--topic', topic])
-                _drain(node, lst, count, src, count / rate + 60.0)
-                src.wait(timeout=30)
-                res[path] = list(lst)
-                # CPU per message sent: where the time goes when a path falls behind.
-                cpu[path] = ((_cpu_s(pid) - c0[0]) / count * 1e6,
-                             (_cpu_s() - c0[1]) / count * 1e6)
-            rows.append((phase, rate, count, res, cpu))
-        print()
-        print('| phase | rate [msg/s] | sent | path | received | lost | p50 [ms] | p99 [ms] | '
-              'path CPU [µs/msg] | receiver CPU [µs/msg] |')
-        print('|---|---|---|---|---|---|---|---|---|---|')
-        summary = []
-        for phase, rate, count, res, cpu in rows:
-            for path in ('echo', 'node'):
-                lat = res[path]
-                p50, p99 = _percentiles(lat)
-                print(f'| {phase} | {rate:.0f} | {count} | {path} | {len(lat)} | '
-                      f'{count - len(lat)} | {p50:.3f} | {p99:.3f} | {cpu[path][0]:.0f} | '
-                      f'{cpu[path][1]:.0f} |')
-            e50, e99 = _percentiles(res['echo'])
-            n50, n99 = _percentiles(res['node'])
-            summary.append((phase, rate, len(res['echo']) / count, len(res['node']) / count,
-                            n50 - e50, n99 - e99, n99 / e99 if e99 else float('nan')))
-        print()
-        print('| phase | rate | delivered echo | delivered node | node - echo p50 [ms] | '
-              'node - echo p99 [ms] | p99 ratio node/echo |')
-        print('|---|---|---|---|---|---|---|')
-        for phase, rate, de, dn, d50, d99, r99 in summary:
-            print(f'| {phase} | {rate:.0f} | {de:.4f} | {dn:.4f} | {d50:+.3f} | {d99:+.3f} | '
-                  f'{r99:.2f} |')
+        runs = {}       # (phase, rate, path) -> [(latencies, path CPU, receiver CPU)]
+        for rep in range(args.repeats):
+            for phase, rate, count in phases:
+                for path, topic, _, _ in PATHS:
+                    lst = got[path]
+                    lst.clear()
+                    pid = procs[path].pid
+                    c0 = (_cpu_s(pid), _cpu_s())
+                    src = spawn(f'source-{phase}-{int(rate)}-{path}-{rep}',
+                                [sys.executable, me, '--role', 'source', '--rate', str(rate),
+                                 '--count', str(count), '--topic', topic])
+                    _drain(node, lst, count, src, count / rate + 60.0)
+                    src.wait(timeout=30)
+                    # CPU per message sent: where the time goes when a path falls behind.
+                    runs.setdefault((phase, rate, count, path), []).append(
+                        (list(lst), (_cpu_s(pid) - c0[0]) / count * 1e6,
+                         (_cpu_s() - c0[1]) / count * 1e6))
+        _report(runs)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-        for p in procs:
+        for p in procs.values():
             if p.poll() is None:
                 p.send_signal(2)
                 try:
@@ -289,6 +310,31 @@ def main(argv=None) -> int:
         for log in logs:
             log.close()
     return 0
+
+
+def _report(runs):
+    print()
+    print('| phase | rate [msg/s] | sent | path | received (each run) | p50 [ms] | p99 [ms] | '
+          'path CPU [µs/msg] | receiver CPU [µs/msg] |')
+    print('|---|---|---|---|---|---|---|---|---|')
+    med = {}
+    for (phase, rate, count, path), rs in runs.items():
+        pct = [_percentiles(lat) for lat, _, _ in rs]
+        p50 = float(np.median([p[0] for p in pct]))
+        p99 = float(np.median([p[1] for p in pct]))
+        delivered = float(np.median([len(lat) for lat, _, _ in rs])) / count
+        med[(phase, rate, path)] = (delivered, p50, p99)
+        print(f'| {phase} | {rate:.0f} | {count} | {path} | '
+              f'{", ".join(str(len(lat)) for lat, _, _ in rs)} | {p50:.3f} | {p99:.3f} | '
+              f'{np.median([c for _, c, _ in rs]):.0f} | {np.median([c for _, _, c in rs]):.0f} |')
+    print()
+    print('| phase | rate | delivered echo / echo_raw / node | node - echo p50 [ms] | '
+          'node - echo p99 [ms] | node - echo_raw p99 [ms] |')
+    print('|---|---|---|---|---|---|')
+    for phase, rate in dict.fromkeys((ph, r) for ph, r, _, _ in runs):
+        e, er, n = (med[(phase, rate, p)] for p in ('echo', 'echo_raw', 'node'))
+        print(f'| {phase} | {rate:.0f} | {e[0]:.4f} / {er[0]:.4f} / {n[0]:.4f} | '
+              f'{n[1] - e[1]:+.3f} | {n[2] - e[2]:+.3f} | {n[2] - er[2]:+.3f} |')
 
 
 if __name__ == '__main__':
