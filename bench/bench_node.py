@@ -16,6 +16,8 @@ the paths never compete for the two cores, and every phase and path runs ``--rep
 times, interleaved, medians reported: this VM stops a running thread for > 0.1 ms about
 every 10 ms (measured at start), and other tenants come and go.
 
+- warm-up: 2000 messages at 2 kHz through every path, not measured (the estimator's
+  Riccati converges in the first ~700);
 - latency: 1 kHz, round trip source -> path -> this process (p50, p99);
 - throughput: the source publishes at each rate (10 kHz ...), reliable QoS, depth 1000;
   received count (loss).
@@ -279,6 +281,15 @@ def main(argv=None) -> int:
         phases = [('latency', args.rate, args.latency_count)] + [
             ('throughput', float(r), int(float(r) * args.seconds))
             for r in args.rates.split(',') if r]
+        # Warm-up, not measured: the estimator runs its reference step until the Riccati
+        # (2.15) converges (~700 steps here), then the fixed gain the phases measure.
+        for path, topic, _, _ in PATHS:
+            got[path].clear()
+            src = spawn(f'source-warmup-{path}', [sys.executable, me, '--role', 'source',
+                                                  '--rate', '2000', '--count', '2000',
+                                                  '--topic', topic])
+            _drain(node, got[path], 2000, src, 60.0)
+            src.wait(timeout=30)
         runs = {}       # (phase, rate, path) -> [(latencies, path CPU, receiver CPU)]
         for rep in range(args.repeats):
             for phase, rate, count in phases:
