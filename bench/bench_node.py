@@ -11,10 +11,12 @@ wall clock at publish) to one of three paths, each answering to this process:
 - ``node``: ``estimator_node`` (bytes in and out, rs_estimator.wire), answering on ~/state
   (~/prediction and ~/model have no subscriber here, so the node skips them).
 
-Each phase drives one path at a time with the same stream (same values, same pacing), so
-the paths never compete for the two cores, and every phase and path runs ``--repeats``
-times, interleaved, medians reported: this VM stops a running thread for > 0.1 ms about
-every 10 ms (measured at start), and other tenants come and go.
+The latency phase drives the three paths in the same window, each message of the stream to
+each path in turn (staggered by a third of the period), so that the machine's stalls fall on
+all of them alike; a throughput phase drives one path at a time with the same stream, so the
+paths never compete for the two cores. Every phase runs ``--repeats`` times, medians
+reported: this VM stops a running thread for > 0.1 ms about every 10 ms (measured at start),
+and other tenants come and go.
 
 - warm-up: 2000 messages at 2 kHz through every path, not measured (the estimator's
   Riccati converges in the first ~700);
@@ -38,6 +40,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from typing import Sequence
 
 import numpy as np
 
@@ -86,21 +89,25 @@ def run_echo(raw: bool = False):
     return 0
 
 
-def run_source(rate: float, count: int, topic: str, subscribers: int = 1):
-    """Publish ``count`` messages at ``rate`` on ``topic`` once ``subscribers`` matched."""
+def run_source(rate: float, count: int, topics: Sequence[str]):
+    """Publish ``count`` messages at ``rate`` on each of ``topics`` once each has matched a
+    subscriber; with several topics the same message goes to each in turn, staggered by
+    1/(rate * len(topics)), so that a stall of the machine falls on all of them alike."""
     import rclpy
     from geometry_msgs.msg import Vector3Stamped
     from rclpy.serialization import serialize_message
     rclpy.init()
     node = rclpy.create_node('bench_source')
-    pub = node.create_publisher(Vector3Stamped, topic, _qos())
+    pubs = [node.create_publisher(Vector3Stamped, t, _qos()) for t in topics]
     deadline = time.monotonic() + 60.0
-    while pub.get_subscription_count() < subscribers:
+    while any(p.get_subscription_count() < 1 for p in pubs):
         if time.monotonic() > deadline:
             print('source: subscribers did not match', file=sys.stderr)
             return 1
         rclpy.spin_once(node, timeout_sec=0.05)
-    time.sleep(0.5)     # let the subscribers' readers settle after matching
+    # Matching is not symmetric: the readers may see this writer later than it sees them, and
+    # a reliable volatile reader drops what comes before; 0.5 s lost one message in ~20 runs.
+    time.sleep(1.5)
     # The source is apparatus: it publishes the CDR bytes of each message (rclpy's own
     # serialisation, done before the clock starts) with the stamp patched in at publish.
     rng = np.random.default_rng(0)
@@ -110,10 +117,10 @@ def run_source(rate: float, count: int, topic: str, subscribers: int = 1):
         msg.vector.x = v
         frames.append(bytearray(serialize_message(msg)))
     stamp_at = struct.Struct('<iI')     # header.stamp: right after the encapsulation
-    period = 1.0 / rate
+    period = 1.0 / (rate * len(pubs))
     t0 = time.perf_counter()
-    spin = rate <= 2000.0
-    for i in range(count):
+    spin = rate * len(pubs) <= 5000.0
+    for i in range(count * len(pubs)):
         target = t0 + i * period
         now = time.perf_counter()
         if target > now:
@@ -124,13 +131,13 @@ def run_source(rate: float, count: int, topic: str, subscribers: int = 1):
                     time.sleep(target - now - 1e-4)
                 while time.perf_counter() < target:
                     pass
-        frame = frames[i]
+        frame = frames[i // len(pubs)]
         stamp_at.pack_into(frame, 4, *divmod(time.time_ns(), 1_000_000_000))
-        pub.publish(bytes(frame))
+        pubs[i % len(pubs)].publish(bytes(frame))
     elapsed = time.perf_counter() - t0
-    print(f'source: {count} messages in {elapsed:.3f} s ({count / elapsed:.0f} msg/s)',
-          flush=True)
-    time.sleep(2.0)     # keep the writer alive while reliable samples drain
+    print(f'source: {count} messages on {len(pubs)} topic(s) in {elapsed:.3f} s '
+          f'({count / elapsed:.0f} msg/s each)', flush=True)
+    time.sleep(2.0)     # keep the writers alive while reliable samples drain
     node.destroy_node()
     rclpy.try_shutdown()
     return 0
@@ -219,13 +226,13 @@ def main(argv=None) -> int:
                         help='runs of every phase and path, interleaved; medians reported')
     parser.add_argument('--rate', type=float, default=1000.0)
     parser.add_argument('--count', type=int, default=1000)
-    parser.add_argument('--topic', default='/bench/in')
+    parser.add_argument('--topic', default='/bench/in', help='comma-separated for several')
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
     args = parser.parse_args(argv)
     if args.role in ('echo', 'echo_raw'):
         return run_echo(raw=args.role == 'echo_raw')
     if args.role == 'source':
-        return run_source(args.rate, args.count, args.topic)
+        return run_source(args.rate, args.count, args.topic.split(','))
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
@@ -293,20 +300,28 @@ def main(argv=None) -> int:
         runs = {}       # (phase, rate, path) -> [(latencies, path CPU, receiver CPU)]
         for rep in range(args.repeats):
             for phase, rate, count in phases:
-                for path, topic, _, _ in PATHS:
-                    lst = got[path]
-                    lst.clear()
-                    pid = procs[path].pid
-                    c0 = (_cpu_s(pid), _cpu_s())
-                    src = spawn(f'source-{phase}-{int(rate)}-{path}-{rep}',
+                # Latency: the three paths in the same window (staggered); throughput: one
+                # path at a time, so that they do not compete for the cores.
+                groups = [PATHS] if phase == 'latency' else [(p,) for p in PATHS]
+                for group in groups:
+                    for path, _, _, _ in group:
+                        got[path].clear()
+                    c0 = {path: (_cpu_s(procs[path].pid), _cpu_s()) for path, _, _, _ in group}
+                    tag = '+'.join(path for path, _, _, _ in group)
+                    src = spawn(f'source-{phase}-{int(rate)}-{tag}-{rep}',
                                 [sys.executable, me, '--role', 'source', '--rate', str(rate),
-                                 '--count', str(count), '--topic', topic])
-                    _drain(node, lst, count, src, count / rate + 60.0)
+                                 '--count', str(count),
+                                 '--topic', ','.join(t for _, t, _, _ in group)])
+                    for path, _, _, _ in group:
+                        _drain(node, got[path], count, src, count / rate + 60.0)
                     src.wait(timeout=30)
-                    # CPU per message sent: where the time goes when a path falls behind.
-                    runs.setdefault((phase, rate, count, path), []).append(
-                        (list(lst), (_cpu_s(pid) - c0[0]) / count * 1e6,
-                         (_cpu_s() - c0[1]) / count * 1e6))
+                    for path, _, _, _ in group:
+                        # CPU per message sent: where the time goes when a path falls behind
+                        # (for the latency group the receiver's is shared by the paths).
+                        pid = procs[path].pid
+                        runs.setdefault((phase, rate, count, path), []).append(
+                            (list(got[path]), (_cpu_s(pid) - c0[path][0]) / count * 1e6,
+                             (_cpu_s() - c0[path][1]) / count * 1e6))
         _report(runs)
     finally:
         node.destroy_node()
