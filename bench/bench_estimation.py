@@ -32,8 +32,9 @@ sys.path.insert(0, os.path.dirname(HERE))
 from rs_estimator.estimation import AdaptiveEstimator, filter_step_terms  # noqa: E402
 from rs_estimator.filters import (  # noqa: E402
     KalmanFilter, RiskSensitiveFilter, _sym, existence_bound)
-from rs_estimator.model import LinearGaussianModel  # noqa: E402
 from rs_estimator.plant import simulate  # noqa: E402
+
+from bench_filters import bench_model  # noqa: E402  (the same random plants)
 
 
 # -- the baseline: the original update algorithm, verbatim (do not optimise) ----------------
@@ -189,15 +190,6 @@ class BaselineEstimator:
 
 
 # -- data --------------------------------------------------------------------------------------
-
-def bench_model(N, P, seed=0):
-    """A stable random plant (the same generator as bench_filters.py)."""
-    rng = np.random.default_rng(seed + 10 * N + P)
-    A = rng.standard_normal((N, N))
-    A *= 0.9 / np.max(np.abs(np.linalg.eigvals(A)))
-    return LinearGaussianModel(A, 0.5 * rng.standard_normal((N, N)) + 0.5 * np.eye(N),
-                               rng.standard_normal((P, N)), 0.7 * np.eye(P))
-
 
 def filter_steps(model, T, risk_sensitive=False, seed=1):
     """Per step the arguments ``Pipeline._adapt`` hands to ``update``: (x_prev, x, y, P_prev,

@@ -446,12 +446,19 @@ class AdaptiveEstimator:
                 np.multiply(self._UA, xp, out=self._WA)
                 self._SA += self._WA
             self._pairs += 1
+        mc = self.max_condition
+        return self._estimates(need_pair, eA, eC,
+                               lambda: _solve_right(self._J, self._OA, mc),
+                               lambda: _solve_right(self._T, self._OC, mc))
+
+    def _estimates(self, need_pair, eA, eC, solve_A, solve_C) -> np.ndarray:
+        """Â and/or Ĉ from the statistics once warmed up (3.3)-(3.5); the reasons why not."""
         reasons = []
         if eA:
             if self._pairs < self.warmup:
                 reasons.append(f'warm-up: {self._pairs} of {self.warmup} state pairs')
             elif need_pair:
-                A, reason = _solve_right(self._J, self._OA, self.max_condition)
+                A, reason = solve_A()
                 if A is None:
                     reasons.append('A: ' + reason)
                 else:
@@ -460,13 +467,13 @@ class AdaptiveEstimator:
             if self._states < self.warmup:
                 reasons.append(f'warm-up: {self._states} of {self.warmup} states')
             else:
-                C, reason = _solve_right(self._T, self._OC, self.max_condition)
+                C, reason = solve_C()
                 if C is None:
                     reasons.append('C: ' + reason)
                 else:
                     self._C, self._C_ready = C, True
-        self.last_reason = '; '.join(dict.fromkeys(reasons)) if reasons else ''
-        return self._A.copy()
+        self.last_reason = '; '.join(dict.fromkeys(reasons))
+        return self.A_hat
 
     def _update_one(self, xp, x, y, P_prev, P, x_pred, L, eA, eC, need_pair, cov, lam, decay):
         """The rest of :meth:`update` for N = 1 in Python floats: the same IEEE operations, in
@@ -501,28 +508,9 @@ class AdaptiveEstimator:
             s[0], s[1] = j, oa
             self._pairs += 1
         self._Sflat[...] = s
-        reasons = []
         mc = self.max_condition
-        if eA:
-            if self._pairs < self.warmup:
-                reasons.append(f'warm-up: {self._pairs} of {self.warmup} state pairs')
-            elif need_pair:
-                A, reason = _solve_right_one(s[:1], s[1], mc)
-                if A is None:
-                    reasons.append('A: ' + reason)
-                else:
-                    self._A, self._A_ready = A, True
-        if eC:
-            if self._states < self.warmup:
-                reasons.append(f'warm-up: {self._states} of {self.warmup} states')
-            else:
-                C, reason = _solve_right_one(s[2:-1], s[-1], mc)
-                if C is None:
-                    reasons.append('C: ' + reason)
-                else:
-                    self._C, self._C_ready = C, True
-        self.last_reason = '; '.join(dict.fromkeys(reasons)) if reasons else ''
-        return self._A.copy()
+        return self._estimates(need_pair, eA, eC, lambda: _solve_right_one(s[:1], s[1], mc),
+                               lambda: _solve_right_one(s[2:-1], s[-1], mc))
 
     def _validated(self, x_prev, x, y, P_prev, P, x_pred, smoother_gain, A_filter):
         """The full validation of :meth:`update`'s arguments: converted arrays, or
