@@ -18,6 +18,8 @@ paths never compete for the two cores. Every phase runs ``--repeats`` times, med
 reported: this VM stops a running thread for > 0.1 ms about every 10 ms (measured at start),
 and other tenants come and go.
 
+- callback: the estimator's measurement callback in a process of its own, fed CDR bytes,
+  against rclpy's own work on one typed message (deserialise + serialise);
 - warm-up: 2000 messages at 2 kHz through every path, not measured (the estimator's
   Riccati converges in the first ~700);
 - latency: 1 kHz, round trip source -> path -> this process (p50, p99);
@@ -143,6 +145,75 @@ def run_source(rate: float, count: int, topics: Sequence[str]):
     return 0
 
 
+CALLBACK_VARIANTS = (
+    ('filter only', {}),
+    ('+ adaptive estimator (plugin)', {'adaptation.enabled': True, 'adaptation.estimate': 'A'}),
+    ('+ adaptive estimator (covariance)', {'adaptation.enabled': True,
+                                           'adaptation.estimate': 'A',
+                                           'adaptation.statistics': 'covariance'}),
+)
+
+
+def run_callback(cfg_path: str, count: int = 20000, repeats: int = 3):
+    """The node's measurement callback in this process, fed CDR bytes directly: µs per
+    message, steady state, ~/state subscribed (published), against what rclpy itself does
+    with one typed message (deserialise on take, serialise on publish) in the same process."""
+    import rclpy
+    import yaml
+    from geometry_msgs.msg import Vector3Stamped
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+
+    from rs_estimator.nodes.estimator_node import EstimatorNode
+    with open(cfg_path) as f:
+        base = yaml.safe_load(f)['rs_estimator']['ros__parameters']
+    rclpy.init()
+    rng = np.random.default_rng(0)
+    frames = []
+    for i, v in enumerate(rng.standard_normal(3000 + repeats * count).tolist()):
+        msg = Vector3Stamped()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(
+            1_000_000_000 + i * 100_000, 1_000_000_000)
+        msg.vector.x = v
+        frames.append(serialize_message(msg))
+
+    def per_message(fn, batch):
+        t0 = time.perf_counter()
+        for f in batch:
+            fn(f)
+        return (time.perf_counter() - t0) / len(batch) * 1e6
+
+    def typed(raw):
+        return serialize_message(deserialize_message(raw, Vector3Stamped))
+    rows = []
+    base_us = [per_message(typed, frames[:count]) for _ in range(repeats)]
+    rows.append(('rclpy: deserialise + serialise one Vector3Stamped', base_us))
+    for label, extra in CALLBACK_VARIANTS:
+        params = [Parameter(k, value=v) for k, v in dict(base, **extra).items()]
+        node = EstimatorNode(parameter_overrides=params)
+        sink = node.create_subscription(JointState, '/rs_estimator/state', lambda m: None,
+                                        10, raw=True)
+        deadline = time.monotonic() + 30.0
+        while node._state_pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        callback = node._subs[0].callback
+        per_message(callback, frames[:3000])       # the Riccati converges in the first ~700
+        us = [per_message(callback, frames[3000 + r * count:3000 + (r + 1) * count])
+              for r in range(repeats)]
+        rows.append((f'estimator_node callback, {label}', us))
+        node.destroy_subscription(sink)
+        node.destroy_node()
+    rclpy.try_shutdown()
+    print('| in-process, per message | µs (min / median) | × the rclpy typed round |')
+    print('|---|---|---|')
+    b = min(base_us)
+    for label, us in rows:
+        print(f'| {label} | {min(us):.1f} / {float(np.median(us)):.1f} | '
+              f'{min(us) / b:.2f} |')
+    return 0
+
+
 def _write_config(path):
     with open(path, 'w') as f:
         f.write('''rs_estimator:
@@ -216,8 +287,9 @@ PATHS = (('echo', '/bench/echo_in', 'geometry_msgs', '/bench/echo'),
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--role', choices=('main', 'echo', 'echo_raw', 'source'),
+    parser.add_argument('--role', choices=('main', 'echo', 'echo_raw', 'source', 'callback'),
                         default='main')
+    parser.add_argument('--config', help='role callback: the estimator parameters file')
     parser.add_argument('--domain', type=int, default=19)
     parser.add_argument('--rates', default='10000,20000')
     parser.add_argument('--seconds', type=float, default=2.0)
@@ -233,6 +305,8 @@ def main(argv=None) -> int:
         return run_echo(raw=args.role == 'echo_raw')
     if args.role == 'source':
         return run_source(args.rate, args.count, args.topic.split(','))
+    if args.role == 'callback':
+        return run_callback(args.config)
 
     env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain),
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
@@ -247,6 +321,11 @@ def main(argv=None) -> int:
     _write_config(cfg)
     me = os.path.abspath(__file__)
     logs = []
+    # The callback alone first, in a process of its own, before the graph starts.
+    cb = subprocess.run([sys.executable, me, '--role', 'callback', '--config', cfg], env=env,
+                        capture_output=True, text=True, timeout=900)
+    callback_table = cb.stdout.strip() if cb.returncode == 0 else \
+        f'(the callback bench failed: {cb.stderr.strip()[-500:]})'
 
     def spawn(name, cmd):
         log = open(os.path.join(tmp, name + '.log'), 'w')
@@ -285,6 +364,9 @@ def main(argv=None) -> int:
               f'reliable QoS depth {DEPTH}, {args.repeats} repeats (medians); load average '
               f'{os.getloadavg()[0]:.2f}; this VM stalls a running thread for > 0.1 ms '
               f'{stalls:.0f} times a second (longest {longest:.1f} ms)')
+        print()
+        print(callback_table)
+        print()
         phases = [('latency', args.rate, args.latency_count)] + [
             ('throughput', float(r), int(float(r) * args.seconds))
             for r in args.rates.split(',') if r]
