@@ -16,9 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import sys
-import time
 
 # Single-threaded BLAS: at these sizes BLAS threads only wait for each other.
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
@@ -34,7 +32,7 @@ from rs_estimator.filters import (  # noqa: E402
     KalmanFilter, RiskSensitiveFilter, _sym, existence_bound)
 from rs_estimator.plant import simulate  # noqa: E402
 
-from bench_filters import bench_model  # noqa: E402  (the same random plants)
+from bench_filters import bench_model, interleaved  # noqa: E402  (the same plants, timing)
 
 
 # -- the baseline: the original update algorithm, verbatim (do not optimise) ----------------
@@ -245,17 +243,6 @@ def max_rel_diff(a, b):
             d = np.max(np.abs(u - v) / np.maximum(np.abs(v), 1e-300))
             worst = max(worst, float(d))
     return worst
-
-
-def interleaved(jobs, repeats):
-    """{name: (min, median) seconds}, every job once per round, so load drifts hit all."""
-    times = {name: [] for name in jobs}
-    for _ in range(repeats):
-        for name, fn in jobs.items():
-            t0 = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t0)
-    return {name: (min(v), statistics.median(v)) for name, v in times.items()}
 
 
 def run(quick=False):
