@@ -21,11 +21,11 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from msg_adapters import compile_reader, fill_diagnostics, ModelLayout, VectorCovLayout
-from rclpy.serialization import deserialize_message
 from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config)
 from rs_estimator.nodes.common import declare, message_class, parameter_value, qos_profile, run
 from rs_estimator.pipeline import Pipeline
