@@ -469,3 +469,79 @@ def test_late_subscribers_get_every_prediction_and_the_model(ros_domain, tmp_pat
         node.destroy_node()
         rclpy.try_shutdown()
         est.stop()
+
+
+def _in_process_node(monkeypatch=None, **params):
+    from rclpy.parameter import Parameter
+    from rs_estimator.nodes.estimator_node import EstimatorNode
+    values = dict(ESTIMATOR, **{'measurements.pos.type': 'std_msgs/msg/Float64MultiArray',
+                                'measurements.pos.fields': ['data[1]']}, **params)
+    return EstimatorNode(parameter_overrides=[Parameter(k, value=v) for k, v in
+                                              values.items()])
+
+
+def test_bytes_the_reader_cannot_lay_out_go_through_rclpy(ros_domain):
+    """The node reads sensor bytes itself; a Float64MultiArray with a non-empty layout.dim
+    goes to rclpy's deserialiser and gives the same step; garbage is counted malformed."""
+    import rclpy
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+    from rs_estimator.filters import KalmanFilter
+
+    rclpy.init()
+    try:
+        node = _in_process_node(**{'filter.mode': 'kf'})
+        callback = node._subs[0].callback
+        plain = Float64MultiArray(data=[9.0, 0.25])
+        dims = Float64MultiArray(data=[9.0, -0.5, 3.0])
+        dims.layout.dim = [MultiArrayDimension(label='x', size=3, stride=3)]
+        for msg in (plain, dims):
+            callback(serialize_message(msg))
+        callback(b'\x00\x01\x00\x00\xff\xff')
+        d = node.pipeline.diagnostics()
+        assert d['steps'] == 2 and d['rejected.malformed'] == 1, d
+        # unstamped type: stamped by receive time; the values are what a KF makes of them
+        kf = KalmanFilter(_model())
+        kf.step([0.25])
+        np.testing.assert_allclose(node.pipeline.last_estimate.x, kf.step([-0.5]), rtol=1e-12)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
+def test_outputs_as_messages_when_the_byte_writer_is_unavailable(ros_domain, monkeypatch):
+    """Without the .msg definitions the node fills JointState messages instead: the same
+    layout and numbers as the bytes it publishes otherwise."""
+    import rclpy
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64MultiArray
+    from rs_estimator.nodes import estimator_node
+    from rs_estimator.wire import Unsupported
+
+    rclpy.init()
+    try:
+        got = {}
+        for label in ('bytes', 'messages'):
+            if label == 'messages':
+                def unavailable(*args, **kwargs):
+                    raise Unsupported('no JointState.msg here')
+                monkeypatch.setattr(estimator_node, 'RawVectorWriter', unavailable)
+            node = _in_process_node()
+            out = []
+            sub = node.create_subscription(JointState, '/rs_estimator/state', out.append, 10)
+            deadline = time.monotonic() + 20.0
+            while node._state_pub.get_subscription_count() < 1:
+                assert time.monotonic() < deadline, 'the in-process subscriber did not match'
+                time.sleep(0.01)
+            assert (node._state_wire is None) == (label == 'messages')
+            node._subs[0].callback(serialize_message(Float64MultiArray(data=[0.0, 0.7])))
+            spin_until(node, lambda: out, 10.0, what='the state')
+            got[label] = out[0]
+            node.destroy_subscription(sub)
+            node.destroy_node()
+        a, b = got['bytes'], got['messages']
+        assert list(a.name) == list(b.name) and a.header.frame_id == b.header.frame_id
+        np.testing.assert_allclose(a.position, b.position, rtol=1e-12)
+    finally:
+        rclpy.try_shutdown()
