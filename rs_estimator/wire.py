@@ -53,6 +53,9 @@ def _struct_over(items: List[Tuple[int, str, int]]) -> Tuple[struct.Struct, Dict
     returns it and, per offset, the index of the item's first value in the unpacked tuple."""
     fmt, pos, index, at = ['<'], 0, 0, {}
     for offset, code, count in sorted(items):
+        if count == 0:          # an empty sequence: no bytes, and no claim on its offset
+            at.setdefault(offset, index)
+            continue
         if offset < pos:
             raise CdrError(f'overlapping fields at byte {offset}')
         if offset > pos:
