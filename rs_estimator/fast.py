@@ -42,8 +42,7 @@ from typing import Optional
 
 import numpy as np
 
-from rs_estimator.filters import (_sym, ExistenceError, existence_margin, FilterState,
-                                  KalmanFilter, max_theta_for, posterior,
+from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter, posterior,
                                   predictor_admissible, RiskSensitiveFilter,
                                   risk_sensitive_cov)
 from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix
@@ -464,7 +463,7 @@ class FastStepper:
         # What the reference derives from the fixed covariances, evaluated once as it does.
         self._S_inv = np.linalg.inv(S)
         self._s_scalar = float(S[0, 0]) if P == 1 else None
-        self._P_next = _sym(m.A @ s.P_prop @ m.A.T + m.BBt)
+        self._P_next = self._ref.prediction_cov()     # the reference holds s right now
         self._margin_values = None
         self._k0 = self._k = s.k
         self._n_in = m.n_inputs
@@ -689,10 +688,11 @@ class FastStepper:
         return self._P_next if self._fast else self._ref.prediction_cov()
 
     def _fixed_margins(self):
+        # Whatever state the reference holds while steady (the entry one, or one synced
+        # since) has the fixed Σ, so its margins are the steady ones: asked once.
         if self._margin_values is None:
-            ref, Sigma = self._ref, self._ss[0]
-            self._margin_values = (existence_margin(Sigma, ref.theta, ref.Q),
-                                   max_theta_for(Sigma, np.linalg.cholesky(ref.Q)))
+            ref = self._ref
+            self._margin_values = (ref.existence_margin(), ref.max_theta_now())
         return self._margin_values
 
     def existence_margin(self) -> float:
