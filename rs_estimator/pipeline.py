@@ -306,10 +306,15 @@ class Pipeline:
     def topics(self) -> List[str]:
         return list(self._sensors)
 
+    def reader(self, topic: str):
+        """How the sensor on ``topic`` reads a message: ``read(msg) -> (header stamp or
+        None, values)`` (msg_adapters' attribute-access reader unless replaced)."""
+        return self._sensors[topic].read
+
     def set_reader(self, topic: str, read):
-        """Read the sensor on ``topic`` with ``read(msg) -> (header stamp or None, values)``
-        from now on: the node hands in one that reads CDR bytes (:mod:`rs_estimator.wire`),
-        with the same results as the attribute-access reader it replaces."""
+        """Read the sensor on ``topic`` with ``read`` from now on: the node hands in one that
+        reads CDR bytes (:mod:`rs_estimator.wire`), with the same results as the one it
+        replaces."""
         self._sensors[topic].read = read
 
     def stamped(self, topic: str) -> bool:

@@ -25,7 +25,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from msg_adapters import compile_reader, fill_diagnostics, ModelLayout, VectorCovLayout
+from msg_adapters import fill_diagnostics, ModelLayout, VectorCovLayout
 from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config)
 from rs_estimator.nodes.common import declare, message_class, parameter_value, qos_profile, run
 from rs_estimator.pipeline import Pipeline
@@ -119,7 +119,7 @@ class _EstimatorMixin:
 
     def _raw_reader(self, mc, cls):
         """A reader of the sensor's CDR bytes, or None (then rclpy builds the messages)."""
-        typed = compile_reader(mc.type, mc.fields, mc.topic).read
+        typed = self.pipeline.reader(mc.topic)
 
         def fallback(raw):
             # a message whose layout the byte reader cannot plan: let rclpy decode it; what
