@@ -386,24 +386,15 @@ class AdaptiveEstimator:
         # — including a sum that overflowed — goes through the full validation, which raises
         # with the name of the offending argument or returns the converted arrays.
         vn, mn = (n,), (n, n)
-        ok = _plain(x, vn) and _plain(y, (p,))
-        if ok:
-            total = sum(x.tolist()) + sum(y.tolist())
-            if x_prev is not None:
-                ok = _plain(x_prev, vn)
-                if ok:
-                    total += sum(x_prev.tolist())
-            if ok and cov:
-                ok = _plain(P, mn)
-                if ok:
-                    total += sum(P.ravel('K').tolist())
-                if ok and need_pair:
-                    ok = (_plain(P_prev, mn) and _plain(x_pred, vn)
-                          and _plain(smoother_gain, mn))
-                    if ok:
-                        total += (sum(P_prev.ravel('K').tolist()) + sum(x_pred.tolist())
-                                  + sum(smoother_gain.ravel('K').tolist()))
-            ok = ok and math.isfinite(total)
+        given = [(x, vn), (y, (p,))]
+        if x_prev is not None:
+            given.append((x_prev, vn))
+        if cov:
+            given.append((P, mn))
+            if need_pair:
+                given += [(P_prev, mn), (x_pred, vn), (smoother_gain, mn)]
+        ok = all(_plain(a, shape) for a, shape in given) and math.isfinite(
+            sum(sum(a.ravel('K').tolist()) for a, _ in given))
         if ok:
             xp = x_prev
         else:
