@@ -42,7 +42,7 @@ from typing import Optional
 
 import numpy as np
 
-from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter, posterior,
+from rs_estimator.filters import (_sym, ExistenceError, FilterState, KalmanFilter, posterior,
                                   predictor_admissible, RiskSensitiveFilter,
                                   risk_sensitive_cov)
 from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix
@@ -210,6 +210,64 @@ def _matrix_riccati(model, theta, Q_chol, P0, rtol, max_steps):
                         S=stack(Ss, (p, p)), steady=steady, error=error)
 
 
+def _kf_scalar_output_riccati(model, P0, rtol, max_steps):
+    """(2.15) at θ = 0 with one output, as one congruence per step.
+
+    Update and propagation fold into R_k+1 = F R_k F' + d (AK)(AK)' + BB' with
+    F = A (I - K c), d = DD': the Joseph form of posterior() multiplied out by A, so it
+    keeps R positive semi-definite under round-off as the filter does, in about half the
+    numpy calls (the recursion is call-bound at these sizes). Only R_k is iterated; gains and
+    posteriors come from the stack afterwards, vectorised over k, and convergence is tested
+    a block of steps at a time, so the sequence ends where the step-by-step test would.
+    """
+    A, BBt = model.A, model.BBt
+    c = model.C[0].copy()
+    d = float(model.DDt[0, 0])
+    n = model.n_states
+    block = 16
+    Rs = [np.array(P0, dtype=float)]
+    R = Rs[0]
+    steady = False
+    end = min(max_steps, 1)
+    checked = 1                      # R_1.. R_checked-1 have been tested against their previous
+    while not steady and end < max_steps:
+        end = min(max_steps, end + block)
+        for k in range(len(Rs), end):
+            g = R @ c
+            AK = A @ g
+            AK *= 1.0 / (d + c @ g)
+            col = AK[:, None]
+            F = A - col * c
+            R = F @ R @ F.T
+            R += (d * col) * AK
+            R += BBt
+            if not k & 7:
+                # the congruence is symmetric only to rounding; keep the asymmetry at that
+                R += R.T
+                R *= 0.5
+            Rs.append(R)
+        block_R = _sym(np.array(Rs[checked - 1:end]))    # tested as it is stored
+        diff = np.abs(block_R[1:] - block_R[:-1]).max(axis=(1, 2))
+        scale = np.abs(block_R[1:]).max(axis=(1, 2))
+        hit = np.flatnonzero(diff <= rtol * scale)
+        if hit.size:
+            del Rs[checked + int(hit[0]) + 1:]
+            steady = True
+        checked = len(Rs)
+    Pst = _sym(np.array(Rs).reshape(-1, n, n))
+    PCt = Pst @ c                                                    # (m, N)
+    S = PCt @ c + d
+    K = PCt / S[:, None]
+    IKC = np.eye(n) - K[:, :, None] * c
+    Sigma = IKC @ Pst @ IKC.transpose(0, 2, 1)
+    Sigma += (d * K[:, :, None]) * K[:, None, :]
+    Sigma = _sym(Sigma)
+    F = IKC.copy()
+    F[1:] = IKC[1:] @ A                                  # (I - K_k C) A; step 0 only updates
+    return GainSequence(K=K[:, :, None], F=F, Sigma=Sigma, P_pred=Pst, P_prop=Sigma,
+                        S=S.reshape(-1, 1, 1), steady=steady)
+
+
 _CACHE: 'OrderedDict[bytes, GainSequence]' = OrderedDict()
 _CACHE_SIZE = 256
 
@@ -235,6 +293,8 @@ def gain_sequence(model: LinearGaussianModel, theta: float = 0.0, Q=None, P0=Non
         return _CACHE[key]
     if n == 1 and model.n_outputs == 1:
         seq = _scalar_riccati(model, theta, float(Q[0, 0]), float(P0[0, 0]), rtol, max_steps)
+    elif theta == 0.0 and model.n_outputs == 1:
+        seq = _kf_scalar_output_riccati(model, P0, rtol, max_steps)
     else:
         seq = _matrix_riccati(model, theta, np.linalg.cholesky(Q), P0, rtol, max_steps)
     if cache:

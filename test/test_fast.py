@@ -7,10 +7,12 @@ Riccati iterate by ~1e-14 relative; see rs_estimator.fast).
 import numpy as np
 import pytest
 
+from rs_estimator import fast
 from rs_estimator.fast import FastStepper, filter_records, gain_sequence, linear_recursion
 from rs_estimator.filters import ExistenceError, KalmanFilter, RiskSensitiveFilter
 from rs_estimator.model import LinearGaussianModel
 from rs_estimator.plant import simulate
+from test_filters_robustness import is_spd
 
 TOL = 1e-12
 FIELDS = ('x', 'P', 'P_prop', 'z', 'x_pred', 'P_pred', 'innovation', 'S')
@@ -198,6 +200,58 @@ def test_gain_sequence_matches_filter_covariances():
     # same formulas with less call overhead: equal to rounding
     np.testing.assert_allclose(seq.P_pred, run.P_pred, rtol=1e-13, atol=0)
     np.testing.assert_allclose(seq.Sigma, run.P, rtol=1e-13, atol=0)
+
+
+def general_sequence(model, max_steps):
+    """The step-by-step Riccati (posterior() and propagation, as the θ > 0 path runs it)."""
+    n = model.n_states
+    return fast._matrix_riccati(model, 0.0, np.eye(n), np.eye(n), fast.DEFAULT_RTOL, max_steps)
+
+
+@pytest.mark.parametrize('N,seed,max_steps', [(2, 1, 100_000), (3, 1, 100_000), (6, 1, 100_000),
+                                              (6, 0, 100_000), (6, 1, 1), (6, 1, 2),
+                                              (6, 1, 17)])
+def test_scalar_output_kf_sequence_equals_the_general_recursion(N, seed, max_steps):
+    # seed 0 of bench_model(6, 1) needs ~560 steps; the bench's slow case
+    rng = np.random.default_rng(seed + 10 * N + 1)
+    A = rng.standard_normal((N, N))
+    A *= 0.9 / np.max(np.abs(np.linalg.eigvals(A)))
+    model = LinearGaussianModel(A, 0.5 * rng.standard_normal((N, N)) + 0.5 * np.eye(N),
+                                rng.standard_normal((1, N)), 0.7)
+    seq = gain_sequence(model, max_steps=max_steps, cache=False)
+    ref = general_sequence(model, max_steps)
+    # the stop test compares two iterates 1e-14 apart: rounding can move it by a step
+    assert seq.steady == ref.steady and abs(seq.n - ref.n) <= 1
+    assert seq.n <= max_steps
+    # and it stops at the first step where its own iterates pass the test
+    passed = [fast._converged(seq.P_pred[k], seq.P_pred[k - 1], fast.DEFAULT_RTOL)
+              for k in range(1, seq.n)]
+    assert passed == [False] * (len(passed) - 1) + [True] if seq.steady else not any(passed)
+    n = min(seq.n, ref.n)
+    for f in ('K', 'F', 'Sigma', 'P_pred', 'P_prop', 'S'):
+        a, b = getattr(seq, f), getattr(ref, f)
+        assert a.shape[1:] == b.shape[1:], f
+        np.testing.assert_allclose(a[:n], b[:n], rtol=0, atol=1e-13 * np.abs(b).max(),
+                                   err_msg=f)
+
+
+def test_scalar_output_kf_sequence_on_an_ill_conditioned_model():
+    """A precise scalar measurement (D = 1e-7) of a slow 3-state plant: cond(Σ) ~ 1e13.
+    Every carried covariance stays SPD and equals the reference filter's to rounding."""
+    rng = np.random.default_rng(0)
+    U, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    model = LinearGaussianModel(U @ np.diag([0.99999, 0.999, 0.99]) @ U.T,
+                                np.diag([1e-4, 1e-2, 1e-2]), np.ones((1, 3)), 1e-7)
+    T = 3000
+    seq = gain_sequence(model, max_steps=T, cache=False)
+    assert seq.n == T and not seq.steady
+    assert np.linalg.cond(seq.Sigma[-1]) > 1e12, 'the model must really be ill-conditioned'
+    for k in range(T):
+        assert is_spd(seq.Sigma[k]) and is_spd(seq.P_pred[k]), f'not SPD at step {k}'
+    run = KalmanFilter(model).run(simulate(model, T, seed=0).y)
+    np.testing.assert_allclose(seq.Sigma, run.P, rtol=0, atol=1e-11 * np.abs(run.P).max())
+    np.testing.assert_allclose(seq.P_pred, run.P_pred, rtol=0,
+                               atol=1e-11 * np.abs(run.P_pred).max())
 
 
 @pytest.mark.parametrize('R', [1, 3, 300])
