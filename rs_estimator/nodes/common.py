@@ -16,6 +16,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import (HistoryPolicy, QoSProfile, ReliabilityPolicy, DurabilityPolicy,
                        qos_profile_sensor_data)
+from rclpy.task import Future
 
 from msg_adapters import normalize_type
 from rs_estimator.config import ConfigError, ParamSpec, QosConfig
@@ -150,11 +151,15 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
         executor = make_executor(opts.executor)
         executor.add_node(node)
         try:
-            # spin_once in a loop: this build's EventsExecutor.spin() never runs timers. A
-            # node that finishes (the simulator after simulator.steps) shuts the context down,
-            # which ends the loop like SIGTERM does; SIGINT arrives as KeyboardInterrupt.
+            # Spin in slices until shutdown: this build's EventsExecutor.spin() never runs
+            # timers and holds the GIL, while spin_until_future_complete with a timeout runs
+            # both and, unlike a spin_once loop, dispatches in C++ between its returns (~12 µs
+            # less per message, bench/README.md). A node that finishes (the simulator after
+            # simulator.steps) shuts the context down, which ends the loop like SIGTERM does;
+            # SIGINT arrives as KeyboardInterrupt.
+            never = Future()
             while rclpy.ok(context=node.context):
-                executor.spin_once(timeout_sec=0.5)
+                executor.spin_until_future_complete(never, timeout_sec=0.5)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         code = int(getattr(node, 'exit_code', 0))
