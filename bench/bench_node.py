@@ -75,6 +75,7 @@ def run_echo(raw: bool = False):
     from geometry_msgs.msg import Vector3Stamped
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
+    from rclpy.task import Future
     rclpy.init()
     node = rclpy.create_node('bench_echo_raw' if raw else 'bench_echo')
     tag = 'echo_raw' if raw else 'echo'
@@ -82,9 +83,11 @@ def run_echo(raw: bool = False):
     node.create_subscription(Vector3Stamped, f'/bench/{tag}_in', pub.publish, _qos(), raw=raw)
     ex = EventsExecutor()
     ex.add_node(node)
+    never = Future()
     try:
         while rclpy.ok():
-            ex.spin_once(timeout_sec=0.5)
+            # as the nodes spin (rs_estimator.nodes.common.run): dispatch stays in C++
+            ex.spin_until_future_complete(never, timeout_sec=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     rclpy.try_shutdown()
@@ -348,7 +351,8 @@ def main(argv=None) -> int:
 
         def cb(raw):
             sec, nanosec = stamp_at.unpack_from(raw, 4)
-            lst.append(time.time_ns() - (sec * 1_000_000_000 + nanosec))
+            stamp = sec * 1_000_000_000 + nanosec
+            lst.append((time.time_ns() - stamp, stamp))
         return cb
 
     subs = [node.create_subscription(JointState if pkg == 'sensor_msgs' else Vector3Stamped,
@@ -402,7 +406,9 @@ def main(argv=None) -> int:
                         # (for the latency group the receiver's is shared by the paths).
                         pid = procs[path].pid
                         runs.setdefault((phase, rate, count, path), []).append(
-                            (list(got[path]), (_cpu_s(pid) - c0[path][0]) / count * 1e6,
+                            ([lat for lat, _ in got[path]],
+                             [st for _, st in got[path]],
+                             (_cpu_s(pid) - c0[path][0]) / count * 1e6,
                              (_cpu_s() - c0[path][1]) / count * 1e6))
         _report(runs)
     finally:
@@ -420,21 +426,43 @@ def main(argv=None) -> int:
     return 0
 
 
+def _gaps(stamps, rate) -> str:
+    """Where messages went missing: stamps more than 1.5 periods apart (the source paces
+    itself, so a gap is a loss, not a late send), as the indices of the messages before."""
+    st = np.sort(np.asarray(stamps, dtype=np.int64))
+    if st.size < 2:
+        return f'{st.size} received'
+    d = np.diff(st) / 1e9 * rate
+    at = np.flatnonzero(d > 1.5)
+    return (', '.join(f'after #{i} ({d[i] - 1:.0f} missing)' for i in at[:5])
+            or 'no gap inside the sequence: lost at its start or end')
+
+
 def _report(runs):
     print()
     print('| phase | rate [msg/s] | sent | path | received (each run) | p50 [ms] | p99 [ms] | '
           'path CPU [µs/msg] | receiver CPU [µs/msg] |')
     print('|---|---|---|---|---|---|---|---|---|')
     med = {}
+    gaps = []
     for (phase, rate, count, path), rs in runs.items():
-        pct = [_percentiles(lat) for lat, _, _ in rs]
+        pct = [_percentiles(lat) for lat, _, _, _ in rs]
         p50 = float(np.median([p[0] for p in pct]))
         p99 = float(np.median([p[1] for p in pct]))
-        delivered = float(np.median([len(lat) for lat, _, _ in rs])) / count
+        delivered = float(np.median([len(lat) for lat, _, _, _ in rs])) / count
         med[(phase, rate, path)] = (delivered, p50, p99)
         print(f'| {phase} | {rate:.0f} | {count} | {path} | '
-              f'{", ".join(str(len(lat)) for lat, _, _ in rs)} | {p50:.3f} | {p99:.3f} | '
-              f'{np.median([c for _, c, _ in rs]):.0f} | {np.median([c for _, _, c in rs]):.0f} |')
+              f'{", ".join(str(len(lat)) for lat, _, _, _ in rs)} | {p50:.3f} | {p99:.3f} | '
+              f'{np.median([c for _, _, c, _ in rs]):.0f} | '
+              f'{np.median([c for _, _, _, c in rs]):.0f} |')
+        if phase == 'latency':
+            for rep, (lat, stamps, _, _) in enumerate(rs):
+                if len(lat) < count:
+                    gaps.append(f'{path} run {rep + 1}: {_gaps(stamps, rate)}')
+    if gaps:
+        print()
+        print('Latency-phase losses (where in the sequence, from the gaps in the stamps): '
+              + '; '.join(gaps))
     print()
     print('| phase | rate | delivered echo / echo_raw / node | node - echo p50 [ms] | '
           'node - echo p99 [ms] | node - echo_raw p99 [ms] |')
