@@ -36,6 +36,7 @@ it falls behind, so the mean rate is the one asked for.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import struct
 import subprocess
@@ -56,15 +57,23 @@ def _qos():
                       reliability=ReliabilityPolicy.RELIABLE)
 
 
+_EXECUTORS = {}
+
+
 def _spin_loop(node, until, timeout):
     import rclpy
     from rclpy.experimental import EventsExecutor
-    ex = EventsExecutor()
-    ex.add_node(node)
+    # One executor for the receiver's whole life. An EventsExecutor removed from the node
+    # forgets a message that arrived but was not taken; the next executor is not told about
+    # it, so it waits for the next arrival and every later one comes out one behind (this
+    # was the 'last message lost' of the latency phase: the receiver's, not the paths').
+    ex = _EXECUTORS.get(id(node))
+    if ex is None:
+        ex = _EXECUTORS[id(node)] = EventsExecutor()
+        ex.add_node(node)
     deadline = time.monotonic() + timeout
     while not until() and time.monotonic() < deadline and rclpy.ok():
         ex.spin_once(timeout_sec=0.05)
-    ex.remove_node(node)
     return until()
 
 
@@ -94,7 +103,7 @@ def run_echo(raw: bool = False):
     return 0
 
 
-def run_source(rate: float, count: int, topics: Sequence[str]):
+def run_source(rate: float, count: int, topics: Sequence[str], stamps_out: str = ''):
     """Publish ``count`` messages at ``rate`` on each of ``topics`` once each has matched a
     subscriber; with several topics the same message goes to each in turn, staggered by
     1/(rate * len(topics)), so that a stall of the machine falls on all of them alike."""
@@ -123,6 +132,7 @@ def run_source(rate: float, count: int, topics: Sequence[str]):
         frames.append(bytearray(serialize_message(msg)))
     stamp_at = struct.Struct('<iI')     # header.stamp: right after the encapsulation
     period = 1.0 / (rate * len(pubs))
+    sent = []
     t0 = time.perf_counter()
     spin = rate * len(pubs) <= 5000.0
     for i in range(count * len(pubs)):
@@ -137,11 +147,16 @@ def run_source(rate: float, count: int, topics: Sequence[str]):
                 while time.perf_counter() < target:
                     pass
         frame = frames[i // len(pubs)]
-        stamp_at.pack_into(frame, 4, *divmod(time.time_ns(), 1_000_000_000))
+        stamp = time.time_ns()
+        stamp_at.pack_into(frame, 4, *divmod(stamp, 1_000_000_000))
         pubs[i % len(pubs)].publish(bytes(frame))
+        sent.append(stamp)
     elapsed = time.perf_counter() - t0
     print(f'source: {count} messages on {len(pubs)} topic(s) in {elapsed:.3f} s '
           f'({count / elapsed:.0f} msg/s each)', flush=True)
+    if stamps_out:
+        with open(stamps_out, 'w') as f:
+            json.dump([sent[i::len(pubs)] for i in range(len(pubs))], f)
     time.sleep(2.0)     # keep the writers alive while reliable samples drain
     node.destroy_node()
     rclpy.try_shutdown()
@@ -302,12 +317,14 @@ def main(argv=None) -> int:
     parser.add_argument('--rate', type=float, default=1000.0)
     parser.add_argument('--count', type=int, default=1000)
     parser.add_argument('--topic', default='/bench/in', help='comma-separated for several')
+    parser.add_argument('--stamps-out', default='',
+                        help='role source: write the stamps sent on each topic (JSON)')
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
     args = parser.parse_args(argv)
     if args.role in ('echo', 'echo_raw'):
         return run_echo(raw=args.role == 'echo_raw')
     if args.role == 'source':
-        return run_source(args.rate, args.count, args.topic.split(','))
+        return run_source(args.rate, args.count, args.topic.split(','), args.stamps_out)
     if args.role == 'callback':
         return run_callback(args.config)
 
@@ -321,6 +338,7 @@ def main(argv=None) -> int:
 
     tmp = tempfile.mkdtemp(prefix='bench-node-')
     cfg = os.path.join(tmp, 'bench.yaml')
+    stamps_file = os.path.join(tmp, 'sent.json')
     _write_config(cfg)
     me = os.path.abspath(__file__)
     logs = []
@@ -396,18 +414,22 @@ def main(argv=None) -> int:
                     tag = '+'.join(path for path, _, _, _ in group)
                     src = spawn(f'source-{phase}-{int(rate)}-{tag}-{rep}',
                                 [sys.executable, me, '--role', 'source', '--rate', str(rate),
-                                 '--count', str(count),
+                                 '--count', str(count), '--stamps-out', stamps_file,
                                  '--topic', ','.join(t for _, t, _, _ in group)])
                     for path, _, _, _ in group:
                         _drain(node, got[path], count, src, count / rate + 60.0)
                     src.wait(timeout=30)
-                    for path, _, _, _ in group:
+                    with open(stamps_file) as f:
+                        sent = json.load(f)
+                    for j, (path, _, _, _) in enumerate(group):
+                        # which messages went missing, by their stamps
+                        seen = set(st for _, st in got[path])
+                        missing = [i for i, st in enumerate(sent[j]) if st not in seen]
                         # CPU per message sent: where the time goes when a path falls behind
                         # (for the latency group the receiver's is shared by the paths).
                         pid = procs[path].pid
                         runs.setdefault((phase, rate, count, path), []).append(
-                            ([lat for lat, _ in got[path]],
-                             [st for _, st in got[path]],
+                            ([lat for lat, _ in got[path]], missing,
                              (_cpu_s(pid) - c0[path][0]) / count * 1e6,
                              (_cpu_s() - c0[path][1]) / count * 1e6))
         _report(runs)
@@ -424,18 +446,6 @@ def main(argv=None) -> int:
         for log in logs:
             log.close()
     return 0
-
-
-def _gaps(stamps, rate) -> str:
-    """Where messages went missing: stamps more than 1.5 periods apart (the source paces
-    itself, so a gap is a loss, not a late send), as the indices of the messages before."""
-    st = np.sort(np.asarray(stamps, dtype=np.int64))
-    if st.size < 2:
-        return f'{st.size} received'
-    d = np.diff(st) / 1e9 * rate
-    at = np.flatnonzero(d > 1.5)
-    return (', '.join(f'after #{i} ({d[i] - 1:.0f} missing)' for i in at[:5])
-            or 'no gap inside the sequence: lost at its start or end')
 
 
 def _report(runs):
@@ -456,12 +466,13 @@ def _report(runs):
               f'{np.median([c for _, _, c, _ in rs]):.0f} | '
               f'{np.median([c for _, _, _, c in rs]):.0f} |')
         if phase == 'latency':
-            for rep, (lat, stamps, _, _) in enumerate(rs):
-                if len(lat) < count:
-                    gaps.append(f'{path} run {rep + 1}: {_gaps(stamps, rate)}')
+            for rep, (_, missing, _, _) in enumerate(rs):
+                if missing:
+                    where = ', '.join(f'#{i}' for i in missing[:8])
+                    gaps.append(f'{path} run {rep + 1}: {where} of {count}')
     if gaps:
         print()
-        print('Latency-phase losses (where in the sequence, from the gaps in the stamps): '
+        print('Latency-phase losses (the messages that never came back, by their stamps): '
               + '; '.join(gaps))
     print()
     print('| phase | rate | delivered echo / echo_raw / node | node - echo p50 [ms] | '
