@@ -616,6 +616,16 @@ class FastStepper:
                                    prediction_ok=self._pred_ok)
         return self._cached
 
+    def _fresh(self, lo: int, hi: int) -> Optional[np.ndarray]:
+        """A copy of this step's outputs [lo:hi] straight from the product, or None where
+        only the materialised state has them (not steady, the scalar kernel, or no fast step
+        since entry). Reading one result this way costs a slice, not a FilterState."""
+        if not self._fast or self._scalar or self._entry is not None:
+            return None
+        if self._cached is not None:
+            return None
+        return self._out[lo:hi].copy()
+
     def _sync(self) -> KalmanFilter:
         if self._fast:
             self._ref.state = self._materialise()
@@ -697,7 +707,10 @@ class FastStepper:
 
     @property
     def x(self) -> np.ndarray:
-        return self._materialise().x if self._fast else self._ref.x
+        if not self._fast:
+            return self._ref.x
+        x = self._fresh(0, self._N)
+        return self._materialise().x if x is None else x
 
     @property
     def state(self) -> FilterState:
@@ -721,7 +734,10 @@ class FastStepper:
 
     @property
     def innovation(self) -> Optional[np.ndarray]:
-        return self._materialise().innovation if self._fast else self._ref.innovation
+        if not self._fast:
+            return self._ref.innovation
+        nu = self._fresh(*self._offsets[1:3]) if not self._scalar else None
+        return self._materialise().innovation if nu is None else nu
 
     @property
     def prediction_ok(self) -> bool:
@@ -732,7 +748,7 @@ class FastStepper:
         """ν'S^-1ν with S^-1 of the fixed S (P = 1: ν(ν/s), as the reference's solve)."""
         if not self._fast:
             return self._ref.nis
-        nu = self._materialise().innovation
+        nu = self.innovation
         if self._s_scalar is not None:
             return float(nu[0] * (nu[0] / self._s_scalar))
         return float(nu @ (self._S_inv @ nu))
@@ -740,7 +756,9 @@ class FastStepper:
     def prediction(self, u=None) -> np.ndarray:
         if not self._fast:
             return self._ref.prediction(u)
-        z = self._materialise().z
+        z = self._fresh(self._N, 2 * self._N) if not self._scalar else None
+        if z is None:
+            z = self._materialise().z
         Gu = self._ref.model.input_term(u)
         return z if Gu is None else z + Gu
 

@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Dict, List, Optional
+from typing import Dict, List, NamedTuple, Optional
 
 import numpy as np
 
@@ -139,9 +139,11 @@ def chi2_ppf(p: float, dof: float) -> float:
 
 # -- outputs ----------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class Estimate:
+class Estimate(NamedTuple):
     """One step's outputs, stamped with the stamp of the measurement it incorporates.
+
+    Immutable; a NamedTuple rather than a frozen dataclass because one is built per
+    measurement and the frozen dataclass's __init__ costs ~2.5 µs more.
 
     ``x``/``P``: x̂_k and its covariance (KF: P_k; RS: Σ_k). ``x_pred``/``P_pred``: the
     one-step prediction x̂_k+1|k (RS: the Banavar-Speyer predictor) with the latest input and
@@ -564,7 +566,6 @@ class Pipeline:
 
     def _estimate(self, stamp_ns, y, u, nis, gated) -> Estimate:
         filt = self._filters[self._mode]
-        s = filt.state
         u_next = self._input_at(stamp_ns, count=False)
         margin = max_theta = None
         P_next = filt.prediction_cov()
@@ -575,10 +576,13 @@ class Pipeline:
             A_hat, C_hat = self._estimator.A_hat, self._estimator.C_hat
         else:
             A_hat, C_hat = self._model.A, self._model.C
-        est = Estimate(stamp_ns=stamp_ns, k=s.k, x=s.x, P=s.P, x_pred=filt.prediction(u_next),
-                       P_pred=P_next, A_hat=A_hat, C_hat=C_hat, mode=self._mode,
-                       theta=filt.theta, nis=None if gated else nis,
-                       innovation=s.innovation, y=y, u=u, existence_margin=margin,
+        # the stepper's accessors, not its FilterState: in the steady state they read the
+        # step's product directly, and building the state would cost more than the step
+        est = Estimate(stamp_ns=stamp_ns, k=filt.k, x=filt.x, P=filt.P,
+                       x_pred=filt.prediction(u_next), P_pred=P_next, A_hat=A_hat,
+                       C_hat=C_hat, mode=self._mode, theta=filt.theta,
+                       nis=None if gated else nis, innovation=filt.innovation, y=y, u=u,
+                       existence_margin=margin,
                        max_theta=max_theta, gated=gated)
         self._last_estimate = est
         self._last_nis = est.nis

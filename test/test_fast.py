@@ -73,13 +73,19 @@ def test_stepper_accessors_equal_reference_at_every_step(N, P, with_input, theta
     Y = simulate(model, T, seed=5, U=U).y
     ref, fast = make(model, theta), FastStepper(make(model, theta))
     was_steady = False
+    read = []
     for k in range(T):
         u = None if U is None or k == 0 else U[k - 1]
         u_next = None if U is None else U[k]
         fast.step(Y[k], u)
         ref.step(Y[k], u)
+        for arr, copy in read:
+            np.testing.assert_array_equal(arr, copy, err_msg='a step changed what was read')
         was_steady |= fast.steady
         assert fast.k == ref.k == k
+        # kept for three steps: the stepper double-buffers its product
+        read = read[-6:] + [(a, a.copy()) for a in (fast.x, fast.innovation,
+                                                    fast.prediction(u_next))]
         for got, want in ((fast.x, ref.x), (fast.P, ref.P), (fast.innovation, ref.innovation),
                           (fast.prediction(u_next), ref.prediction(u_next)),
                           (fast.prediction_cov(), ref.prediction_cov())):
