@@ -212,9 +212,10 @@ def run_callback(cfg_path: str, count: int = 20000, repeats: int = 3):
         node = EstimatorNode(parameter_overrides=params)
         sink = node.create_subscription(JointState, '/rs_estimator/state', lambda m: None,
                                         10, raw=True)
+        # the node counts subscribers from the matched event: spin until it has seen it
         deadline = time.monotonic() + 30.0
-        while node._state_pub.get_subscription_count() < 1 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        while node._state_subs.n < 1 and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
         callback = node._subs[0].callback
         per_message(callback, frames[:3000])       # the Riccati converges in the first ~700
         us = [per_message(callback, frames[3000 + r * count:3000 + (r + 1) * count])

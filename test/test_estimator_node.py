@@ -530,10 +530,9 @@ def test_outputs_as_messages_when_the_byte_writer_is_unavailable(ros_domain, mon
             node = _in_process_node()
             out = []
             sub = node.create_subscription(JointState, '/rs_estimator/state', out.append, 10)
-            deadline = time.monotonic() + 20.0
-            while node._state_pub.get_subscription_count() < 1:
-                assert time.monotonic() < deadline, 'the in-process subscriber did not match'
-                time.sleep(0.01)
+            # the node learns of the subscriber from the matched event, which needs a spin
+            spin_until(node, lambda: node._state_subs.n >= 1, 20.0,
+                       what='the in-process subscriber')
             assert (node._state_wire is None) == (label == 'messages')
             node._subs[0].callback(serialize_message(Float64MultiArray(data=[0.0, 0.7])))
             spin_until(node, lambda: out, 10.0, what='the state')

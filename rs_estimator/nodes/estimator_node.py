@@ -19,6 +19,7 @@ from typing import Optional, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
@@ -33,6 +34,19 @@ from rs_estimator.wire import CdrError, RawReader, RawVectorWriter, Unsupported
 
 NODE_NAME = 'rs_estimator'
 WARN_PERIOD_S = 5.0
+
+
+class _Subscribers:
+    """An output's subscriber count, kept by its publisher's matched event: asking rmw
+    costs ~1.2 µs per output and message, reading this costs nothing."""
+
+    __slots__ = ('n',)
+
+    def __init__(self):
+        self.n = 0
+
+    def __call__(self, info):
+        self.n = info.current_count
 
 
 class _EstimatorMixin:
@@ -66,11 +80,18 @@ class _EstimatorMixin:
         self.config = cfg = load_config(self._current_values())
         self.pipeline = Pipeline(cfg)
         out_qos = qos_profile(cfg.output.qos)
-        self._state_pub = self.create_publisher(JointState, '~/state', out_qos)
-        self._pred_pub = self.create_publisher(JointState, '~/prediction', out_qos) \
-            if cfg.output.prediction else None
-        self._model_pub = self.create_publisher(JointState, '~/model', out_qos) \
-            if cfg.output.model else None
+
+        def output(topic):
+            count = _Subscribers()
+            pub = self.create_publisher(JointState, topic, out_qos,
+                                        event_callbacks=PublisherEventCallbacks(matched=count))
+            count.n = pub.get_subscription_count()
+            return pub, count
+        self._state_pub, self._state_subs = output('~/state')
+        self._pred_pub, self._pred_subs = output('~/prediction') \
+            if cfg.output.prediction else (None, None)
+        self._model_pub, self._model_subs = output('~/model') \
+            if cfg.output.model else (None, None)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         frame = cfg.output.frame_id
         self._state_layout = VectorCovLayout(cfg.state_names, frame)
@@ -183,14 +204,14 @@ class _EstimatorMixin:
 
     # -- output ----------------------------------------------------------------------------
     def _publish(self, est):
-        # Lazy publishing: an output nobody subscribes to is not filled or serialised (1.4 µs
-        # to ask against ~8 µs to publish). Outputs are volatile, so no subscriber misses
-        # anything it could have received; the model is sent once one appears.
-        if self._state_pub.get_subscription_count():
+        # Lazy publishing: an output nobody subscribes to is not filled or serialised (~8 µs).
+        # Outputs are volatile, so no subscriber misses anything it could have received; the
+        # model is sent once one appears.
+        if self._state_subs.n:
             self._state_pub.publish(self._vector_out(self._state_msg, est.stamp_ns, est.x,
                                                      est.P))
         pred = self._pred_pub
-        if pred is not None and pred.get_subscription_count():
+        if pred is not None and self._pred_subs.n:
             pred.publish(self._vector_out(self._pred_msg, est.stamp_ns, est.x_pred,
                                           est.P_pred))
         if self._model_pub is not None:
@@ -205,7 +226,7 @@ class _EstimatorMixin:
         return self._state_layout.fill(msg, stamp_ns, x, P, True)
 
     def _publish_model(self, stamp_ns, A, C):
-        if self._model_pub.get_subscription_count():
+        if self._model_subs.n:
             self._model_pub.publish(
                 self._model_wire.encode(stamp_ns, A, C) if self._model_wire is not None
                 else self._model_layout.fill(self._model_msg, stamp_ns, A, C))
