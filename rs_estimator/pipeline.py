@@ -454,8 +454,8 @@ class Pipeline:
         y = self._y.copy()
         filt = self._filters[self._mode]
         u = self._input_at(stamp_ns) if filt.k >= 0 else None
-        # The state before the step, to undo a gated update or feed the estimator; a steady
-        # stepper holds it already materialised (the previous step's outputs read it).
+        # The state before the step, to undo a gated update or feed the estimator (a steady
+        # stepper builds it from its last product only when asked, i.e. only here).
         before = {m: self._filters[m].state for m in self._stepped_modes()} \
             if self._gate is not None or self._estimator is not None else {}
         gated = False

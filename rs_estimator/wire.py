@@ -178,7 +178,8 @@ class RawVectorWriter:
         self._stamp.pack_into(self._buf, 4, *divmod(int(stamp_ns), 1_000_000_000))
         values, i = self._values, 0
         for part in parts:
-            flat = np.ravel(part)
+            # the method, not np.ravel: a third of the cost at these sizes
+            flat = part.reshape(-1) if part.__class__ is np.ndarray else np.ravel(part)
             values[i:i + flat.shape[0]] = flat
             i += flat.shape[0]
         if i != self.size:
