@@ -26,6 +26,12 @@ and other tenants come and go.
 - throughput: the source publishes at each rate (10 kHz ...), reliable QoS, depth 1000;
   received count (loss).
 
+The source writes the stamps it sent to a file; a message missing from a latency phase is
+reported by its position in the stream. The echoes spin as the nodes do (in
+``spin_until_future_complete`` slices); the receiver keeps one executor for the whole run
+(an EventsExecutor removed and re-added forgets a message that arrived in between, which
+once showed here as a lost last message of every phase).
+
 The source paces itself by sleeping (above 2 kHz it does not spin between messages: a
 spinning source took a whole core from the paths it measures) and publishes in bursts when
 it falls behind, so the mean rate is the one asked for.
