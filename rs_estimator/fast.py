@@ -385,6 +385,57 @@ def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray,
     return out
 
 
+def varying_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray,
+                      out: Optional[np.ndarray] = None) -> np.ndarray:
+    """x_k = F_k x_k-1 + V_k for k = 0..T-1 from x_-1 = ``x_prev``, with F (T, N, N) and V
+    time-major (T, R, N): the transient steps of a gain sequence.
+
+    Few records and many steps: blocked like :func:`linear_recursion`. Within each of ~√T
+    blocks the zero-start response and the product of the block's F_k are built for all
+    blocks at once, step by step; then the block starts are chained serially, so the number
+    of numpy calls grows like √T. Otherwise one product per step.
+    """
+    T, R, N = V.shape
+    if out is None:
+        out = np.empty_like(V)
+    if T < 64 or R >= 128:
+        Ft = np.ascontiguousarray(F.transpose(0, 2, 1))
+        x = x_prev
+        for k in range(T):
+            o = out[k]
+            np.matmul(x, Ft[k], out=o)
+            o += V[k]
+            x = o
+        return out
+    L = int(math.ceil(math.sqrt(T)))
+    nb = int(math.ceil(T / L))
+    Fp = np.empty((nb * L, N, N))
+    Fp[:T] = F
+    Fp[T:] = np.eye(N)                       # padding steps carry the state unchanged
+    Vp = np.zeros((nb * L, R, N))
+    Vp[:T] = V
+    FbT = Fp.reshape(nb, L, N, N).transpose(1, 0, 3, 2).copy()      # (L, nb, N, N): F_k'
+    Vb = Vp.reshape(nb, L, R, N).transpose(1, 0, 2, 3)              # (L, nb, R, N)
+    Z = np.empty((L, nb, R, N))              # response of each block from a zero start
+    PhiT = np.empty((L, nb, N, N))           # (F_j ... F_0 of the block)'
+    Z[0] = Vb[0]
+    PhiT[0] = FbT[0]
+    for j in range(1, L):
+        np.matmul(Z[j - 1], FbT[j], out=Z[j])
+        Z[j] += Vb[j]
+        np.matmul(PhiT[j - 1], FbT[j], out=PhiT[j])
+    starts = np.empty((nb, R, N))
+    s = x_prev
+    for b in range(nb):
+        starts[b] = s
+        s = s @ PhiT[L - 1, b] + Z[L - 1, b]
+    # X[b, j] = starts[b] (F_j ... F_0)' + Z[j, b]
+    X = np.einsum('brm,jbmn->bjrn', starts, PhiT)
+    X += Z.transpose(1, 0, 2, 3)
+    out[:] = X.reshape(nb * L, R, N)[:T]
+    return out
+
+
 def filter_time_major(model: LinearGaussianModel, Y: np.ndarray, seq: GainSequence,
                       x0: np.ndarray, U: Optional[np.ndarray] = None) -> np.ndarray:
     """Filtered estimates (T, R, N) of time-major records Y (T, R, P), from the prior mean x0
@@ -410,12 +461,9 @@ def filter_time_major(model: LinearGaussianModel, Y: np.ndarray, seq: GainSequen
         if use_u and n_tv > 1:
             Ht = (eye - Kt[1:] @ C) @ model.G                            # (n_tv-1, N, U)
             Vt[1:] += np.matmul(U[:n_tv - 1], Ht.transpose(0, 2, 1))
-        Ft = np.ascontiguousarray(seq.F[:n_tv].transpose(0, 2, 1))
-        for k in range(n_tv):
-            o = X[k]
-            np.matmul(x, Ft[k], out=o)
-            o += Vt[k]
-            x = o
+        varying_recursion(seq.F[:n_tv], Vt, np.ascontiguousarray(x, dtype=float),
+                          out=X[:n_tv])
+        x = X[n_tv - 1]
     if n_tv < T:
         K, F = seq.K[-1], seq.F[-1]
         Ys = Y[n_tv:]

@@ -274,6 +274,21 @@ def test_linear_recursion_against_a_plain_loop(R):
     np.testing.assert_allclose(linear_recursion(F, V, x_prev), expected, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize('T,R', [(1000, 1), (563, 3), (50, 2), (300, 200)])
+def test_varying_recursion_against_a_plain_loop(T, R):
+    rng = np.random.default_rng(1)
+    F = 0.3 * rng.standard_normal((T, 4, 4))
+    V = rng.standard_normal((T, R, 4))
+    x_prev = rng.standard_normal((R, 4))
+    expected = np.empty_like(V)
+    x = x_prev
+    for k in range(T):
+        x = x @ F[k].T + V[k]
+        expected[k] = x
+    np.testing.assert_allclose(fast.varying_recursion(F, V, x_prev), expected, rtol=0,
+                               atol=1e-12)
+
+
 def test_rs_filter_at_theta_zero_and_after_set_risk():
     model = random_model(2, 1, False, seed=4)
     Y = simulate(model, 400, seed=9).y
