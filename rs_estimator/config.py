@@ -142,6 +142,9 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('output.depth', 'integer', 100, 'queue depth of the outputs', 1, 100000),
     ParamSpec('output.prediction', 'bool', True, 'publish ~/prediction'),
     ParamSpec('output.model', 'bool', True, 'publish ~/model'),
+    ParamSpec('output.decimation', 'integer', 1, 'publish the estimate of every n-th step '
+              '(steps n, 2n, ...) on ~/state and ~/prediction, and ~/model while adapting; '
+              'every measurement is still filtered', 1, 1000000),
     ParamSpec('diagnostics.period', 'double', 1.0, 'period of /diagnostics', 0.01, 3600.0,
               unit='s'),
 )
@@ -292,6 +295,7 @@ class OutputConfig:
     prediction: bool
     model: bool
     diagnostics_period_ns: int
+    decimation: int = 1
 
 
 @dataclass(frozen=True)
@@ -714,7 +718,8 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
             frame_id=values['output.frame_id'],
             qos=_qos('output.qos', values['output.qos'], values['output.depth']),
             prediction=values['output.prediction'], model=values['output.model'],
-            diagnostics_period_ns=int(round(values['diagnostics.period'] * 1e9))),
+            diagnostics_period_ns=int(round(values['diagnostics.period'] * 1e9)),
+            decimation=values['output.decimation']),
         params=values)
 
 

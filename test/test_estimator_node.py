@@ -471,6 +471,66 @@ def test_late_subscribers_get_every_prediction_and_the_model(ros_domain, tmp_pat
         est.stop()
 
 
+def test_decimated_outputs_filter_every_measurement(ros_domain, tmp_path):
+    """output.decimation = 4: ~/state and ~/prediction carry the estimates of steps 4, 8, ...
+    and each equals the core filter run over every measurement before it."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import Vector3Stamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    from rs_estimator.filters import RiskSensitiveFilter
+
+    params = dict(ESTIMATOR, **{'filter.mode': 'rs', 'filter.theta': THETA,
+                                'output.decimation': 4})
+    path = tmp_path / 'decimated.yaml'
+    path.write_text(_dump({'rs_estimator': {'ros__parameters': params}}))
+    est = NodeProcess('estimator_node', ros_domain, ['--params-file', str(path)])
+    rclpy.init()
+    node = rclpy.create_node('test_decimation_probe')
+    try:
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
+        pub = node.create_publisher(Vector3Stamped, '/test/pos', qos)
+        states, preds, diags = [], [], []
+        subs = [node.create_subscription(JointState, '/rs_estimator/state', states.append,
+                                         qos),
+                node.create_subscription(JointState, '/rs_estimator/prediction',
+                                         preds.append, qos)]
+        node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+        wait_matched(node, pub, 1, 30.0, [est])
+        for sub in subs:
+            wait_matched(node, sub, 1, 30.0, [est])
+        # the node's side of the match may lag ours: it counts subscribers from its event
+        spin_until(node, lambda: diags, 20.0, what='the diagnostics')
+        n = 22
+        ys = [math.sin(0.3 * k) for k in range(n)]
+        stamps = [5_000_000_000 + k * 10_000_000 for k in range(n)]
+        msg = Vector3Stamped()
+        for t, y in zip(stamps, ys):
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t, 1_000_000_000)
+            msg.vector.x = y
+            pub.publish(msg)
+        spin_until(node, lambda: len(states) >= 5 and len(preds) >= 5, 20.0,
+                   what='5 decimated states')
+        spin_until(node, lambda: (_diag_values(diags[-1], '/rs_estimator') or {}).get(
+            'steps') == str(n), 20.0, what=f'{n} steps in the diagnostics')
+        settle = time.monotonic() + 0.3         # room for an estimate that should not come
+        while time.monotonic() < settle:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        assert [_stamp(m) for m in states] == stamps[3::4]
+        assert [_stamp(m) for m in preds] == stamps[3::4]
+        ref = RiskSensitiveFilter(_model(), theta=THETA, Q=np.reshape(ESTIMATOR['filter.Q'],
+                                                                      (2, 2)))
+        X = np.array([ref.step([y]) for y in ys])
+        for m, k in zip(states, range(3, n, 4)):
+            np.testing.assert_allclose(_x_P(m)[0], X[k], rtol=1e-9, atol=1e-12)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        est.stop()
+
+
 def _in_process_node(monkeypatch=None, **params):
     from rclpy.parameter import Parameter
     from rs_estimator.nodes.estimator_node import EstimatorNode

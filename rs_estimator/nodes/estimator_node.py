@@ -6,8 +6,8 @@ No filter mathematics here.
 
 Topics: the configured sensors (``measurements.<name>.topic``) and optional control topic in;
 ``~/state``, ``~/prediction``, ``~/model`` (sensor_msgs/JointState, layouts in
-:mod:`msg_adapters.outputs`; each published while it has a subscriber) and ``/diagnostics``
-out. Service ``~/reset`` (std_srvs/Trigger).
+:mod:`msg_adapters.outputs`; each published while it has a subscriber, for every
+``output.decimation``-th step) and ``/diagnostics`` out. Service ``~/reset`` (std_srvs/Trigger).
 Run-time parameters: ``filter.mode``, ``filter.theta``, ``filter.Q``, ``model.A/B/C/D/G``,
 ``consistency.action``; an inadmissible change is rejected with its reason, nothing changes.
 """
@@ -129,6 +129,8 @@ class _EstimatorMixin:
         self._diag_timer = self.create_timer(cfg.output.diagnostics_period_ns / 1e9,
                                              self._publish_diagnostics)
         self._adapting = self.pipeline.estimator is not None
+        self._decimation = cfg.output.decimation
+        self._unpublished = 0           # estimates since the last one published (decimation)
         self._model_dirty = True
         self._rejected_seen = 0
         self._event_seen = ''
@@ -204,6 +206,13 @@ class _EstimatorMixin:
 
     # -- output ----------------------------------------------------------------------------
     def _publish(self, est):
+        if self._decimation > 1:
+            # A fast sensor, estimates consumed at a lower rate: a cross-process publish
+            # costs more than the step (bench/README.md), so only every n-th goes out.
+            self._unpublished += 1
+            if self._unpublished < self._decimation:
+                return
+            self._unpublished = 0
         # Lazy publishing: an output nobody subscribes to is not filled or serialised (~8 µs).
         # Outputs are volatile, so no subscriber misses anything it could have received; the
         # model is sent once one appears.
