@@ -9,7 +9,11 @@ wall clock at publish) to one of three paths, each answering to this process:
 - ``echo_raw``: the same with CDR bytes in and out (``raw=True``), the least a Python node
   can do per message: the floor rclpy and the middleware set;
 - ``node``: ``estimator_node`` (bytes in and out, rs_estimator.wire), answering on ~/state
-  (~/prediction and ~/model have no subscriber here, so the node skips them).
+  (~/prediction and ~/model have no subscriber here, so the node skips them);
+- ``node_dec10`` (throughput phases only): the same node with ``output.decimation: 10``,
+  which filters every measurement and answers every 10th; its measurements are counted as
+  filtered while its answers carry the stamps of measurements 10, 20, ... (one lost
+  measurement shifts every later answer).
 
 The latency phase drives the three paths in the same window, each message of the stream to
 each path in turn (staggered by a third of the period), so that the machine's stalls fall on
@@ -241,7 +245,13 @@ def run_callback(cfg_path: str, count: int = 20000, repeats: int = 3):
 
 def _write_config(path):
     with open(path, 'w') as f:
-        f.write('''rs_estimator:
+        f.write(_estimator_section('rs_estimator', '/bench/in', 1))
+        f.write(_estimator_section('rs_estimator_dec', '/bench/in_dec',
+                                   DECIMATION['node_dec10']))
+
+
+def _estimator_section(name, topic, decimation):
+    return f'''{name}:
   ros__parameters:
     model.A: [1.0, 0.01, 0.0, 1.0]
     model.B: [0.0005, 0.0, 0.0, 0.05]
@@ -251,13 +261,14 @@ def _write_config(path):
     filter.theta: 1.0
     filter.Q: [1.0, 0.0, 0.0, 0.01]
     measurements.names: [pos]
-    measurements.pos.topic: /bench/in
+    measurements.pos.topic: {topic}
     measurements.pos.type: geometry_msgs/msg/Vector3Stamped
     measurements.pos.fields: [vector.x]
     measurements.pos.qos: reliable
     measurements.pos.depth: 1000
     output.depth: 1000
-''')
+    output.decimation: {decimation}
+'''
 
 
 def _drain(node, received, count, src, timeout):
@@ -307,7 +318,10 @@ def _stalls(seconds: float = 1.0):
 
 PATHS = (('echo', '/bench/echo_in', 'geometry_msgs', '/bench/echo'),
          ('echo_raw', '/bench/echo_raw_in', 'geometry_msgs', '/bench/echo_raw'),
-         ('node', '/bench/in', 'sensor_msgs', '/rs_estimator/state'))
+         ('node', '/bench/in', 'sensor_msgs', '/rs_estimator/state'),
+         ('node_dec10', '/bench/in_dec', 'sensor_msgs', '/rs_estimator_dec/state'))
+# output.decimation of a path: it answers every n-th message (throughput phases only)
+DECIMATION = {'node_dec10': 10}
 
 
 def main(argv=None) -> int:
@@ -363,7 +377,10 @@ def main(argv=None) -> int:
     procs = {'echo': spawn('echo', [sys.executable, me, '--role', 'echo']),
              'echo_raw': spawn('echo_raw', [sys.executable, me, '--role', 'echo_raw']),
              'node': spawn('estimator', [os.path.join(BIN, 'estimator_node'), '--executor',
-                                         args.executor, '--ros-args', '--params-file', cfg])}
+                                         args.executor, '--ros-args', '--params-file', cfg]),
+             'node_dec10': spawn('estimator_dec', [
+                 os.path.join(BIN, 'estimator_node'), '--executor', args.executor,
+                 '--ros-args', '-r', '__node:=rs_estimator_dec', '--params-file', cfg])}
     rclpy.init()
     node = rclpy.create_node('bench_main')
     got = {path: [] for path, _, _, _ in PATHS}
@@ -406,14 +423,15 @@ def main(argv=None) -> int:
             src = spawn(f'source-warmup-{path}', [sys.executable, me, '--role', 'source',
                                                   '--rate', '2000', '--count', '2000',
                                                   '--topic', topic])
-            _drain(node, got[path], 2000, src, 60.0)
+            _drain(node, got[path], 2000 // DECIMATION.get(path, 1), src, 60.0)
             src.wait(timeout=30)
         runs = {}       # (phase, rate, path) -> [(latencies, path CPU, receiver CPU)]
         for rep in range(args.repeats):
             for phase, rate, count in phases:
                 # Latency: the three paths in the same window (staggered); throughput: one
                 # path at a time, so that they do not compete for the cores.
-                groups = [PATHS] if phase == 'latency' else [(p,) for p in PATHS]
+                groups = [[p for p in PATHS if p[0] not in DECIMATION]] \
+                    if phase == 'latency' else [(p,) for p in PATHS]
                 for group in groups:
                     for path, _, _, _ in group:
                         got[path].clear()
@@ -424,14 +442,23 @@ def main(argv=None) -> int:
                                  '--count', str(count), '--stamps-out', stamps_file,
                                  '--topic', ','.join(t for _, t, _, _ in group)])
                     for path, _, _, _ in group:
-                        _drain(node, got[path], count, src, count / rate + 60.0)
+                        _drain(node, got[path], count // DECIMATION.get(path, 1), src,
+                               count / rate + 60.0)
                     src.wait(timeout=30)
                     with open(stamps_file) as f:
                         sent = json.load(f)
                     for j, (path, _, _, _) in enumerate(group):
                         # which messages went missing, by their stamps
-                        seen = set(st for _, st in got[path])
-                        missing = [i for i, st in enumerate(sent[j]) if st not in seen]
+                        d = DECIMATION.get(path, 1)
+                        if d == 1:
+                            seen = set(st for _, st in got[path])
+                            missing = [i for i, st in enumerate(sent[j]) if st not in seen]
+                        else:
+                            # The node answers its steps d, 2d, ...: d answers per filtered
+                            # measurement (less a tail of < d); with none lost the answers
+                            # carry exactly the stamps sent[d-1::d].
+                            aligned = [st for _, st in got[path]] == sent[j][d - 1::d]
+                            missing = (count - len(got[path]) * d, aligned)
                         # CPU per message sent: where the time goes when a path falls behind
                         # (for the latency group the receiver's is shared by the paths).
                         pid = procs[path].pid
@@ -461,12 +488,19 @@ def _report(runs):
           'path CPU [µs/msg] | receiver CPU [µs/msg] |')
     print('|---|---|---|---|---|---|---|---|---|')
     med = {}
-    gaps = []
+    losses, notes = [], []
     for (phase, rate, count, path), rs in runs.items():
         pct = [_percentiles(lat) for lat, _, _, _ in rs]
         p50 = float(np.median([p[0] for p in pct]))
         p99 = float(np.median([p[1] for p in pct]))
-        delivered = float(np.median([len(lat) for lat, _, _, _ in rs])) / count
+        d = DECIMATION.get(path, 1)
+        # a decimated path: the measurements its aligned answers account for
+        delivered = float(np.median([len(lat) for lat, _, _, _ in rs])) / count if d == 1 \
+            else float(np.median([count - m[0] for _, m, _, _ in rs])) / count
+        if d > 1:
+            aligned = sum(m[1] for _, m, _, _ in rs)
+            notes.append(f'{path} at {rate:.0f} msg/s: the answers carried exactly the stamps '
+                         f'of measurements {d}, {2 * d}, ... in {aligned} of {len(rs)} runs')
         med[(phase, rate, path)] = (delivered, p50, p99)
         print(f'| {phase} | {rate:.0f} | {count} | {path} | '
               f'{", ".join(str(len(lat)) for lat, _, _, _ in rs)} | {p50:.3f} | {p99:.3f} | '
@@ -476,19 +510,25 @@ def _report(runs):
             for rep, (_, missing, _, _) in enumerate(rs):
                 if missing:
                     where = ', '.join(f'#{i}' for i in missing[:8])
-                    gaps.append(f'{path} run {rep + 1}: {where} of {count}')
-    if gaps:
+                    losses.append(f'{path} run {rep + 1}: {where} of {count}')
+    if losses:
         print()
         print('Latency-phase losses (the messages that never came back, by their stamps): '
-              + '; '.join(gaps))
+              + '; '.join(losses))
+    if notes:
+        print()
+        print('; '.join(notes) + '.')
     print()
     print('| phase | rate | delivered echo / echo_raw / node | node - echo p50 [ms] | '
-          'node - echo p99 [ms] | node - echo_raw p99 [ms] |')
-    print('|---|---|---|---|---|---|')
+          'node - echo p99 [ms] | node - echo_raw p99 [ms] | node, output.decimation 10: '
+          'measurements filtered |')
+    print('|---|---|---|---|---|---|---|')
     for phase, rate in dict.fromkeys((ph, r) for ph, r, _, _ in runs):
         e, er, n = (med[(phase, rate, p)] for p in ('echo', 'echo_raw', 'node'))
+        dec = med.get((phase, rate, 'node_dec10'))
         print(f'| {phase} | {rate:.0f} | {e[0]:.4f} / {er[0]:.4f} / {n[0]:.4f} | '
-              f'{n[1] - e[1]:+.3f} | {n[2] - e[2]:+.3f} | {n[2] - er[2]:+.3f} |')
+              f'{n[1] - e[1]:+.3f} | {n[2] - e[2]:+.3f} | {n[2] - er[2]:+.3f} | '
+              f'{"–" if dec is None else f"{dec[0]:.4f}"} |')
 
 
 if __name__ == '__main__':
