@@ -454,11 +454,14 @@ def main(argv=None) -> int:
                             seen = set(st for _, st in got[path])
                             missing = [i for i, st in enumerate(sent[j]) if st not in seen]
                         else:
-                            # The node answers its steps d, 2d, ...: d answers per filtered
-                            # measurement (less a tail of < d); with none lost the answers
-                            # carry exactly the stamps sent[d-1::d].
-                            aligned = [st for _, st in got[path]] == sent[j][d - 1::d]
-                            missing = (count - len(got[path]) * d, aligned)
+                            # The node answers every d-th of its steps: d filtered measurements
+                            # per answer. With none lost the answers carry exactly the stamps
+                            # sent[o::d], o < d (o: what an earlier phase left of its count).
+                            stamps = [st for _, st in got[path]]
+                            o = sent[j].index(stamps[0]) if stamps and \
+                                stamps[0] in sent[j][:d] else -1
+                            aligned = o >= 0 and stamps == sent[j][o::d]
+                            missing = (0 if aligned else count - len(stamps) * d, aligned)
                         # CPU per message sent: where the time goes when a path falls behind
                         # (for the latency group the receiver's is shared by the paths).
                         pid = procs[path].pid
@@ -499,8 +502,8 @@ def _report(runs):
             else float(np.median([count - m[0] for _, m, _, _ in rs])) / count
         if d > 1:
             aligned = sum(m[1] for _, m, _, _ in rs)
-            notes.append(f'{path} at {rate:.0f} msg/s: the answers carried exactly the stamps '
-                         f'of measurements {d}, {2 * d}, ... in {aligned} of {len(rs)} runs')
+            notes.append(f'{path} at {rate:.0f} msg/s: the answers carried the stamps of every '
+                         f'{d}th measurement, none skipped, in {aligned} of {len(rs)} runs')
         med[(phase, rate, path)] = (delivered, p50, p99)
         print(f'| {phase} | {rate:.0f} | {count} | {path} | '
               f'{", ".join(str(len(lat)) for lat, _, _, _ in rs)} | {p50:.3f} | {p99:.3f} | '
