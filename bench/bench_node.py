@@ -11,8 +11,8 @@ wall clock at publish) to one of three paths, each answering to this process:
 - ``node``: ``estimator_node`` (bytes in and out, rs_estimator.wire), answering on ~/state
   (~/prediction and ~/model have no subscriber here, so the node skips them);
 - ``node_dec10`` (throughput phases only): the same node with ``output.decimation: 10``,
-  which filters every measurement and answers every 10th; its measurements are counted as
-  filtered while its answers carry the stamps of measurements 10, 20, ... (one lost
+  which filters every measurement and answers every 10th; every measurement counts as
+  filtered when the answers carry the stamps of every 10th one sent, none skipped (one lost
   measurement shifts every later answer).
 
 The latency phase drives the three paths in the same window, each message of the stream to
