@@ -310,6 +310,25 @@ def clear_cache():
 
 # -- linear recursions --------------------------------------------------------------------------
 
+def _serial_recursion(Ft: np.ndarray, V: np.ndarray, x: np.ndarray,
+                      out: np.ndarray) -> np.ndarray:
+    """x_k = x_k-1 F_k' + V_k, one in-place product per step; Ft is F' (N, N) for every step
+    or (T, N, N), one per step."""
+    varying = Ft.ndim == 3
+    for k in range(V.shape[0]):
+        o = out[k]
+        np.matmul(x, Ft[k] if varying else Ft, out=o)
+        o += V[k]
+        x = o
+    return out
+
+
+def _blocks(T: int):
+    """(block length L, number of blocks) of a blocked scan over T steps: L ~ √T."""
+    L = int(math.ceil(math.sqrt(T)))
+    return L, int(math.ceil(T / L))
+
+
 def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray,
                      out: Optional[np.ndarray] = None) -> np.ndarray:
     """x_k = F x_k-1 + V_k for k = 0..T-1 from x_-1 = ``x_prev``; V time-major (T, R, N).
@@ -342,15 +361,9 @@ def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray,
                 o += V[k]
                 x = o
         else:
-            Ft = np.ascontiguousarray(F.T)
-            for k in range(T):
-                o = out[k]
-                np.matmul(x, Ft, out=o)
-                o += V[k]
-                x = o
+            _serial_recursion(np.ascontiguousarray(F.T), V, x, out)
         return out
-    L = int(math.ceil(math.sqrt(T)))
-    nb = int(math.ceil(T / L))
+    L, nb = _blocks(T)
     Vp = np.zeros((nb * L, R, N))
     Vp[:T] = V
     # (L, nb·R, N): step j of every block is one contiguous 2-D slab, one product per step
@@ -399,16 +412,8 @@ def varying_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray,
     if out is None:
         out = np.empty_like(V)
     if T < 64 or R >= 128:
-        Ft = np.ascontiguousarray(F.transpose(0, 2, 1))
-        x = x_prev
-        for k in range(T):
-            o = out[k]
-            np.matmul(x, Ft[k], out=o)
-            o += V[k]
-            x = o
-        return out
-    L = int(math.ceil(math.sqrt(T)))
-    nb = int(math.ceil(T / L))
+        return _serial_recursion(np.ascontiguousarray(F.transpose(0, 2, 1)), V, x_prev, out)
+    L, nb = _blocks(T)
     Fp = np.empty((nb * L, N, N))
     Fp[:T] = F
     Fp[T:] = np.eye(N)                       # padding steps carry the state unchanged

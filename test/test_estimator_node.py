@@ -402,6 +402,14 @@ def test_lifecycle_mode_configures_and_activates(ros_domain, tmp_path):
     assert code == 0, proc.output()
 
 
+def _rs_estimator(tmp_path, ros_domain, **params):
+    """An RS estimator_node (θ = THETA) on the test parameters, with ``params`` on top."""
+    values = dict(ESTIMATOR, **{'filter.mode': 'rs', 'filter.theta': THETA}, **params)
+    path = tmp_path / 'rs_estimator.yaml'
+    path.write_text(_dump({'rs_estimator': {'ros__parameters': values}}))
+    return NodeProcess('estimator_node', ros_domain, ['--params-file', str(path)])
+
+
 def test_late_subscribers_get_every_prediction_and_the_model(ros_domain, tmp_path):
     """Outputs are published only while subscribed (lazy): a subscriber that joins mid-run
     gets every prediction from its first one on, and ~/model (no adaptation, so it changes
@@ -411,11 +419,7 @@ def test_late_subscribers_get_every_prediction_and_the_model(ros_domain, tmp_pat
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    params = dict(ESTIMATOR, **{'filter.mode': 'rs', 'filter.theta': THETA,
-                                'diagnostics.period': 3600.0})
-    path = tmp_path / 'late.yaml'
-    path.write_text(_dump({'rs_estimator': {'ros__parameters': params}}))
-    est = NodeProcess('estimator_node', ros_domain, ['--params-file', str(path)])
+    est = _rs_estimator(tmp_path, ros_domain, **{'diagnostics.period': 3600.0})
     rclpy.init()
     node = rclpy.create_node('test_late_probe')
     try:
@@ -482,11 +486,7 @@ def test_decimated_outputs_filter_every_measurement(ros_domain, tmp_path):
 
     from rs_estimator.filters import RiskSensitiveFilter
 
-    params = dict(ESTIMATOR, **{'filter.mode': 'rs', 'filter.theta': THETA,
-                                'output.decimation': 4})
-    path = tmp_path / 'decimated.yaml'
-    path.write_text(_dump({'rs_estimator': {'ros__parameters': params}}))
-    est = NodeProcess('estimator_node', ros_domain, ['--params-file', str(path)])
+    est = _rs_estimator(tmp_path, ros_domain, **{'output.decimation': 4})
     rclpy.init()
     node = rclpy.create_node('test_decimation_probe')
     try:
