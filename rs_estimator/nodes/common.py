@@ -154,7 +154,7 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
             # Spin in slices until shutdown: this build's EventsExecutor.spin() never runs
             # timers and holds the GIL, while spin_until_future_complete with a timeout runs
             # both and, unlike a spin_once loop, dispatches in C++ between its returns (~12 µs
-            # less per message, bench/README.md). A node that finishes (the simulator after
+            # less per message, README.md Performance). A node that finishes (the simulator after
             # simulator.steps) shuts the context down, which ends the loop like SIGTERM does;
             # SIGINT arrives as KeyboardInterrupt.
             never = Future()

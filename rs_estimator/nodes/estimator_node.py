@@ -208,7 +208,7 @@ class _EstimatorMixin:
     def _publish(self, est):
         if self._decimation > 1:
             # A fast sensor, estimates consumed at a lower rate: a cross-process publish
-            # costs more than the step (bench/README.md), so only every n-th goes out.
+            # costs more than the step (README.md Performance): only every n-th goes out.
             self._unpublished += 1
             if self._unpublished < self._decimation:
                 return
