@@ -28,7 +28,9 @@ Adopting it in a node or pipeline: wrap the filter once and call the stepper ins
     stepper.set_model(m); stepper.set_risk(theta, Q); stepper.state = other.state
 
 Tolerance: before the gain is frozen the results equal the reference step (the stepper runs
-the reference step itself; the batch path re-associates the same products, ~1e-16 relative).
+the reference step itself; the batch path re-associates the same products, ~1e-16 relative,
+and for a Kalman filter with one output iterates the same Joseph form multiplied out,
+~1e-13 relative on the covariances).
 After it, the only difference is the frozen gain, off by about ``rtol`` relative, so the
 estimates agree with the reference to about 1e-13 relative to the data scale (tests: 1e-12).
 """
