@@ -671,15 +671,15 @@ class FastStepper:
                                    prediction_ok=self._pred_ok)
         return self._cached
 
-    def _fresh(self, lo: int, hi: int) -> Optional[np.ndarray]:
-        """A copy of this step's outputs [lo:hi] straight from the product, or None where
-        only the materialised state has them (not steady, the scalar kernel, or no fast step
-        since entry). Reading one result this way costs a slice, not a FilterState."""
-        if not self._fast or self._scalar or self._entry is not None:
+    def _product(self, lo: int, hi: int) -> Optional[np.ndarray]:
+        """A view of this step's outputs [lo:hi] in the product, or None where only the
+        materialised state has them (not steady, the scalar kernel, no fast step since entry,
+        or already materialised). Reading one result this way costs a slice, not a
+        FilterState; the next steps overwrite the view, so what is handed out is a copy."""
+        if not self._fast or self._scalar or self._entry is not None or \
+                self._cached is not None:
             return None
-        if self._cached is not None:
-            return None
-        return self._out[lo:hi].copy()
+        return self._out[lo:hi]
 
     def _sync(self) -> KalmanFilter:
         if self._fast:
@@ -764,8 +764,8 @@ class FastStepper:
     def x(self) -> np.ndarray:
         if not self._fast:
             return self._ref.x
-        x = self._fresh(0, self._N)
-        return self._materialise().x if x is None else x
+        x = self._product(0, self._N)
+        return self._materialise().x if x is None else x.copy()
 
     @property
     def state(self) -> FilterState:
@@ -791,8 +791,8 @@ class FastStepper:
     def innovation(self) -> Optional[np.ndarray]:
         if not self._fast:
             return self._ref.innovation
-        nu = self._fresh(*self._offsets[1:3]) if not self._scalar else None
-        return self._materialise().innovation if nu is None else nu
+        nu = self._product(*self._offsets[1:3])
+        return self._materialise().innovation if nu is None else nu.copy()
 
     @property
     def prediction_ok(self) -> bool:
@@ -803,7 +803,9 @@ class FastStepper:
         """ν'S^-1ν with S^-1 of the fixed S (P = 1: ν(ν/s), as the reference's solve)."""
         if not self._fast:
             return self._ref.nis
-        nu = self.innovation
+        nu = self._product(*self._offsets[1:3])      # read here, not kept: no copy
+        if nu is None:
+            nu = self._materialise().innovation
         if self._s_scalar is not None:
             return float(nu[0] * (nu[0] / self._s_scalar))
         return float(nu @ (self._S_inv @ nu))
@@ -811,10 +813,12 @@ class FastStepper:
     def prediction(self, u=None) -> np.ndarray:
         if not self._fast:
             return self._ref.prediction(u)
-        z = self._fresh(self._N, 2 * self._N) if not self._scalar else None
+        Gu = self._ref.model.input_term(u)
+        z = self._product(self._N, 2 * self._N)
         if z is None:
             z = self._materialise().z
-        Gu = self._ref.model.input_term(u)
+        elif Gu is None:
+            return z.copy()
         return z if Gu is None else z + Gu
 
     def prediction_cov(self) -> np.ndarray:
