@@ -16,12 +16,14 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Dict, Optional, Tuple
 
+from rs_estimator.errors import RsEstimatorError
+
 NUMERIC = frozenset(('float64', 'float32', 'double', 'float', 'int8', 'uint8', 'int16',
                      'uint16', 'int32', 'uint32', 'int64', 'uint64', 'byte', 'char'))
 PRIMITIVE = NUMERIC | frozenset(('bool', 'string', 'wstring'))
 
 
-class FieldSpecError(ValueError):
+class FieldSpecError(RsEstimatorError, ValueError):
     """A field spec names no numeric field of the message type (raised at start-up)."""
 
 

@@ -33,12 +33,13 @@ import numpy as np
 import yaml
 
 from msg_adapters import FieldSpecError, compile_reader, compile_writer
+from rs_estimator.errors import RsEstimatorError
 from rs_estimator.filters import existence_bound
-from rs_estimator.model import LinearGaussianModel, ModelError, check_symmetric
+from rs_estimator.model import LinearGaussianModel, ModelError, check_symmetric, check_theta
 from rs_estimator.plant import Schedule
 
 
-class ConfigError(ValueError):
+class ConfigError(RsEstimatorError, ValueError):
     """A configuration value is missing, of the wrong type, or inadmissible."""
 
 
@@ -563,7 +564,11 @@ def check_risk(model: LinearGaussianModel, theta: float, Q: np.ndarray, R0: np.n
     Returns the largest admissible θ (:func:`rs_estimator.filters.existence_bound`), or inf
     without computing it when θ = 0.
     """
-    if theta <= 0.0:
+    try:
+        theta = check_theta(theta, f'parameter {name}')
+    except ModelError as exc:
+        raise ConfigError(str(exc)) from exc
+    if theta == 0.0:
         return math.inf
     bound = existence_bound(model, Q=Q, R0=R0)
     if not theta < bound:

@@ -44,8 +44,9 @@ from typing import Optional
 
 import numpy as np
 
-from rs_estimator.filters import (_sym, ExistenceError, FilterState, KalmanFilter, posterior,
-                                  predictor_admissible, RiskSensitiveFilter,
+from rs_estimator import kernels
+from rs_estimator.filters import FilterState, KalmanFilter, RiskSensitiveFilter
+from rs_estimator.kernels import (ExistenceError, posterior, predictor_admissible,
                                   risk_sensitive_cov)
 from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix
 
@@ -86,130 +87,42 @@ class GainSequence:
         return self.steady or T <= self.n
 
 
-def _scalar_riccati(model, theta, q, p0, rtol, max_steps):
-    """(2.15) for N = P = 1 in float arithmetic, mirroring posterior() / risk_sensitive_cov()."""
-    a, c = float(model.A[0, 0]), float(model.C[0, 0])
-    bb, dd = float(model.BBt[0, 0]), float(model.DDt[0, 0])
-    lq = math.sqrt(q)
-    rows = []
-    p_pred = p0
-    error = None
-    steady = False
-    for k in range(max_steps):
-        pct = p_pred * c
-        s = c * pct + dd
-        kk = pct / s
-        ikc = 1.0 - kk * c
-        sigma = ikc * p_pred * ikc + kk * dd * kk
-        if theta:
-            sl = sigma * lq
-            m = 1.0 - theta * (lq * sl)
-            if not m > 0.0:
-                try:
-                    risk_sensitive_cov(np.array([[sigma]]), theta, np.array([[lq]]), k)
-                except ExistenceError as exc:
-                    error = exc
-                break
-            xx = sl / math.sqrt(m)
-            prop = sigma + theta * (xx * xx)
-        else:
-            prop = sigma
-        f = ikc if k == 0 else ikc * a
-        rows.append((kk, f, sigma, p_pred, prop, s))
-        p_next = a * prop * a + bb
-        if k >= 1 and abs(p_pred - rows[-2][3]) <= rtol * abs(p_pred):
-            steady = True
-            break
-        p_pred = p_next
-    arr = np.array(rows, dtype=float).reshape(-1, 6)
-    cols = [arr[:, i].reshape(-1, 1, 1) for i in range(6)]
-    return GainSequence(K=cols[0], F=cols[1], Sigma=cols[2], P_pred=cols[3], P_prop=cols[4],
-                        S=cols[5], steady=steady, error=error)
-
-
-def _matrix_riccati(model, theta, Q_chol, P0, rtol, max_steps):
-    """(2.15) as posterior() / risk_sensitive_cov() compute it, with the per-call overhead
-    taken out (explicit small inverses instead of solves; same formulas, so the covariances
-    agree with the filter's to rounding). A step the lean Cholesky rejects is handed to
-    risk_sensitive_cov() so the ExistenceError is the reference's own."""
+def _riccati(model, theta, Q_chol, P0, rtol, max_steps):
+    """(2.15) from P0 with the step's own kernels (time update, posterior, Woodbury
+    propagation), until R_k stops changing (relative ``rtol``), ``max_steps``, or Theorem 1
+    fails at some step (the reference's ExistenceError is kept in ``error``)."""
     A, C, DDt, BBt = model.A, model.C, model.DDt, model.BBt
-    At, Ct = A.T.copy(), C.T.copy()
     n, p = model.n_states, model.n_outputs
-    eye = np.eye(n)
-    eye_q = np.eye(Q_chol.shape[1])
-    Lt = Q_chol.T.copy()
-    inv, chol, LinAlgError = np.linalg.inv, np.linalg.cholesky, np.linalg.LinAlgError
-    d = float(DDt[0, 0]) if p == 1 else None
-    Ks, IKCs, Sig, Pp, Pr, Ss = [], [], [], [], [], []
+    Ks, Sig, Pp, Pr, Ss = [], [], [], [], []
     P_pred = np.array(P0, dtype=float)
     error = None
     steady = False
-    scale = 0.0
     for k in range(max_steps):
-        PCt = P_pred @ Ct
-        if p == 1:
-            S = C @ PCt
-            S += d
-            K = PCt * (1.0 / S[0, 0])
-        else:
-            S = C @ PCt
-            S += DDt
-            S += S.T                    # symmetrised in place (numpy buffers the overlap)
-            S *= 0.5
-            K = PCt @ inv(S)
-        IKC = eye - K @ C
-        Sigma = IKC @ P_pred @ IKC.T
-        Sigma += (K * d) @ K.T if p == 1 else K @ DDt @ K.T
-        Sigma += Sigma.T
-        Sigma *= 0.5
-        if theta:
-            SL = Sigma @ Q_chol
-            M = eye_q - theta * (Lt @ SL)
-            M += M.T
-            M *= 0.5
-            try:
-                chol(M)
-                P_prop = SL @ inv(M) @ SL.T
-                P_prop *= theta
-                P_prop += Sigma
-                P_prop += P_prop.T
-                P_prop *= 0.5
-            except LinAlgError:
-                try:
-                    risk_sensitive_cov(Sigma, theta, Q_chol, k)
-                except ExistenceError as exc:
-                    error = exc
-                    break
-                P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
-        else:
-            P_prop = Sigma
+        K, Sigma, S = posterior(P_pred, C, DDt)
+        try:
+            P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
+        except ExistenceError as exc:
+            error = exc
+            break
         Ks.append(K)
-        IKCs.append(IKC)
         Sig.append(Sigma)
         Pp.append(P_pred)
         Pr.append(P_prop)
         Ss.append(S)
-        if k >= 1:
-            if k % 32 == 1:
-                scale = float(np.abs(P_pred).max())
-            # the cheap test first, on a scale refreshed now and then; the exact one confirms
-            diff = float(np.abs(P_pred - Pp[-2]).max())
-            if diff <= rtol * scale and _converged(P_pred, Pp[-2], rtol):
-                steady = True
-                break
-        P_pred = A @ P_prop @ At
-        P_pred += BBt
-        P_pred += P_pred.T
-        P_pred *= 0.5
+        if k >= 1 and _converged(P_pred, Pp[-2], rtol):
+            steady = True
+            break
+        P_pred = kernels.time_update(P_prop, A, BBt)
 
     def stack(v, shape):
         return np.array(v) if v else np.empty((0,) + shape)
-    F = stack(IKCs, (n, n))
+    K = stack(Ks, (n, p))
+    F = np.eye(n) - K @ C
     if F.shape[0] > 1:
         F[1:] = F[1:] @ A                                 # (I - K_k C) A; step 0 only updates
-    return GainSequence(K=stack(Ks, (n, p)), F=F, Sigma=stack(Sig, (n, n)),
-                        P_pred=stack(Pp, (n, n)), P_prop=stack(Pr, (n, n)),
-                        S=stack(Ss, (p, p)), steady=steady, error=error)
+    return GainSequence(K=K, F=F, Sigma=stack(Sig, (n, n)), P_pred=stack(Pp, (n, n)),
+                        P_prop=stack(Pr, (n, n)), S=stack(Ss, (p, p)), steady=steady,
+                        error=error)
 
 
 def _kf_scalar_output_riccati(model, P0, rtol, max_steps):
@@ -248,7 +161,7 @@ def _kf_scalar_output_riccati(model, P0, rtol, max_steps):
                 R += R.T
                 R *= 0.5
             Rs.append(R)
-        block_R = _sym(np.array(Rs[checked - 1:end]))    # tested as it is stored
+        block_R = kernels.sym(np.array(Rs[checked - 1:end]))    # tested as it is stored
         diff = np.abs(block_R[1:] - block_R[:-1]).max(axis=(1, 2))
         scale = np.abs(block_R[1:]).max(axis=(1, 2))
         hit = np.flatnonzero(diff <= rtol * scale)
@@ -256,14 +169,14 @@ def _kf_scalar_output_riccati(model, P0, rtol, max_steps):
             del Rs[checked + int(hit[0]) + 1:]
             steady = True
         checked = len(Rs)
-    Pst = _sym(np.array(Rs).reshape(-1, n, n))
+    Pst = kernels.sym(np.array(Rs).reshape(-1, n, n))
     PCt = Pst @ c                                                    # (m, N)
     S = PCt @ c + d
     K = PCt / S[:, None]
     IKC = np.eye(n) - K[:, :, None] * c
     Sigma = IKC @ Pst @ IKC.transpose(0, 2, 1)
     Sigma += (d * K[:, :, None]) * K[:, None, :]
-    Sigma = _sym(Sigma)
+    Sigma = kernels.sym(Sigma)
     F = IKC.copy()
     F[1:] = IKC[1:] @ A                                  # (I - K_k C) A; step 0 only updates
     return GainSequence(K=K[:, :, None], F=F, Sigma=Sigma, P_pred=Pst, P_prop=Sigma,
@@ -293,12 +206,10 @@ def gain_sequence(model: LinearGaussianModel, theta: float = 0.0, Q=None, P0=Non
     if cache and key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key]
-    if n == 1 and model.n_outputs == 1:
-        seq = _scalar_riccati(model, theta, float(Q[0, 0]), float(P0[0, 0]), rtol, max_steps)
-    elif theta == 0.0 and model.n_outputs == 1:
+    if theta == 0.0 and model.n_outputs == 1 and n > 1:
         seq = _kf_scalar_output_riccati(model, P0, rtol, max_steps)
     else:
-        seq = _matrix_riccati(model, theta, np.linalg.cholesky(Q), P0, rtol, max_steps)
+        seq = _riccati(model, theta, np.linalg.cholesky(Q), P0, rtol, max_steps)
     if cache:
         _CACHE[key] = seq
         while len(_CACHE) > _CACHE_SIZE:
@@ -344,13 +255,6 @@ def linear_recursion(F: np.ndarray, V: np.ndarray, x_prev: np.ndarray,
     if out is None:
         out = np.empty_like(V)
     if T == 0:
-        return out
-    if N == 1 and R < 128 and T >= 64:
-        from scipy.signal import lfilter
-        f = float(F[0, 0])
-        v = np.ascontiguousarray(V[:, :, 0].T)                       # (R, T)
-        y = lfilter([1.0], [1.0, -f], v, axis=1, zi=f * x_prev.reshape(R, 1))[0]
-        out[:, :, 0] = y.T
         return out
     if R >= 128 or T < 64:
         # In place, one or two array operations per step over the records.
@@ -570,7 +474,7 @@ class FastStepper:
         Fz = Kz = Hz = None
         if self._rs:
             # Banavar-Speyer predictor (Remark 3): z_k = A(z_k-1 + Gu + M(y - C(z_k-1 + Gu))).
-            Mg = s.P_prop @ m.C.T @ np.linalg.inv(m.DDt)
+            Mg = kernels.predictor_gain(s.P_prop, m.C, m.DDt)
             Fz, Kz = m.A @ (eye - Mg @ m.C), m.A @ Mg
             Hz = None if m.G is None else Fz @ m.G
         self._entry = s          # materialised as-is until the first fast step
@@ -787,10 +691,23 @@ class FastStepper:
     def P(self) -> np.ndarray:
         return self._ss[0] if self._fast else self._ref.P
 
+    def _scalar_innovation(self) -> float:
+        """ν_k of the scalar kernel's last step, from its floats: y_k - c (a x̂_k-1 + g u)."""
+        m = self._ref.model
+        _, _, xprev, y, u, _ = self._kernel_state()
+        x_pred = float(m.A[0, 0]) * xprev
+        if u is not None and self._n_in:
+            x_pred += float(m.G[0, 0]) * u
+        return y - float(m.C[0, 0]) * x_pred
+
     @property
     def innovation(self) -> Optional[np.ndarray]:
         if not self._fast:
             return self._ref.innovation
+        if self._scalar:
+            if self._kernel_state()[5] == 0:
+                return self._entry.innovation
+            return np.array((self._scalar_innovation(),))
         nu = self._product(*self._offsets[1:3])
         return self._materialise().innovation if nu is None else nu.copy()
 
@@ -803,6 +720,11 @@ class FastStepper:
         """ν'S^-1ν with S^-1 of the fixed S (P = 1: ν(ν/s), as the reference's solve)."""
         if not self._fast:
             return self._ref.nis
+        if self._scalar:
+            if self._kernel_state()[5] == 0:
+                return self._ref.nis        # the entry state is the reference's own
+            nu = self._scalar_innovation()
+            return float(nu * (nu / self._s_scalar))
         nu = self._product(*self._offsets[1:3])      # read here, not kept: no copy
         if nu is None:
             nu = self._materialise().innovation
@@ -824,6 +746,26 @@ class FastStepper:
     def prediction_cov(self) -> np.ndarray:
         return self._P_next if self._fast else self._ref.prediction_cov()
 
+    @property
+    def R(self) -> np.ndarray:
+        """The a-priori covariance of the latest step (RS: R_k of (2.15); KF: P_k|k-1)."""
+        return self._ss[2] if self._fast else self._ref.state.P_pred
+
+    @property
+    def is_risk_sensitive(self) -> bool:
+        """Whether the wrapped filter is a RiskSensitiveFilter (it has θ, Q and margins)."""
+        return self._is_rs
+
+    def prediction_margin(self) -> float:
+        """RS only: as ``RiskSensitiveFilter.prediction_margin`` (the reference computes it
+        from its state, which has the fixed covariances when steady)."""
+        return self._risk_reference().prediction_margin()
+
+    def _risk_reference(self) -> RiskSensitiveFilter:
+        if not self._is_rs:
+            raise AttributeError('a Kalman filter has no existence margins (θ = 0)')
+        return self._ref
+
     def _fixed_margins(self):
         # Whatever state the reference holds while steady (the entry one, or one synced
         # since) has the fixed Σ, so its margins are the steady ones: asked once.
@@ -834,9 +776,12 @@ class FastStepper:
 
     def existence_margin(self) -> float:
         """RS only: as ``RiskSensitiveFilter.existence_margin`` (Σ is fixed when steady)."""
+        self._risk_reference()
         return self._fixed_margins()[0] if self._fast else self._ref.existence_margin()
 
     def max_theta_now(self) -> float:
+        """RS only: the one-step bound of ``RiskSensitiveFilter.max_theta_now``."""
+        self._risk_reference()
         return self._fixed_margins()[1] if self._fast else self._ref.max_theta_now()
 
     @state.setter
@@ -871,12 +816,6 @@ class FastStepper:
         self.reset()
         theta, Q = (ref.theta, ref.Q) if self._is_rs else (0.0, None)
         return filter_records(ref.model, Y, theta, Q, ref._x0, ref._P0, U, rtol=self._rtol)
-
-    def __getattr__(self, name):
-        # model, P, R, innovation, nis, prediction(), prediction_cov(), theta, Q, margins...
-        if name.startswith('_'):
-            raise AttributeError(name)
-        return getattr(self._sync(), name)
 
 
 def _u_scalar(u) -> float:

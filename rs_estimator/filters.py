@@ -25,104 +25,14 @@ from typing import Optional
 
 import numpy as np
 
-from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix, check_symmetric
+from rs_estimator import kernels
+from rs_estimator.kernels import (ExistenceError, existence_margin, max_theta_for,  # noqa: F401
+                                  posterior, predictor_admissible, risk_sensitive_cov)
+from rs_estimator.model import (LinearGaussianModel, ModelError, as_matrix, check_symmetric,
+                                check_theta)
 
-
-class ExistenceError(ValueError):
-    """R_k^-1 + C'D^-1 C - θQ is not positive definite: the exponential cost is infinite."""
-
-    def __init__(self, k: int, theta: float, min_eig: float, max_theta: Optional[float] = None):
-        self.k = k
-        self.theta = theta
-        self.min_eig = min_eig
-        self.max_theta = max_theta
-        bound = '' if max_theta is None else f'; the largest admissible θ here is {max_theta:.6g}'
-        super().__init__(
-            f'risk-sensitive existence condition violated at step k={k}: '
-            f'R_k^-1 + C\'D^-1C - θQ with θ={theta:.6g} has smallest eigenvalue '
-            f'{min_eig:.6g} <= 0{bound}')
-
-
-def _T(M: np.ndarray) -> np.ndarray:
-    return np.swapaxes(M, -1, -2)
-
-
-def _sym(M: np.ndarray) -> np.ndarray:
-    # Round-off makes Riccati iterates drift from symmetry; drift compounds over long runs.
-    return 0.5 * (M + _T(M))
-
-
-# The step functions below take matrices with optional leading batch dimensions, so the one
-# filter object and the batched engine (many runs, models or θ values at once) share them.
-
-def posterior(P_pred: np.ndarray, C: np.ndarray, DDt: np.ndarray):
-    """Gain K, posterior covariance Σ (Joseph form) and innovation covariance S.
-
-    K = R C'(C R C' + DD')^-1 equals (R^-1 + C'D^-1C)^-1 C'D^-1 of (2.14) without inverting R;
-    the Joseph form keeps Σ positive definite where (I - KC)R loses it to round-off.
-    """
-    PCt = P_pred @ _T(C)
-    S = _sym(C @ PCt + DDt)
-    K = _T(np.linalg.solve(S, _T(PCt)))
-    IKC = np.eye(P_pred.shape[-1]) - K @ C
-    Sigma = _sym(IKC @ P_pred @ _T(IKC) + K @ DDt @ _T(K))
-    return K, Sigma, S
-
-
-def risk_sensitive_cov(Sigma: np.ndarray, theta, Q_chol: np.ndarray, k: int = 0):
-    """(Σ^-1 - θQ)^-1, the covariance that (2.15) propagates; raises :class:`ExistenceError`.
-
-    Woodbury with Q = LL': (Σ^-1 - θLL')^-1 = Σ + θ ΣL (I - θ L'ΣL)^-1 L'Σ, and
-    I - θL'ΣL > 0 exactly when Σ^-1 - θQ > 0 (a congruence), so Σ is never inverted here.
-    θ may be an array over the batch dimensions.
-    """
-    th = np.asarray(theta, dtype=float)
-    if not np.any(th):
-        return Sigma
-    th = th[..., None, None]
-    SL = Sigma @ Q_chol
-    M = _sym(np.eye(Q_chol.shape[-1]) - th * (_T(Q_chol) @ SL))
-    try:
-        Lm = np.linalg.cholesky(M)
-        ok = bool(np.all(np.diagonal(Lm, axis1=-2, axis2=-1) > 0.0))
-    except np.linalg.LinAlgError:
-        ok = False
-    if not ok:
-        Q = Q_chol @ _T(Q_chol)
-        margins = np.atleast_1d(existence_margin(Sigma, theta, Q))
-        i = int(np.argmin(margins))
-        bounds = np.broadcast_to(max_theta_for(Sigma, Q_chol), margins.shape)
-        thetas = np.broadcast_to(np.asarray(theta, dtype=float), margins.shape)
-        raise ExistenceError(k, float(thetas.flat[i]), float(margins.flat[i]),
-                             float(bounds.flat[i]))
-    X = np.linalg.solve(Lm, _T(SL))          # Lm^-1 L'Σ
-    return _sym(Sigma + th * (_T(X) @ X))
-
-
-def predictor_admissible(P_prop, A, BBt, theta: float, Q_chol) -> bool:
-    """Whether R_k+1^-1 - θQ >= 0, with R_k+1 = A P̃_k A' + BB': the predictive estimate
-    x̂_k+1|k has a finite cost only inside this set (a stronger condition than Theorem 1's),
-    and its recursion diverges outside it. The boundary itself (e.g. Simon's θ = 0.5 example,
-    a dead-beat predictor) is kept, to round-off."""
-    R_next = _sym(A @ P_prop @ A.T + BBt)
-    M = _sym(np.eye(Q_chol.shape[-1]) - theta * (Q_chol.T @ R_next @ Q_chol))
-    return bool(np.min(np.linalg.eigvalsh(M)) >= -1e-9)
-
-
-def existence_margin(Sigma: np.ndarray, theta, Q: np.ndarray):
-    """Smallest eigenvalue of Σ^-1 - θQ (Theorem 1 needs it > 0); an array over batches."""
-    th = np.asarray(theta, dtype=float)[..., None, None]
-    info = np.linalg.inv(Sigma)
-    lam = np.min(np.linalg.eigvalsh(_sym(info - th * Q)), axis=-1)
-    return float(lam) if lam.ndim == 0 else lam
-
-
-def max_theta_for(Sigma: np.ndarray, Q_chol: np.ndarray):
-    """The largest θ with Σ^-1 - θQ >= 0 for this Σ: 1 / λ_max(L'ΣL)."""
-    lam = np.max(np.linalg.eigvalsh(_sym(_T(Q_chol) @ Sigma @ Q_chol)), axis=-1)
-    with np.errstate(divide='ignore'):
-        bound = np.where(lam > 0.0, 1.0 / np.where(lam > 0.0, lam, 1.0), np.inf)
-    return float(bound) if bound.ndim == 0 else bound
+# Older spellings of two kernels, kept for the modules and tests that import them from here.
+_sym, _T = kernels.sym, kernels.T
 
 
 def batch_filter(A, BBt, C, DDt, Y, theta=0.0, Q=None, x0=None, P0=None, G=None, U=None):
@@ -135,6 +45,9 @@ def batch_filter(A, BBt, C, DDt, Y, theta=0.0, Q=None, x0=None, P0=None, G=None,
     """
     A, BBt, C, DDt = (np.asarray(M, dtype=float) for M in (A, BBt, C, DDt))
     Y = np.asarray(Y, dtype=float)
+    if not np.all(np.isfinite(Y)):
+        # the policy of the step: a non-finite measurement is refused, never filtered
+        raise ValueError('batch_filter: Y has non-finite entries')
     n = A.shape[-1]
     T = Y.shape[-2]
     Q_chol = np.eye(n) if Q is None else np.linalg.cholesky(np.asarray(Q, dtype=float))
@@ -149,13 +62,11 @@ def batch_filter(A, BBt, C, DDt, Y, theta=0.0, Q=None, x0=None, P0=None, G=None,
     P_pred, x_pred, P_prop = P, x, P
     for k in range(T):
         if k > 0:
-            x_pred = (A @ x[..., None])[..., 0]
-            if U is not None:
-                x_pred = x_pred + (G @ U[..., k - 1, :, None])[..., 0]
-            P_pred = _sym(A @ P_prop @ _T(A) + BBt)
+            Gu = None if U is None else (G @ U[..., k - 1, :, None])[..., 0]
+            x_pred = kernels.predict_mean(x, A, Gu)
+            P_pred = kernels.time_update(P_prop, A, BBt)
         K, Sigma, _ = posterior(P_pred, C, DDt)
-        nu = Y[..., k, :] - (C @ x_pred[..., None])[..., 0]
-        x = x_pred + (K @ nu[..., None])[..., 0]
+        x = kernels.update_mean(x_pred, K, kernels.innovation(Y[..., k, :], C, x_pred))
         P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
         out[..., k, :] = x
     return out
@@ -276,7 +187,7 @@ class KalmanFilter:
         s = self._state
         if s.innovation is None:
             return None
-        return float(s.innovation @ np.linalg.solve(s.S, s.innovation))
+        return kernels.nis(s.innovation, s.S)
 
     # -- the step --------------------------------------------------------------------------
     def _propagation_cov(self, Sigma: np.ndarray, k: int) -> np.ndarray:
@@ -314,8 +225,8 @@ class KalmanFilter:
             if not np.all(np.isfinite(y)):
                 raise ValueError(f'y has non-finite entries: {y.tolist()}')
             P_pred, Sigma, P_prop, (K, S, M, prediction_ok) = self._covariances(s, k)
-            nu = y - m.C @ x_pred
-            x = x_pred + K @ nu
+            nu = kernels.innovation(y, m.C, x_pred)
+            x = kernels.update_mean(x_pred, K, nu)
         if y is None:
             M, prediction_ok = extra[2], extra[3]
         z = self._predictor(x, xp, y, M, prediction_ok)
@@ -337,7 +248,7 @@ class KalmanFilter:
         if memo is not None and k > 0 and memo[0] == measured and (
                 memo[1] is s.P_prop or np.array_equal(memo[1], s.P_prop)):
             return memo[2]
-        P_pred = s.P_pred if k == 0 else _sym(m.A @ s.P_prop @ m.A.T + m.BBt)
+        P_pred = s.P_pred if k == 0 else kernels.time_update(s.P_prop, m.A, m.BBt)
         if measured:
             K, Sigma, S = posterior(P_pred, m.C, m.DDt)
         else:
@@ -375,7 +286,7 @@ class KalmanFilter:
         memo = self._memo
         if memo is not None and memo[1] is self._state.P_prop:
             return memo[2][0]            # the same expression, already evaluated
-        return _sym(m.A @ self._state.P_prop @ m.A.T + m.BBt)
+        return kernels.time_update(self._state.P_prop, m.A, m.BBt)
 
     # -- batch -----------------------------------------------------------------------------
     def run(self, Y, U=None) -> FilterRun:
@@ -425,12 +336,7 @@ class RiskSensitiveFilter(KalmanFilter):
 
     @staticmethod
     def _validate_risk(model, theta, Q):
-        try:
-            theta = float(theta)
-        except (TypeError, ValueError) as exc:
-            raise ModelError(f'theta must be a number, got {theta!r}') from exc
-        if not np.isfinite(theta) or theta < 0.0:
-            raise ModelError(f'theta must be finite and >= 0, got {theta!r}')
+        theta = check_theta(theta)
         n = model.n_states
         Q = np.eye(n) if Q is None else as_matrix('Q', Q, rows=n, cols=n)
         check_symmetric('Q', Q, definite=True)
@@ -474,8 +380,7 @@ class RiskSensitiveFilter(KalmanFilter):
         m = self._model
         if not predictor_admissible(P_prop, m.A, m.BBt, self._theta, self._Q_chol):
             return None, False
-        # Banavar & Speyer's gain (Σ^-1 - θQ)^-1 C'D^-1: θ in the gain, unlike (2.14).
-        return P_prop @ m.C.T @ np.linalg.inv(m.DDt), True
+        return kernels.predictor_gain(P_prop, m.C, m.DDt), True
 
     def _predictor(self, x, xp, y, M, ok):
         # At θ = 0 the predictor is A x̂_k exactly (bit-equal to the KF's). Where R_k+1^-1 - θQ
@@ -512,7 +417,7 @@ class RiskSensitiveFilter(KalmanFilter):
         """Smallest eigenvalue of R_k+1^-1 - θQ: the predictive estimate's cost is finite only
         while it is > 0 (a stronger condition than Theorem 1's)."""
         R_next = self.prediction_cov()
-        info = _sym(np.linalg.inv(R_next) - self._theta * self._Q)
+        info = kernels.sym(np.linalg.inv(R_next) - self._theta * self._Q)
         return float(np.min(np.linalg.eigvalsh(info)))
 
 
@@ -578,7 +483,7 @@ def _admissible(model, thetas, Q_chol, R0, max_steps):
         alive &= ~fail
         th = np.where(alive, thetas, 0.0)     # failed trials continue harmlessly at θ = 0
         P_prop = risk_sensitive_cov(Sigma, th, Q_chol)
-        R_next = _sym(model.A @ P_prop @ model.A.T + model.BBt)
+        R_next = kernels.time_update(P_prop, model.A, model.BBt)
         scale = np.maximum(1.0, np.max(np.abs(R), axis=(-2, -1)))
         done |= np.max(np.abs(R_next - R), axis=(-2, -1)) <= 1e-11 * scale
         if np.all(done | ~alive):

@@ -11,14 +11,34 @@ B and D are noise *input matrices*; the filters of Theorem 1 use the covariances
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 from typing import Optional, Sequence
 
 import numpy as np
 
+from rs_estimator.errors import RsEstimatorError
 
-class ModelError(ValueError):
+
+class ModelError(RsEstimatorError, ValueError):
     """A model matrix has the wrong shape or violates a required property."""
+
+
+class ThetaError(ModelError):
+    """θ is not a finite number >= 0 (the existence condition of Theorem 1 is checked apart,
+    by :func:`rs_estimator.filters.existence_bound` and the filters' steps)."""
+
+
+def check_theta(theta, name: str = 'theta') -> float:
+    """θ as a float, or :class:`ThetaError` naming ``name`` and the value: the one place θ
+    is validated (the filters, the pipeline, the configuration and the tools call it)."""
+    try:
+        value = float(theta)
+    except (TypeError, ValueError) as exc:
+        raise ThetaError(f'{name} must be a number, got {theta!r}') from exc
+    if not math.isfinite(value) or value < 0.0:
+        raise ThetaError(f'{name} must be finite and >= 0, got {theta!r}')
+    return value
 
 
 def as_matrix(name: str, value, rows: Optional[int] = None, cols: Optional[int] = None,

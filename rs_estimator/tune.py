@@ -39,12 +39,13 @@ from typing import Optional, Sequence
 import numpy as np
 import yaml
 
+from rs_estimator.errors import RsEstimatorError
 from rs_estimator.filters import existence_bound
 from rs_estimator.model import LinearGaussianModel, ModelError, ModelSet
 from rs_estimator.montecarlo import SweepResult, merge_all, run_sweep
 
 
-class TuneError(ValueError):
+class TuneError(RsEstimatorError, ValueError):
     """The tuning configuration is invalid (names the key and the value)."""
 
 

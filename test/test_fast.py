@@ -211,7 +211,7 @@ def test_gain_sequence_matches_filter_covariances():
 def general_sequence(model, max_steps):
     """The step-by-step Riccati (posterior() and propagation, as the θ > 0 path runs it)."""
     n = model.n_states
-    return fast._matrix_riccati(model, 0.0, np.eye(n), np.eye(n), fast.DEFAULT_RTOL, max_steps)
+    return fast._riccati(model, 0.0, np.eye(n), np.eye(n), fast.DEFAULT_RTOL, max_steps)
 
 
 @pytest.mark.parametrize('N,seed,max_steps', [(2, 1, 100_000), (3, 1, 100_000), (6, 1, 100_000),
