@@ -423,6 +423,99 @@ def filter_records(model: LinearGaussianModel, Y, theta: float = 0.0, Q=None, x0
     return X[0] if single else X
 
 
+def _predictor_records(model, X, Y, Gu_prev, seq: GainSequence, theta: float, Q_chol,
+                       x0: np.ndarray) -> np.ndarray:
+    """z_k of the reference step over a record (the prediction before G u_k is added).
+
+    KF (θ = 0): z_k = A x̂_k. RS: the Banavar-Speyer recursion of Remark 3,
+    z_k = A (I - M_k C)(z_k-1 + G u_k-1) + A M_k y_k, M_k = :func:`kernels.predictor_gain`,
+    a linear recursion like (2.14)'s; where R_k+1^-1 - θQ >= 0 fails the reference restarts
+    it from A x̂_k (``RiskSensitiveFilter._predictor``), and so does this.
+    """
+    A, C = model.A, model.C
+    T, N = X.shape
+    if theta == 0.0 or T == 0:
+        return X @ A.T
+    ok = np.array([predictor_admissible(Pp, A, model.BBt, theta, Q_chol) for Pp in seq.P_prop])
+    Mg = kernels.predictor_gain(seq.P_prop, C, model.DDt)             # (n, N, P)
+    F = A @ (np.eye(N) - Mg @ C)
+    Ky = A @ Mg
+    idx = np.minimum(np.arange(T), seq.n - 1)
+    V = np.einsum('kij,kj->ki', Ky[idx], Y)
+    V[1:] += np.einsum('kij,kj->ki', F[idx[1:]], Gu_prev[1:])
+    n_tv = min(T, seq.n - 1 if seq.steady else seq.n)
+    Z = np.empty((T, N))
+    if ok.all():
+        varying_recursion(F[:n_tv], V[:n_tv, None, :], x0[None, :], out=Z[:n_tv, None, :])
+        if n_tv < T:
+            start = (Z[n_tv - 1] if n_tv else x0)[None, :]
+            linear_recursion(F[-1], V[n_tv:, None, :], start, out=Z[n_tv:, None, :])
+        return Z
+    z = x0
+    for k in range(T):
+        i = idx[k]
+        if k >= n_tv and not ok[i]:
+            Z[k:] = X[k:] @ A.T          # the steady state restarts at every step
+            break
+        z = A @ X[k] if not ok[i] else F[i] @ (z if k == 0 else z + Gu_prev[k]) + Ky[i] @ Y[k]
+        Z[k] = z
+    return Z
+
+
+def run_record(model: LinearGaussianModel, Y, theta: float = 0.0, Q=None, x0=None, P0=None,
+               U=None, rtol: float = DEFAULT_RTOL):
+    """Every per-step quantity of ``KalmanFilter.run`` / ``RiskSensitiveFilter.run`` for one
+    record Y (T, P), vectorised: the gain sequence once, then (2.14) and the predictor as
+    linear recursions, innovations and NIS as array expressions of the same kernels.
+
+    U (T, U) holds u_k (step k applies u_k-1, the prediction of step k uses u_k). Returns
+    (FilterRun, the FilterState the reference holds after the last step), equal to the step
+    loop within the module's tolerance. Raises where the reference would (ValueError for a
+    non-finite or misshapen Y, :class:`ExistenceError` at the step Theorem 1 fails).
+    """
+    from rs_estimator.filters import FilterRun
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim == 1:
+        Y = Y.reshape(-1, 1)
+    T, P = Y.shape
+    N = model.n_states
+    if P != model.n_outputs:
+        raise ValueError(f'Y has shape {Y.shape}, the model has P={model.n_outputs} outputs')
+    if not np.all(np.isfinite(Y)):
+        raise ValueError('Y has non-finite entries')
+    Q = np.eye(N) if Q is None else as_matrix('Q', Q, rows=N, cols=N)
+    x0 = np.zeros(N) if x0 is None else np.asarray(x0, dtype=float).reshape(N)
+    seq = gain_sequence(model, theta, Q, P0, rtol=rtol, max_steps=max(T, 2))
+    Gu = np.zeros((T, N))
+    Ut = None
+    if U is not None and model.G is not None:
+        U = np.asarray(U, dtype=float).reshape(T, -1)
+        if U.shape[1] != model.n_inputs:
+            raise ModelError(f'u has length {U.shape[1]}, G expects {model.n_inputs}')
+        Gu = U @ model.G.T
+        Ut = U[:, None, :]
+    X = filter_time_major(model, Y[:, None, :], seq, x0[None, :], Ut)[:, 0, :]
+    idx = np.minimum(np.arange(T), seq.n - 1)
+    Gu_prev = np.concatenate([np.zeros((1, N)), Gu[:-1]])[:T]
+    x_pred = np.concatenate([x0[None, :], kernels.predict_mean(X[:-1], model.A, Gu[:-1])])[:T]
+    nu = kernels.innovation(Y, model.C, x_pred)
+    S = seq.S[idx]
+    Z = _predictor_records(model, X, Y, Gu_prev, seq, float(theta), np.linalg.cholesky(Q), x0)
+    run = FilterRun(x=X, P=seq.Sigma[idx], x_pred=x_pred, P_pred=seq.P_pred[idx],
+                    innovation=nu, nis=np.atleast_1d(kernels.nis(nu, S)) if T else
+                    np.empty(0), prediction=Z + Gu)
+    last = None
+    if T:
+        i = idx[-1]
+        ok = theta == 0.0 or predictor_admissible(seq.P_prop[i], model.A, model.BBt, theta,
+                                                  np.linalg.cholesky(Q))
+        last = FilterState(k=T - 1, x=X[-1].copy(), P=seq.Sigma[i].copy(),
+                           P_prop=seq.P_prop[i].copy(), z=Z[-1].copy(), x_pred=x_pred[-1].copy(),
+                           P_pred=seq.P_pred[i].copy(), innovation=nu[-1].copy(),
+                           S=seq.S[i].copy(), prediction_ok=bool(ok))
+    return run, last
+
+
 # -- one step at a time -------------------------------------------------------------------------
 
 class FastStepper:
@@ -802,20 +895,14 @@ class FastStepper:
         self._leave_fast()
 
     def run(self, Y, U=None):
-        """The reference ``run`` (a FilterRun with every per-step quantity); ends, like it,
-        at the record's last state."""
+        """The reference ``run`` (vectorised, a FilterRun with every per-step quantity);
+        ends, like it, at the record's last state."""
         self._leave_fast()
         return self._ref.run(Y, U)
 
     def filter(self, Y, U=None) -> np.ndarray:
-        """x̂ (T, N) of a record by the batch fast path, from the reference filter's prior.
-
-        Unlike ``KalmanFilter.filter``, which ends at the record's last state, this leaves
-        the stepper reset to the prior (the batch path computes no per-step state)."""
-        ref = self._ref
-        self.reset()
-        theta, Q = (ref.theta, ref.Q) if self._is_rs else (0.0, None)
-        return filter_records(ref.model, Y, theta, Q, ref._x0, ref._P0, U, rtol=self._rtol)
+        """x̂ (T, N) of a record, as the reference's ``filter``."""
+        return self.run(Y, U).x
 
 
 def _u_scalar(u) -> float:

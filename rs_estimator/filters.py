@@ -290,7 +290,28 @@ class KalmanFilter:
 
     # -- batch -----------------------------------------------------------------------------
     def run(self, Y, U=None) -> FilterRun:
-        """Restart from the prior and run :meth:`step` over Y (T, P); U[k] = u_k or None."""
+        """Restart from the prior and filter Y (T, P); U[k] = u_k or None. Every per-step
+        quantity, and the filter ends at the record's last state, as :meth:`run_steps`.
+
+        Vectorised (:func:`rs_estimator.fast.run_record`: the gain sequence once, then linear
+        recursions), equal to :meth:`run_steps` within that module's tolerance (~1e-13
+        relative, tested); an empty record or a model the vectorised form cannot take runs
+        the step loop.
+        """
+        from rs_estimator.fast import run_record
+        Y = np.asarray(Y, dtype=float)
+        if Y.ndim == 1:
+            Y = Y.reshape(-1, 1)
+        if Y.shape[0] == 0:
+            return self.run_steps(Y, U)
+        theta, Q = (self.theta, self.Q) if isinstance(self, RiskSensitiveFilter) else (0.0, None)
+        self.reset()
+        run, last = run_record(self._model, Y, theta, Q, self._x0, self._P0, U)
+        self._state = last
+        return run
+
+    def run_steps(self, Y, U=None) -> FilterRun:
+        """Restart from the prior and run :meth:`step` over Y (T, P): the reference loop."""
         Y = np.asarray(Y, dtype=float)
         if Y.ndim == 1:
             Y = Y.reshape(-1, 1)
@@ -315,7 +336,8 @@ class KalmanFilter:
         return FilterRun(**out)
 
     def filter(self, Y, U=None) -> np.ndarray:
-        """Filtered estimates x̂_0..x̂_T-1 (T, N) of a record Y (T, P), from the prior."""
+        """Filtered estimates x̂_0..x̂_T-1 (T, N) of a record Y (T, P), from the prior
+        (vectorised, as :meth:`run`)."""
         return self.run(Y, U).x
 
 

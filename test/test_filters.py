@@ -509,7 +509,7 @@ def test_batch_filter_equals_the_filter_objects(with_input):
             for s in range(seeds):
                 f = (KalmanFilter(m, x0=x0, P0=P0) if theta == 0 else
                      RiskSensitiveFilter(m, theta=theta, Q=Q, x0=x0, R0=P0))
-                ref = f.filter(Y[s], None if U is None else U[s])
+                ref = f.run_steps(Y[s], None if U is None else U[s]).x
                 np.testing.assert_array_equal(out[i, j, s], ref,
                                               err_msg=f'theta={theta} model={j} seed={s}')
 

@@ -76,7 +76,7 @@ def test_equals_batch_filter_with_known_input(data, mode, theta):
                        x0=np.zeros(2), P0=np.eye(2), G=model.G, U=U)
     np.testing.assert_allclose(X, ref, **FAST)
     filt = RiskSensitiveFilter(model, theta=theta, Q=Q) if mode == 'rs' else KalmanFilter(model)
-    run = filt.run(Y, U)
+    run = filt.run_steps(Y, U)
     np.testing.assert_allclose(np.array([e.P for e in ests]), run.P, **FAST)
     np.testing.assert_allclose(np.array([e.nis for e in ests]), run.nis, rtol=1e-10, atol=0)
     # x̂_k+1|k with the input known at step k (u_k arrives after y_k: the latest is u_k-1)
@@ -100,7 +100,7 @@ def test_stale_control_counts_as_zero(data):
     U_used = U[:20].copy()
     U_used[10:] = 0.0          # u_10.. never came; u_9 is 20 ms old at step 11 (> 15 ms)
     U_used[9] = U[9]           # step 10 applies u_9, 10 ms old: fresh
-    ref = KalmanFilter(model).run(Y[:20], U_used).x
+    ref = KalmanFilter(model).run_steps(Y[:20], U_used).x
     np.testing.assert_array_equal(np.array([e.x for e in ests]), ref)
     assert pipe.diagnostics()['control_stale'] == 9
 
@@ -144,7 +144,7 @@ def test_bad_input_is_counted_and_skipped(data, bad, reason):
     assert pipe.rejected == {reason: 1} and pipe.filter.state is state
     assert pipe.diagnostics()[f'rejected.{reason}'] == 1
     ests = feed(pipe, Y[10:20], k0=10)
-    ref = RiskSensitiveFilter(model, theta=0.5, Q=Q).filter(Y[:20])
+    ref = RiskSensitiveFilter(model, theta=0.5, Q=Q).run_steps(Y[:20]).x
     np.testing.assert_array_equal(np.array([e.x for e in ests]), ref[10:])
 
 
@@ -169,8 +169,8 @@ def test_time_jump_resets_and_restarts_from_the_prior(data):
     ests = feed(pipe, Y[:30])
     assert pipe.last_reset_reason.startswith('time_jump: /pos stamp went back 0.49 s')
     assert pipe.diagnostics()['resets'] == 1
-    np.testing.assert_array_equal(np.array([e.x for e in ests]), KalmanFilter(model).filter(
-        Y[:30]))
+    np.testing.assert_array_equal(np.array([e.x for e in ests]), KalmanFilter(model).run_steps(
+        Y[:30]).x)
     assert ests[0].k == 0
 
 
@@ -181,7 +181,7 @@ def test_mode_switch_keeps_the_state(data):
     pipe.set_mode('rs')
     ests = feed(pipe, Y[40:80], k0=40)
     kf = KalmanFilter(model)
-    kf.filter(Y[:40])
+    kf.run_steps(Y[:40]).x
     rs = RiskSensitiveFilter(model, theta=0.6, Q=Q)
     rs.state = FilterState(**{**kf.state.__dict__, 'P_prop': kf.state.P})
     rs.set_risk(0.6)
@@ -219,7 +219,7 @@ def test_inadmissible_theta_is_rejected_with_the_bound_and_changes_nothing(data)
     pipe.set_theta(0.7)
     ests = feed(pipe, Y[30:40], k0=30)
     rs = RiskSensitiveFilter(model, theta=0.5, Q=Q)
-    rs.filter(Y[:30])
+    rs.run_steps(Y[:30]).x
     rs.set_risk(0.7)
     np.testing.assert_array_equal(np.array([e.x for e in ests]),
                                   np.array([rs.step(y) for y in Y[30:40]]))
@@ -236,7 +236,7 @@ def test_reset_returns_to_the_prior(data):
     assert pipe.filter.k == -1 and pipe.last_reset_reason == 'test'
     ests = feed(pipe, Y[:5], k0=20)
     np.testing.assert_array_equal(np.array([e.x for e in ests]),
-                                  KalmanFilter(model).filter(Y[:5]))
+                                  KalmanFilter(model).run_steps(Y[:5]).x)
 
 
 def test_gate_skips_an_outlier_as_a_prediction(data):
@@ -245,7 +245,7 @@ def test_gate_skips_an_outlier_as_a_prediction(data):
     feed(pipe, Y[:30])
     est = pipe.on_measurement('/pos', vec_msg(T0_NS + 30 * DT_NS, 50.0))[0]
     kf = KalmanFilter(model)
-    kf.filter(Y[:30])
+    kf.run_steps(Y[:30]).x
     x_ref = kf.step(None)
     assert est.gated and est.nis is None
     np.testing.assert_array_equal(est.x, x_ref)
@@ -289,7 +289,7 @@ def test_adaptive_estimates_equal_the_estimator_on_the_filter_states(data):
         np.testing.assert_allclose(ests[k].A_hat, est.A_hat, **FAST)
     assert pipe.diagnostics()['adaptation_ready'] is True
     # The KF is the active filter; the RS filter only drives the estimator.
-    np.testing.assert_allclose(ests[-1].x, KalmanFilter(model).filter(Y[:100])[-1], **FAST)
+    np.testing.assert_allclose(ests[-1].x, KalmanFilter(model).run_steps(Y[:100]).x[-1], **FAST)
 
 
 @pytest.mark.parametrize('p', [0.001, 0.025, 0.5, 0.975, 0.9999, 1 - 1e-9])

@@ -174,21 +174,6 @@ def _y_from(cols, mc) -> np.ndarray:
     return np.concatenate(parts, axis=1)
 
 
-def _tv_then_steady(F_tv, V, x_init, F_steady):
-    """x_k = F_k x_k-1 + V_k: own F for the first len(F_tv) steps, then F_steady."""
-    from rs_estimator.fast import linear_recursion
-    T, N = V.shape
-    out = np.empty((T, N))
-    x = np.asarray(x_init, dtype=float)
-    n_tv = min(T, F_tv.shape[0])
-    for k in range(n_tv):
-        x = F_tv[k] @ x + V[k]
-        out[k] = x
-    if n_tv < T:
-        out[n_tv:] = linear_recursion(F_steady, V[n_tv:, None, :], x[None, :])[:, 0, :]
-    return out
-
-
 def _decode_topic(blk, names, spec, order, cfg0):
     """(stamps, y, bag order) of ``spec.topic``'s messages in one block, () when the block
     has none, or None when the array codec cannot decode them."""
@@ -204,82 +189,31 @@ def _decode_topic(blk, names, spec, order, cfg0):
             order[idx])
 
 
-def _restarted_predictor(X, Y, Gu, A, F, G_y, ok, idx, n_tv, x0):
-    """The Banavar-Speyer predictor where some steps fail R_k+1^-1 - θQ >= 0: there the
-    reference step restarts it from A x̂_k (filters.RiskSensitiveFilter._predictor)."""
-    T = X.shape[0]
-    Z = np.empty_like(X)
-    z = x0
-    for k in range(T):
-        i = idx[k]
-        if k >= n_tv and not ok[i]:
-            Z[k:] = X[k:] @ A.T          # the steady state restarts every step
-            break
-        if not ok[i]:
-            z = A @ X[k]
-        else:
-            xp = z if k == 0 else z + Gu[k]
-            z = F[i] @ xp + G_y[i] @ Y[k]
-        Z[k] = z
-    return Z
-
-
 def batch_filter_run(config, Y: np.ndarray, U_step: Optional[np.ndarray] = None):
     """(x, P, x_pred, P_pred, nis) of the pipeline's filter over Y (T, P), as arrays.
 
     ``U_step[k]`` is the input the pipeline holds at step k: applied by the step (k >= 1, via
-    G) and used by the prediction x̂_k+1|k that step publishes.
+    G) and used by the prediction x̂_k+1|k that step publishes. The filter is the library's
+    vectorised run (:func:`rs_estimator.fast.run_record`, the same kernels as the step);
+    only the input bookkeeping is the pipeline's own.
     """
-    from rs_estimator.fast import filter_time_major, gain_sequence
-    from rs_estimator.filters import predictor_admissible
+    from rs_estimator import kernels
+    from rs_estimator.fast import run_record
     fc = config.filter
     m = config.model
-    rs = fc.mode == 'rs'
-    theta = fc.theta if rs else 0.0
-    T = Y.shape[0]
-    seq = gain_sequence(m, theta, fc.Q, fc.P0, max_steps=max(T + 1, 2))
-    if seq.error is not None and seq.n <= T:
-        raise seq.error
-    use_u = U_step is not None and m.G is not None
-    Ut = None
-    Gu = np.zeros((T, m.n_states))
-    if use_u:
-        # filter_time_major takes U[k-1] for step k
-        Ut = np.concatenate([U_step[1:], np.zeros((1, U_step.shape[1]))])[:, None, :]
-        Gu = U_step @ m.G.T
-    X = filter_time_major(m, Y[:, None, :], seq, fc.x0[None, :], Ut)[:, 0, :]
-    idx = np.minimum(np.arange(T), seq.n - 1)
-    nxt = np.minimum(np.arange(T) + 1, seq.n - 1)
-    P = seq.Sigma[idx]
-    P_pred = seq.P_pred[nxt]
-    A, C = m.A, m.C
-    if rs:
-        # Banavar-Speyer: z_k = A (I - M_k C) z_k-1 + A M_k y_k, M_k = P_prop_k C'(DD')^-1
-        Dinv = np.linalg.inv(m.DDt)
-        M = seq.P_prop @ C.T @ Dinv
-        eye = np.eye(m.n_states)
-        F = A @ (eye - M @ C)
-        G_y = A @ M
-        n_tv = min(T, seq.n - 1 if seq.steady else seq.n)
-        V = np.einsum('kij,kj->ki', G_y[idx], Y)
-        if use_u:
-            # step k >= 1 predicts from z_k-1 + G u: z_k = F_k (z_k-1 + G u) + A M_k y_k
-            V[1:] += np.einsum('kij,kj->ki', F[idx[1:]], Gu[1:])
-        ok = np.array([predictor_admissible(Pp, A, m.BBt, theta, np.linalg.cholesky(fc.Q))
-                       for Pp in seq.P_prop])
-        if ok.all():
-            # step 0 starts from z = x0 without a prediction: z_0 = A (x0 + M_0 (y_0 - C x0))
-            Z = _tv_then_steady(F[:n_tv], V, fc.x0, F[-1])
-        else:
-            Z = _restarted_predictor(X, Y, Gu, A, F, G_y, ok, idx, n_tv, fc.x0)
-        x_pred = Z + Gu
-    else:
-        x_pred = X @ A.T + Gu
-    prior = np.concatenate([fc.x0[None, :], X[:-1] @ A.T + Gu[1:]], axis=0)
-    nu = Y - prior @ C.T
-    S = seq.S[idx]
-    nis = np.einsum('ki,ki->k', nu, np.linalg.solve(S, nu[:, :, None])[:, :, 0])
-    return X, P, x_pred, P_pred, nis
+    theta = fc.theta if fc.mode == 'rs' else 0.0
+    U = None
+    if U_step is not None and m.G is not None:
+        # run_record's step k applies U[k-1]: the pipeline's step k applies U_step[k]
+        U = np.concatenate([U_step[1:], U_step[-1:]])
+    run, last = run_record(m, Y, theta, fc.Q if theta else None, fc.x0, fc.P0, U)
+    x_pred = run.prediction
+    if U is not None:
+        # the published prediction uses the input held at the step itself, U_step[k]
+        x_pred = x_pred + (U_step - U) @ m.G.T
+    P_next = np.concatenate([run.P_pred[1:],
+                             kernels.time_update(last.P_prop, m.A, m.BBt)[None]])
+    return run.x, run.P, x_pred, P_next, run.nis
 
 
 # ----------------------------------------------------------------------------- driver
