@@ -949,6 +949,8 @@ def _scalar_batch_filter(A, BBt, C, DDt, Y, theta, Q, x0, P0):
     Kept because it pays: ``rs-experiment example2 --seeds 200`` takes 6.1 s with it and
     15.9 s through batch_filter (measured 2026-12-15, same machine, same results)."""
     S, T = Y.shape
+    if not np.all(np.isfinite(Y)):
+        raise ValueError('batch filter: Y has non-finite entries')     # as the step refuses
     bb, c, dd = (float(np.asarray(M).reshape(())) for M in (BBt, C, DDt))
     q = 1.0 if Q is None else float(np.asarray(Q).reshape(()))
     th = float(theta)

@@ -9,7 +9,10 @@ import itertools
 import os
 import sys
 
+import numpy as np
 import pytest
+
+from rs_estimator import LinearGaussianModel
 
 _DOMAIN_BASE = int(os.environ.get('RS_TEST_DOMAIN_BASE', '20'))
 _domains = itertools.count()
@@ -34,3 +37,34 @@ def ros_domain(monkeypatch) -> int:
     for key, value in ros_environment(domain_id).items():
         monkeypatch.setenv(key, value)
     return domain_id
+
+
+# -- models and checks shared by the numerics tests ------------------------------------------
+
+DELTA = 1e-4
+
+
+def ill_conditioned_measurement_model() -> LinearGaussianModel:
+    """Two measurements that differ by DELTA in one column (Grewal & Andrews' example), with
+    DD' = DELTA² I: the posterior covariance has condition number ~1e7."""
+    rng = np.random.default_rng(0)
+    U, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    A = U @ np.diag([0.9999, 0.999, 0.99]) @ U.T
+    C = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0 + DELTA]])
+    return LinearGaussianModel(A, 1e-2 * np.eye(3), C, DELTA * np.eye(2))
+
+
+def nearly_unobservable_model() -> LinearGaussianModel:
+    """A slow mode (0.99999) seen through a 1e-4 coefficient; cond(BB') = 1e8."""
+    return LinearGaussianModel(np.diag([0.99999, 0.9, 0.5]), np.diag([1e-4, 1.0, 1.0]),
+                               np.array([[1e-4, 1.0, 0.0], [0.0, 0.0, 1.0]]), np.eye(2))
+
+
+def is_spd(M) -> bool:
+    if not np.array_equal(M, np.swapaxes(M, -1, -2)):
+        return False
+    try:
+        np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        return False
+    return True

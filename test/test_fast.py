@@ -12,7 +12,7 @@ from rs_estimator.fast import FastStepper, filter_records, gain_sequence, linear
 from rs_estimator.filters import ExistenceError, KalmanFilter, RiskSensitiveFilter
 from rs_estimator.model import LinearGaussianModel
 from rs_estimator.plant import simulate
-from test_filters_robustness import is_spd
+from conftest import is_spd
 
 TOL = 1e-12
 FIELDS = ('x', 'P', 'P_prop', 'z', 'x_pred', 'P_pred', 'innovation', 'S')

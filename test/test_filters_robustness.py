@@ -9,42 +9,16 @@ The long run is ``bench/numerics_soak.py`` (10^6 steps); here 2*10^5 steps.
 import numpy as np
 import pytest
 
-from rs_estimator import LinearGaussianModel, existence_bound, RiskSensitiveFilter
+from rs_estimator import existence_bound, RiskSensitiveFilter
 from rs_estimator.filters import posterior, risk_sensitive_cov, _sym
 
-DELTA = 1e-4
-
-
-def ill_conditioned_measurement_model() -> LinearGaussianModel:
-    """Two measurements that differ by DELTA in one column (Grewal & Andrews' example), with
-    DD' = DELTA² I: the posterior covariance has condition number ~1e7."""
-    rng = np.random.default_rng(0)
-    U, _ = np.linalg.qr(rng.standard_normal((3, 3)))
-    A = U @ np.diag([0.9999, 0.999, 0.99]) @ U.T
-    C = np.array([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0 + DELTA]])
-    return LinearGaussianModel(A, 1e-2 * np.eye(3), C, DELTA * np.eye(2))
-
-
-def nearly_unobservable_model() -> LinearGaussianModel:
-    """A slow mode (0.99999) seen through a 1e-4 coefficient; cond(BB') = 1e8."""
-    return LinearGaussianModel(np.diag([0.99999, 0.9, 0.5]), np.diag([1e-4, 1.0, 1.0]),
-                               np.array([[1e-4, 1.0, 0.0], [0.0, 0.0, 1.0]]), np.eye(2))
+from conftest import ill_conditioned_measurement_model, is_spd, nearly_unobservable_model
 
 
 def plain_update(R, C, DDt):
     """The textbook form Σ = (I - KC)R without symmetrisation: the hazard."""
     K = R @ C.T @ np.linalg.inv(C @ R @ C.T + DDt)
     return (np.eye(R.shape[0]) - K @ C) @ R
-
-
-def is_spd(M) -> bool:
-    if not np.array_equal(M, np.swapaxes(M, -1, -2)):
-        return False
-    try:
-        np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
-        return False
-    return True
 
 
 def test_plain_form_fails_where_joseph_form_holds():
