@@ -123,13 +123,20 @@ class MessageReader:
 
 
 def compile_reader(type_name: str, fields: Sequence[str], topic: str = '?') -> MessageReader:
-    """Build the reader for ``fields`` of ``type_name`` (validated here, at start-up)."""
-    type_name = normalize_type(type_name)
-    if isinstance(fields, str):
-        fields = [fields]
-    if not fields:
-        raise FieldSpecError(f'topic {topic!r} (type {type_name}): no fields given')
-    specs = tuple(parse_spec(f, type_name, topic) for f in fields)
+    """Build the reader for ``fields`` of ``type_name`` (validated here, at start-up).
+
+    Every FieldSpecError names the topic, whatever is wrong (the type, a field, the list)."""
+    try:
+        type_name = normalize_type(type_name)
+        if isinstance(fields, str):
+            fields = [fields]
+        if not fields:
+            raise FieldSpecError(f'topic {topic!r} (type {type_name}): no fields given')
+        specs = tuple(parse_spec(f, type_name, topic) for f in fields)
+    except FieldSpecError as exc:
+        if f'topic {topic!r}' in str(exc):
+            raise
+        raise FieldSpecError(f'topic {topic!r}: {exc}') from exc
     stamped = has_header(type_name)
     size = None if any(s.size is None for s in specs) else sum(s.size for s in specs)
     if all(not s.is_array for s in specs):

@@ -324,7 +324,7 @@ def _stepwise_with_refusal(name, m, theta, Q, Y, U):
             try:
                 xs.append(s.step(Y[k], u_prev))
             except ValueError:
-                assert s.state == before or np.array_equal(s.state.x, before.x)
+                assert s.state.k == before.k and np.array_equal(s.state.x, before.x)
                 continue
             u_prev = U[k]
         return dict(x=np.array(xs))

@@ -25,8 +25,7 @@ def test_plain_form_fails_where_joseph_form_holds():
     m = ill_conditioned_measurement_model()
     R = np.eye(3)
     Sigma_plain = plain_update(R, m.C, m.DDt)
-    eig = np.linalg.eigvals(Sigma_plain)
-    assert np.min(eig.real) < 0 or np.any(eig.imag != 0), 'the hazard must be real here'
+    assert np.min(np.linalg.eigvalsh(_sym(Sigma_plain))) < 0, 'the hazard must be real here'
     for k in range(20000):
         _, Sigma, _ = posterior(R, m.C, m.DDt)
         assert is_spd(Sigma), f'Joseph form lost definiteness at step {k}'

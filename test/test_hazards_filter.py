@@ -147,7 +147,7 @@ def test_consistent_filter_stays_ok():
         states.append(p.diagnostics()['consistency'])
     full = states[49:]
     assert full.count('high') / len(full) < 0.03
-    assert p.diagnostics()['level'] == 'OK' or full[-1] == 'high'
+    assert full[-1] != 'high' and p.diagnostics()['level'] == 'OK'
 
 
 def test_inconsistent_filter_is_reported_warn():

@@ -348,7 +348,7 @@ def test_text_or_object_in_a_scalar_field_is_malformed():
 def test_list_in_a_scalar_field_is_rejected():
     p, ref = Pipeline(config()), Pipeline(config())
     assert p.on_measurement('/y', v3(T0, [1.0, 2.0])) == []
-    assert p.rejected == {'wrong_length': 1} or p.rejected == {'malformed': 1}
+    assert p.rejected == {'malformed': 1}
     feed(p, good_stream(3))
     feed(ref, good_stream(3))
     assert_same_state(p, ref)
@@ -434,9 +434,8 @@ def classify(p, msg, topic='/y'):
     after = (p.diagnostics()['received'], p.rejected_total)
     assert after[0] == before[0] + 1
     rejected = after[1] - before[1]
-    assert rejected in (0, 1)
-    assert bool(out) == (rejected == 0)
-    return rejected == 0
+    assert rejected == (0 if out else 1)        # used, or rejected once with a reason
+    return bool(out)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -447,7 +446,9 @@ def test_fuzz_fake_messages(messages):
     p = Pipeline(config())
     used = [m for m in messages if classify(p, m)]
     assert_accounting(p)
-    assert all(np.all(np.isfinite(e)) for e in (p.filter.x, p.filter.P)) or p.filter.k < 0
+    if used:     # (a time jump may have reset it since, so k can be below len(used) - 1)
+        assert p.filter.k >= 0
+        assert np.all(np.isfinite(p.filter.x)) and np.all(np.isfinite(p.filter.P))
     ref = Pipeline(config())
     for m in used:
         assert ref.on_measurement('/y', m)
@@ -477,12 +478,14 @@ def test_fuzz_measurements_and_control_interleaved(items):
     for topic, msg in items:
         before = p.rejected_total
         if topic == '/u':
+            used_before = p.diagnostics()['control_used']
             p.on_control(topic, msg)
-            controls_used += p.rejected_total == before
+            used = p.diagnostics()['control_used'] - used_before
+            controls_used += used
+            assert p.rejected_total - before == 1 - used     # used, or rejected once
         else:
             out = p.on_measurement(topic, msg)
-            assert bool(out) == (p.rejected_total == before)
-        assert p.rejected_total - before in (0, 1)
+            assert p.rejected_total - before == (0 if out else 1)
     d = p.diagnostics()
     assert d['control_received'] == sum(t == '/u' for t, _ in items)
     assert d['received'] == len(items) - d['control_received']
@@ -569,9 +572,12 @@ def test_fuzz_field_specs_fail_only_with_field_spec_error(type_name, specs):
     try:
         reader = compile_reader(type_name, specs, '/fuzz')
     except FieldSpecError as exc:
-        assert "'/fuzz'" in str(exc) or 'message type' in str(exc)
+        assert "'/fuzz'" in str(exc)
         return
-    assert reader.size is None or reader.size >= 1
+    if any(s.is_array and s.size is None for s in reader.specs):
+        assert reader.size is None               # a whole unbounded array: data-dependent
+    else:
+        assert reader.size == sum(s.size for s in reader.specs) >= 1
     assert all(s.text in specs for s in reader.specs)
 
 

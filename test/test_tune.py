@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import yaml
 
+from rs_estimator.config import load_config
 from rs_estimator.filters import RiskSensitiveFilter, existence_bound
 from rs_estimator.metrics import expected_cost
 from rs_estimator.model import LinearGaussianModel
@@ -80,8 +81,7 @@ def test_command_writes_report_plot_and_node_yaml(tmp_path, capsys):
     best, _ = brute_force_theta(problem, theta_grid(problem))
     assert params['filter.theta'] == pytest.approx(theta_grid(problem)[best])
     assert params['filter.mode'] == 'rs' and params['filter.Q'] == [1.0]
-    config = pytest.importorskip('rs_estimator.config')
-    loaded = config.load_config(str(out))
+    loaded = load_config(str(out))
     assert loaded.filter.theta == pytest.approx(params['filter.theta'])
     assert loaded.model == LinearGaussianModel(0.9, 1.0, 1.0, 1.2)
 

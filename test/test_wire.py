@@ -117,7 +117,7 @@ def test_garbled_bytes_raise_a_value_error():
 def test_non_numeric_fields_are_left_to_the_typed_path():
     with pytest.raises(Exception) as info:
         RawReader('sensor_msgs/msg/JointState', ['name'])
-    assert info.type.__name__ in ('FieldSpecError', 'Unsupported')
+    assert info.type.__name__ == 'FieldSpecError'
     assert issubclass(Unsupported, ValueError)
 
 
