@@ -33,6 +33,7 @@ import numpy as np
 import yaml
 
 from msg_adapters import FieldSpecError, compile_reader, compile_writer
+from msg_adapters.typed import FrameMap
 from rs_estimator.filters import existence_bound
 from rs_estimator.model import LinearGaussianModel, ModelError, check_symmetric
 from rs_estimator.plant import Schedule
@@ -145,6 +146,26 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('output.decimation', 'integer', 1, 'publish the estimate of every n-th step '
               '(steps n, 2n, ...) on ~/state and ~/prediction, and ~/model while adapting; '
               'every measurement is still filtered', 1, 1000000),
+    ParamSpec('output.frame.position', 'integer_array', [], 'state indices of position x, '
+              'y, z (up to 3; -1: no state on that axis) for ~/state/odometry and '
+              '~/state/pose; empty, with output.frame.velocity empty: no typed outputs'),
+    ParamSpec('output.frame.velocity', 'integer_array', [], 'state indices of velocity x, '
+              'y, z (up to 3; -1: none) for ~/state/odometry and ~/state/twist'),
+    ParamSpec('output.frame.child_frame_id', 'string', 'base_link',
+              'child_frame_id of ~/state/odometry (axis-aligned with output.frame_id)'),
+    ParamSpec('output.frame.unknown_variance', 'double', 1e6, 'variance on the diagonal of '
+              'an axis without a state (and of the rotations) in the typed covariances',
+              1e-300, 1e300),
+    ParamSpec('output.markers.enabled', 'bool', False, 'publish ~/markers: the position '
+              'covariance ellipsoids of the state and the prediction (needs '
+              'output.frame.position)'),
+    ParamSpec('output.markers.sigma', 'double', 3.0, 'k of the k-sigma ellipsoids', 0.1, 10.0),
+    ParamSpec('output.markers.min_scale', 'double', 0.01, 'smallest marker axis (a flat '
+              'ellipsoid stays visible)', 1e-9, 1e9, unit='m'),
+    ParamSpec('output.markers.point_diameter', 'double', 0.1, 'diameter of the truth point',
+              1e-9, 1e9, unit='m'),
+    ParamSpec('output.markers.truth_topic', 'string', '', 'ground truth (sensor_msgs/'
+              'JointState, the simulator\'s layout) drawn as a point in ~/markers; empty: none'),
     ParamSpec('diagnostics.period', 'double', 1.0, 'period of /diagnostics', 0.01, 3600.0,
               unit='s'),
 )
@@ -296,6 +317,21 @@ class OutputConfig:
     model: bool
     diagnostics_period_ns: int
     decimation: int = 1
+    typed: Optional['TypedOutputConfig'] = None     # None: no typed outputs, no markers
+
+
+@dataclass(frozen=True)
+class TypedOutputConfig:
+    """``output.frame.*`` and ``output.markers.*``: the Odometry / Pose / Twist outputs and
+    the covariance markers (msg_adapters.typed, rs_estimator.nodes.typed_outputs)."""
+
+    frame: Any                        # msg_adapters.typed.FrameMap
+    child_frame_id: str
+    markers: bool
+    sigma: float
+    min_scale: float
+    point_diameter: float
+    truth_topic: str
 
 
 @dataclass(frozen=True)
@@ -465,6 +501,13 @@ def _check_kind(spec: ParamSpec, value):
         if not all(math.isfinite(v) for v in value):
             raise bad('a list of finite numbers')
         return value
+    elif kind == 'integer_array':
+        if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+            raise bad('a list of integers')
+        value = list(value)
+        if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) for v in value):
+            raise bad('a list of integers')
+        return [int(v) for v in value]
     elif kind == 'string_array':
         if isinstance(value, str) or not isinstance(value, Iterable):
             raise bad('a list of strings')
@@ -719,8 +762,28 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
             qos=_qos('output.qos', values['output.qos'], values['output.depth']),
             prediction=values['output.prediction'], model=values['output.model'],
             diagnostics_period_ns=int(round(values['diagnostics.period'] * 1e9)),
-            decimation=values['output.decimation']),
+            decimation=values['output.decimation'], typed=typed_output_config(values, n)),
         params=values)
+
+
+def typed_output_config(values: Mapping[str, Any], n: int) -> Optional[TypedOutputConfig]:
+    """The typed outputs' configuration, or None when no state is mapped to an axis."""
+    try:
+        frame = FrameMap.build(values['output.frame.position'], values['output.frame.velocity'],
+                               n, values['output.frame.unknown_variance'])
+    except ValueError as exc:
+        raise ConfigError(f'parameter {exc}') from exc
+    markers = values['output.markers.enabled']
+    if markers and not frame.has_position:
+        raise ConfigError('parameter output.markers.enabled=True needs output.frame.position '
+                          f'(got {values["output.frame.position"]!r})')
+    if not frame.enabled:
+        return None
+    return TypedOutputConfig(
+        frame=frame, child_frame_id=values['output.frame.child_frame_id'], markers=markers,
+        sigma=values['output.markers.sigma'], min_scale=values['output.markers.min_scale'],
+        point_diameter=values['output.markers.point_diameter'],
+        truth_topic=values['output.markers.truth_topic'])
 
 
 def load_simulator_config(path_or_mapping,

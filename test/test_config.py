@@ -167,7 +167,8 @@ def test_simulator_config_schedule_control_and_errors():
 def test_parameter_tables_are_well_formed():
     for spec in ESTIMATOR_PARAMS + SIMULATOR_PARAMS:
         assert spec.description and spec.kind in (
-            'double', 'integer', 'bool', 'string', 'double_array', 'string_array')
+            'double', 'integer', 'bool', 'string', 'double_array', 'integer_array',
+            'string_array')
         if spec.choices:
             assert spec.default in spec.choices, spec.name
         if spec.min is not None and spec.kind in ('double', 'integer'):

@@ -27,6 +27,7 @@ _TYPES = {
     'bool': (ParameterType.PARAMETER_BOOL, Parameter.Type.BOOL),
     'string': (ParameterType.PARAMETER_STRING, Parameter.Type.STRING),
     'double_array': (ParameterType.PARAMETER_DOUBLE_ARRAY, Parameter.Type.DOUBLE_ARRAY),
+    'integer_array': (ParameterType.PARAMETER_INTEGER_ARRAY, Parameter.Type.INTEGER_ARRAY),
     'string_array': (ParameterType.PARAMETER_STRING_ARRAY, Parameter.Type.STRING_ARRAY),
 }
 

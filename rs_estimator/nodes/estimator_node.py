@@ -29,6 +29,7 @@ from std_srvs.srv import Trigger
 from msg_adapters import fill_diagnostics, ModelLayout, VectorCovLayout
 from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config)
 from rs_estimator.nodes.common import declare, message_class, parameter_value, qos_profile, run
+from rs_estimator.nodes.typed_outputs import TypedOutputs
 from rs_estimator.pipeline import Pipeline
 from rs_estimator.wire import CdrError, RawReader, RawVectorWriter, Unsupported
 
@@ -55,6 +56,7 @@ class _EstimatorMixin:
     _active = True
     pipeline = None
     _dropped_inactive = 0       # messages that arrived while a lifecycle node was inactive
+    _typed = None               # nodes.typed_outputs.TypedOutputs, when configured
 
     def _declare_all(self):
         names_spec = next(s for s in ESTIMATOR_PARAMS if s.name == 'measurements.names')
@@ -125,6 +127,8 @@ class _EstimatorMixin:
                     self.pipeline.on_control(topic, msg, self.get_clock().now().nanoseconds)
             self._subs.append(self.create_subscription(cls, topic, on_control,
                                                        qos_profile(cfg.control.qos)))
+        # Odometry / Pose / Twist and markers beside the JointState layout (opt-in).
+        self._typed = TypedOutputs.create(self, cfg)
         self._reset_srv = self.create_service(Trigger, '~/reset', self._on_reset)
         self._diag_timer = self.create_timer(cfg.output.diagnostics_period_ns / 1e9,
                                              self._publish_diagnostics)
@@ -165,6 +169,8 @@ class _EstimatorMixin:
             if pub is not None:
                 self.destroy_publisher(pub)
         self.destroy_service(self._reset_srv)
+        if self._typed is not None:
+            self._typed.destroy()
         self.destroy_timer(self._diag_timer)
         self._subs = []
         self.pipeline = None
@@ -219,6 +225,8 @@ class _EstimatorMixin:
         if self._state_subs.n:
             self._state_pub.publish(self._vector_out(self._state_msg, est.stamp_ns, est.x,
                                                      est.P))
+        if self._typed is not None:
+            self._typed.publish(est)
         pred = self._pred_pub
         if pred is not None and self._pred_subs.n:
             pred.publish(self._vector_out(self._pred_msg, est.stamp_ns, est.x_pred,

@@ -1,0 +1,146 @@
+"""The estimate as standard ROS messages, beside the JointState layout: wiring only.
+
+With ``output.frame.position`` / ``output.frame.velocity`` set (the state indices of the
+axes), :class:`TypedOutputs` publishes, for every estimate it is handed:
+
+- ``<prefix>/odometry``  nav_msgs/Odometry (pose in ``output.frame_id``, twist in
+  ``output.frame.child_frame_id``),
+- ``<prefix>/pose``      geometry_msgs/PoseWithCovarianceStamped (with a position mapped),
+- ``<prefix>/twist``     geometry_msgs/TwistWithCovarianceStamped (with a velocity mapped),
+- ``~/markers``          visualization_msgs/MarkerArray with ``output.markers.enabled``: the
+  k-sigma position ellipsoids of the state (ns ``state``) and of the prediction (ns
+  ``prediction``), and the latest ground-truth point (ns ``truth``) from
+  ``output.markers.truth_topic``.
+
+``prefix`` is ``~/state`` for the estimator's per-step output; another output (a fixed-rate
+one) makes its own instance with its own prefix and calls :meth:`TypedOutputs.publish` with
+any object that has ``stamp_ns, x, P`` (and ``x_pred, P_pred`` for the markers). Message
+building is in :mod:`msg_adapters.typed`. Each topic is filled only while it has a
+subscriber, like the JointState outputs.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+from geometry_msgs.msg import PoseWithCovarianceStamped, TwistWithCovarianceStamped
+from nav_msgs.msg import Odometry
+from rclpy.event_handler import PublisherEventCallbacks
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState
+from visualization_msgs.msg import Marker, MarkerArray
+
+from msg_adapters import stamp_of
+from msg_adapters.typed import (covariance_marker, fill_odometry, fill_pose_stamped,
+                                fill_twist_stamped, point_marker)
+from rs_estimator.nodes.common import qos_profile
+
+MARKERS_TOPIC = '~/markers'
+
+
+class _Count:
+    """Subscriber count kept by the publisher's matched event (asking rmw costs per call)."""
+
+    __slots__ = ('n',)
+
+    def __init__(self):
+        self.n = 0
+
+    def __call__(self, info):
+        self.n = info.current_count
+
+
+class TypedOutputs:
+    """Odometry / PoseWithCovarianceStamped / TwistWithCovarianceStamped (and markers) of one
+    estimate stream, on topics under ``prefix``."""
+
+    def __init__(self, node, cfg, prefix: str = '~/state', markers: Optional[bool] = None):
+        typed = cfg.output.typed
+        self._node = node
+        self._frame_id = cfg.output.frame_id
+        self._child = typed.child_frame_id
+        self._map = fmap = typed.frame
+        self._sigma = typed.sigma
+        self._min_scale = typed.min_scale
+        self._diameter = typed.point_diameter
+        qos = qos_profile(cfg.output.qos)
+        self._pubs = []
+
+        def pub(cls, topic):
+            count = _Count()
+            p = node.create_publisher(cls, topic, qos,
+                                      event_callbacks=PublisherEventCallbacks(matched=count))
+            count.n = p.get_subscription_count()
+            self._pubs.append(p)
+            return p, count
+        self._odom = pub(Odometry, f'{prefix}/odometry')
+        self._pose = pub(PoseWithCovarianceStamped, f'{prefix}/pose') \
+            if fmap.has_position else None
+        self._twist = pub(TwistWithCovarianceStamped, f'{prefix}/twist') \
+            if fmap.has_velocity else None
+        self._markers = pub(MarkerArray, MARKERS_TOPIC) \
+            if (typed.markers if markers is None else markers) else None
+        self._truth = None              # (stamp_ns, x) of the latest ground truth
+        self._truth_sub = None
+        self.truth_rejected = 0         # ground-truth messages of the wrong length
+        if self._markers is not None and typed.truth_topic:
+            n = cfg.model.n_states
+
+            def on_truth(msg):
+                x = np.asarray(msg.position, dtype=float)
+                if x.shape != (n,) or not np.all(np.isfinite(x)):
+                    self.truth_rejected += 1
+                    node.get_logger().warn(
+                        f'{typed.truth_topic}: ground truth with {x.size} entries (N={n}) or '
+                        f'not finite, ignored ({self.truth_rejected} so far)',
+                        throttle_duration_sec=5.0)
+                    return
+                self._truth = (stamp_of(msg), x)
+            self._truth_sub = node.create_subscription(
+                JointState, typed.truth_topic, on_truth, QoSProfile(depth=10))
+
+    @classmethod
+    def create(cls, node, cfg) -> Optional['TypedOutputs']:
+        """The estimator's ``~/state`` typed outputs, or None when none is configured."""
+        return None if cfg.output.typed is None else cls(node, cfg)
+
+    def publish(self, est) -> None:
+        """Publish the messages of one estimate (``stamp_ns, x, P[, x_pred, P_pred]``)."""
+        fmap, frame = self._map, self._frame_id
+        stamp, x, P = est.stamp_ns, est.x, est.P
+        pub, count = self._odom
+        if count.n:
+            pub.publish(fill_odometry(Odometry(), stamp, frame, self._child, x, P, fmap))
+        if self._pose is not None and self._pose[1].n:
+            self._pose[0].publish(fill_pose_stamped(PoseWithCovarianceStamped(), stamp, frame,
+                                                    x, P, fmap))
+        if self._twist is not None and self._twist[1].n:
+            self._twist[0].publish(fill_twist_stamped(TwistWithCovarianceStamped(), stamp,
+                                                      frame, x, P, fmap))
+        if self._markers is not None and self._markers[1].n:
+            self._markers[0].publish(self.markers(est))
+
+    def markers(self, est) -> MarkerArray:
+        fmap, frame, k, floor = self._map, self._frame_id, self._sigma, self._min_scale
+        out = [covariance_marker(Marker(), est.stamp_ns, frame, 'state', est.x, est.P, fmap,
+                                 k, floor)]
+        x_pred = getattr(est, 'x_pred', None)
+        if x_pred is not None:
+            out.append(covariance_marker(Marker(), est.stamp_ns, frame, 'prediction', x_pred,
+                                         est.P_pred, fmap, k, floor))
+        if self._truth is not None:
+            stamp, x = self._truth
+            out.append(point_marker(Marker(), stamp, frame, 'truth', x, fmap,
+                                    self._diameter))
+        msg = MarkerArray()
+        msg.markers = out
+        return msg
+
+    def destroy(self) -> None:
+        for p in self._pubs:
+            self._node.destroy_publisher(p)
+        if self._truth_sub is not None:
+            self._node.destroy_subscription(self._truth_sub)
+        self._pubs = []
+        self._truth_sub = None
