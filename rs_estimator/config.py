@@ -83,8 +83,11 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('filter.mode', 'string', 'rs', 'kf (Kalman, 2.4) or rs (risk-sensitive, '
               'Theorem 1); switchable at run time, the state carries over',
               choices=('kf', 'rs'), dynamic=True),
+    # Open upper end: Theorem 1 bounds θ (checked on every set), and a parameter GUI maps
+    # an open range by atan (rqt_reconfigure), a slider usable at θ ~ 0.1..10; a finite
+    # [0, 1e12] would be 100 steps of 1e10.
     ParamSpec('filter.theta', 'double', 0.0, 'risk parameter θ >= 0 of (2.9); must satisfy '
-              'the existence condition of Theorem 1', 0.0, 1e12, dynamic=True),
+              'the existence condition of Theorem 1', 0.0, math.inf, dynamic=True),
     ParamSpec('filter.Q', 'double_array', [],
               'risk weight Q (N x N, > 0), row-major; empty: identity', dynamic=True),
     ParamSpec('filter.x0', 'double_array', [], 'prior mean of x_0 (N); empty: zeros'),
