@@ -16,6 +16,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
         ('share/' + package_name + '/launch', glob('launch/*.py')),
+        ('share/' + package_name + '/layouts', glob('layouts/*')),
     ],
     install_requires=['setuptools', 'numpy', 'pyyaml'],
     extras_require={'plot': ['matplotlib'], 'bag': ['mcap', 'mcap-ros2-support']},

@@ -59,3 +59,10 @@ rs_estimator:
     adaptation.forgetting: 0.999
     adaptation.warmup: 50
     output.frame_id: map
+    # The standard messages and plot channels (README: Typed outputs; layouts/ for
+    # Foxglove and PlotJuggler): state 0 is position x, state 1 velocity x.
+    output.frame.position: [0]
+    output.frame.velocity: [1]
+    output.markers.enabled: true
+    output.markers.truth_topic: /target/ground_truth
+    output.plot.enabled: true

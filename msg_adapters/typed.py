@@ -242,3 +242,53 @@ def point_marker(marker, stamp_ns: int, frame_id: str, ns: str, x, fmap: FrameMa
     mean, _ = axis_block(x, np.zeros((len(x), len(x))), fmap.position, 0.0)
     return fill_marker(marker, stamp_ns, frame_id, ns, mean, (0.0, 0.0, 0.0, 1.0),
                        (diameter, diameter, diameter))
+
+
+MODE_VALUE = {'kf': 0.0, 'rs': 1.0}
+
+
+class PlotChannels:
+    """The named channels of ``~/plot`` (sensor_msgs/JointState ``name`` / ``position``), one
+    message per estimate, for plotting tools that cannot compute a band or parse a string:
+
+    ``[s, s.lower, s.upper]`` for each state s (x̂ ± k·sqrt(P_ss), so state i is at 3i, 3i+1,
+    3i+2), then ``nis``, ``nis.lower``, ``nis.upper`` (the NIS of the step and the two-sided
+    χ²_P quantiles at the consistency probability; NaN on a step without a NIS), ``theta``,
+    ``mode`` (0 kf, 1 rs), ``existence_margin`` (NaN in kf), then Â row-major (``A[i,j]``).
+    """
+
+    def __init__(self, state_names: Sequence[str], sigma: float,
+                 nis_bounds: Tuple[float, float]):
+        n = len(state_names)
+        self.n = n
+        self.sigma = float(sigma)
+        self.nis_bounds = (float(nis_bounds[0]), float(nis_bounds[1]))
+        names = []
+        for s in state_names:
+            names += [s, f'{s}.lower', f'{s}.upper']
+        names += ['nis', 'nis.lower', 'nis.upper', 'theta', 'mode', 'existence_margin']
+        names += [f'A[{i},{j}]' for i in range(n) for j in range(n)]
+        self.names = names
+        self._values = np.empty(len(names))
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    def values(self, est) -> np.ndarray:
+        """The channel values of one estimate (a fresh array)."""
+        n, v = self.n, self._values
+        x = np.asarray(est.x, dtype=float).reshape(-1)
+        half = self.sigma * np.sqrt(np.clip(np.diag(np.asarray(est.P, dtype=float)), 0.0,
+                                            None))
+        v[0:3 * n:3] = x
+        v[1:3 * n:3] = x - half
+        v[2:3 * n:3] = x + half
+        k = 3 * n
+        v[k] = math.nan if est.nis is None else est.nis
+        v[k + 1], v[k + 2] = self.nis_bounds
+        v[k + 3] = est.theta
+        v[k + 4] = MODE_VALUE.get(est.mode, math.nan)
+        margin = est.existence_margin
+        v[k + 5] = math.nan if margin is None else margin
+        v[k + 6:] = np.asarray(est.A_hat, dtype=float).ravel()
+        return v.copy()

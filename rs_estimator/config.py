@@ -169,6 +169,11 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
               1e-9, 1e9, unit='m'),
     ParamSpec('output.markers.truth_topic', 'string', '', 'ground truth (sensor_msgs/'
               'JointState, the simulator\'s layout) drawn as a point in ~/markers; empty: none'),
+    ParamSpec('output.plot.enabled', 'bool', False, 'publish ~/plot (sensor_msgs/JointState):'
+              ' x̂ with its ±k-sigma band, NIS with its chi-square bounds, θ, mode, Â, as '
+              'named numbers for plotting tools'),
+    ParamSpec('output.plot.sigma', 'double', 3.0, 'k of the ±k-sigma bands of ~/plot', 0.1,
+              10.0),
     ParamSpec('diagnostics.period', 'double', 1.0, 'period of /diagnostics', 0.01, 3600.0,
               unit='s'),
 )
@@ -328,13 +333,15 @@ class TypedOutputConfig:
     """``output.frame.*`` and ``output.markers.*``: the Odometry / Pose / Twist outputs and
     the covariance markers (msg_adapters.typed, rs_estimator.nodes.typed_outputs)."""
 
-    frame: Any                        # msg_adapters.typed.FrameMap
+    frame: Any                        # msg_adapters.typed.FrameMap, None: no axes mapped
     child_frame_id: str
     markers: bool
     sigma: float
     min_scale: float
     point_diameter: float
     truth_topic: str
+    plot: bool = False
+    plot_sigma: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -770,7 +777,7 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
 
 
 def typed_output_config(values: Mapping[str, Any], n: int) -> Optional[TypedOutputConfig]:
-    """The typed outputs' configuration, or None when no state is mapped to an axis."""
+    """The typed outputs' configuration, or None when no axis is mapped and no ~/plot."""
     try:
         frame = FrameMap.build(values['output.frame.position'], values['output.frame.velocity'],
                                n, values['output.frame.unknown_variance'])
@@ -780,10 +787,13 @@ def typed_output_config(values: Mapping[str, Any], n: int) -> Optional[TypedOutp
     if markers and not frame.has_position:
         raise ConfigError('parameter output.markers.enabled=True needs output.frame.position '
                           f'(got {values["output.frame.position"]!r})')
-    if not frame.enabled:
+    plot = values['output.plot.enabled']
+    if not frame.enabled and not plot:
         return None
     return TypedOutputConfig(
-        frame=frame, child_frame_id=values['output.frame.child_frame_id'], markers=markers,
+        frame=frame if frame.enabled else None, plot=plot,
+        plot_sigma=values['output.plot.sigma'],
+        child_frame_id=values['output.frame.child_frame_id'], markers=markers,
         sigma=values['output.markers.sigma'], min_scale=values['output.markers.min_scale'],
         point_diameter=values['output.markers.point_diameter'],
         truth_topic=values['output.markers.truth_topic'])

@@ -44,6 +44,8 @@ def test_colcon_build_installs_a_runnable_package(tmp_path):
     assert (share / 'rs_estimator' / 'package.xml').is_file()
     assert (share / 'rs_estimator' / 'config' / 'default.yaml').is_file()
     assert list((share / 'rs_estimator' / 'launch').glob('*.launch.py'))
+    for layout in ('rs_demo.foxglove.json', 'rs_demo.plotjuggler.xml'):
+        assert (share / 'rs_estimator' / 'layouts' / layout).is_file(), layout
     site = next(prefix.glob('lib/python3*/site-packages'))
     run_env = dict(os.environ, PYTHONPATH=str(site))
     # The installed copy, not the editable checkout, must be the one that runs.

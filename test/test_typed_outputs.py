@@ -40,6 +40,7 @@ ESTIMATOR = dict(MODEL, **{
     'output.frame.child_frame_id': 'target',
     'output.markers.enabled': True, 'output.markers.sigma': 2.0,
     'output.markers.truth_topic': '/typed/truth',
+    'output.plot.enabled': True,
 })
 N_STEPS = 300
 
@@ -137,6 +138,8 @@ def test_markers_need_a_position_and_no_map_means_no_typed_outputs():
         load_config(values)
     values['output.markers.enabled'] = False
     values['output.frame.velocity'] = []
+    assert load_config(values).output.typed.frame is None      # ~/plot only
+    values['output.plot.enabled'] = False
     assert load_config(values).output.typed is None
     cfg = load_config(ESTIMATOR).output.typed
     assert cfg.frame.position == (0, 2, -1) and cfg.frame.velocity == (1, 3, -1)
@@ -166,6 +169,8 @@ def test_typed_outputs_equal_the_joint_state_layout_across_processes(ros_domain,
     from geometry_msgs.msg import PoseWithCovarianceStamped, TwistWithCovarianceStamped
     from nav_msgs.msg import Odometry
     from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from geometry_msgs.msg import Vector3Stamped
+    from scipy.stats import chi2
     from sensor_msgs.msg import JointState
     from visualization_msgs.msg import MarkerArray
 
@@ -178,7 +183,7 @@ def test_typed_outputs_equal_the_joint_state_layout_across_processes(ros_domain,
         'simulator.measurement.fields': ['vector.x', 'vector.y'],
         'simulator.measurement.qos': 'reliable', 'simulator.measurement.depth': 1000,
         'simulator.ground_truth.topic': '/typed/truth',
-        'simulator.wait_for_subscribers': 1, 'simulator.wait_for_truth_subscribers': 2})
+        'simulator.wait_for_subscribers': 2, 'simulator.wait_for_truth_subscribers': 2})
     path = tmp_path / 'typed.yaml'
     path.write_text(yaml.dump({'rs_estimator': {'ros__parameters': ESTIMATOR},
                                'gauss_markov_simulator': {'ros__parameters': sim}},
@@ -190,7 +195,7 @@ def test_typed_outputs_equal_the_joint_state_layout_across_processes(ros_domain,
     try:
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         got = {k: {} for k in ('state', 'prediction', 'odometry', 'pose', 'twist', 'markers',
-                               'truth')}
+                               'truth', 'plot', 'fix')}
 
         def keep(key):
             return lambda msg: got[key].__setitem__(_stamp(msg), msg)
@@ -209,9 +214,11 @@ def test_typed_outputs_equal_the_joint_state_layout_across_processes(ros_domain,
                                          '/rs_estimator/state/twist', keep('twist'), qos),
                 node.create_subscription(MarkerArray, '/rs_estimator/markers', keep_markers,
                                          qos),
+                node.create_subscription(JointState, '/rs_estimator/plot', keep('plot'), qos),
+                node.create_subscription(Vector3Stamped, '/typed/fix', keep('fix'), qos),
                 node.create_subscription(JointState, '/typed/truth', keep('truth'),
                                          QoSProfile(depth=1000))]
-        for s in subs[:-1]:
+        for s in subs[:-2]:
             wait_matched(node, s, 1, 30.0, procs)
         procs.append(NodeProcess('simulator_node', ros_domain, ['--params-file', str(path)]))
         spin_until(node, lambda: len(got['truth']) >= N_STEPS and all(
@@ -220,7 +227,7 @@ def test_typed_outputs_equal_the_joint_state_layout_across_processes(ros_domain,
 
         names = ESTIMATOR['model.state_names']
         common = set(got['state'])
-        for k in ('prediction', 'odometry', 'pose', 'twist', 'markers'):
+        for k in ('prediction', 'odometry', 'pose', 'twist', 'markers', 'plot'):
             common &= set(got[k])
         assert len(common) >= N_STEPS - 50    # the node's side of a match may lag ours
         pos, vel = [0, 2], [1, 3]
@@ -259,6 +266,39 @@ def test_typed_outputs_equal_the_joint_state_layout_across_processes(ros_domain,
                 assert [t.pose.position.x, t.pose.position.y] == [truth[0], truth[2]]
                 truth_points += 1
         assert truth_points >= len(common) - 1
+
+        # ~/plot: the bands from ~/state; the NIS from the measurement, the previous state
+        # and the covariance ~/prediction carried (ν = y - C A x̂_k-1, S = C R_k C' + DD'; the
+        # filtered RS estimate's prior is A x̂_k-1, not the Banavar-Speyer predictor); the
+        # bounds from scipy
+        A = np.reshape(MODEL['model.A'], (4, 4))
+        C = np.reshape(MODEL['model.C'], (2, 4))
+        DD = np.diag(np.square([0.3, 0.6]))
+        lo, hi = chi2.ppf([0.005, 0.995], 2)
+        stamps = sorted(common)
+        checked_nis = 0
+        for prev, stamp in zip(stamps, stamps[1:]):
+            ch = dict(zip(got['plot'][stamp].name, got['plot'][stamp].position))
+            x, P = _x_P(got['state'][stamp], names)
+            for i, s in enumerate(names):
+                half = 3.0 * np.sqrt(P[i, i])
+                assert ch[s] == x[i]
+                assert ch[f'{s}.lower'] == pytest.approx(x[i] - half, rel=1e-14, abs=1e-14)
+                assert ch[f'{s}.upper'] == pytest.approx(x[i] + half, rel=1e-14, abs=1e-14)
+            assert (ch['theta'], ch['mode']) == (0.1, 1.0)
+            assert ch['existence_margin'] > 0.0
+            assert [ch[f'A[{i},{j}]'] for i in range(4) for j in range(4)] == MODEL['model.A']
+            assert ch['nis.lower'] == pytest.approx(lo, rel=1e-10)
+            assert ch['nis.upper'] == pytest.approx(hi, rel=1e-10)
+            x_prev, _ = _x_P(got['state'][prev], names)
+            _, Pp = _x_P(got['prediction'][prev], names)
+            fix = got['fix'].get(stamp)
+            if fix is not None and stamp - prev == 5_000_000:     # consecutive steps
+                nu = np.array([fix.vector.x, fix.vector.y]) - C @ A @ x_prev
+                nis = nu @ np.linalg.solve(C @ Pp @ C.T + DD, nu)
+                assert ch['nis'] == pytest.approx(nis, rel=1e-9)
+                checked_nis += 1
+        assert checked_nis >= len(stamps) - 2
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -11,6 +11,8 @@ axes), :class:`TypedOutputs` publishes, for every estimate it is handed:
   k-sigma position ellipsoids of the state (ns ``state``) and of the prediction (ns
   ``prediction``), and the latest ground-truth point (ns ``truth``) from
   ``output.markers.truth_topic``.
+- ``<prefix>/../plot``   with ``output.plot.enabled`` (``~/plot`` for the estimator):
+  sensor_msgs/JointState of named numbers, :class:`msg_adapters.typed.PlotChannels`.
 
 ``prefix`` is ``~/state`` for the estimator's per-step output; another output (a fixed-rate
 one) makes its own instance with its own prefix and calls :meth:`TypedOutputs.publish` with
@@ -31,10 +33,11 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
-from msg_adapters import stamp_of
+from msg_adapters import fill_vector, stamp_of
 from msg_adapters.typed import (covariance_marker, fill_odometry, fill_pose_stamped,
-                                fill_twist_stamped, point_marker)
+                                fill_twist_stamped, PlotChannels, point_marker)
 from rs_estimator.nodes.common import qos_profile
+from rs_estimator.pipeline import chi2_ppf
 
 MARKERS_TOPIC = '~/markers'
 
@@ -55,7 +58,8 @@ class TypedOutputs:
     """Odometry / PoseWithCovarianceStamped / TwistWithCovarianceStamped (and markers) of one
     estimate stream, on topics under ``prefix``."""
 
-    def __init__(self, node, cfg, prefix: str = '~/state', markers: Optional[bool] = None):
+    def __init__(self, node, cfg, prefix: str = '~/state', markers: Optional[bool] = None,
+                 plot_topic: Optional[str] = '~/plot'):
         typed = cfg.output.typed
         self._node = node
         self._frame_id = cfg.output.frame_id
@@ -74,13 +78,23 @@ class TypedOutputs:
             count.n = p.get_subscription_count()
             self._pubs.append(p)
             return p, count
-        self._odom = pub(Odometry, f'{prefix}/odometry')
+        self._odom = pub(Odometry, f'{prefix}/odometry') if fmap is not None else None
         self._pose = pub(PoseWithCovarianceStamped, f'{prefix}/pose') \
-            if fmap.has_position else None
+            if fmap is not None and fmap.has_position else None
         self._twist = pub(TwistWithCovarianceStamped, f'{prefix}/twist') \
-            if fmap.has_velocity else None
+            if fmap is not None and fmap.has_velocity else None
         self._markers = pub(MarkerArray, MARKERS_TOPIC) \
             if (typed.markers if markers is None else markers) else None
+        self._plot = None
+        if typed.plot and plot_topic:
+            # the single-step NIS is χ²_P under the model: its two-sided bounds at the
+            # consistency probability (the windowed test's probability, per step)
+            alpha = 1.0 - cfg.consistency.probability
+            dof = cfg.model.n_outputs
+            self.channels = PlotChannels(cfg.state_names, typed.plot_sigma,
+                                         (chi2_ppf(alpha / 2.0, dof),
+                                          chi2_ppf(1.0 - alpha / 2.0, dof)))
+            self._plot = pub(JointState, plot_topic)
         self._truth = None              # (stamp_ns, x) of the latest ground truth
         self._truth_sub = None
         self.truth_rejected = 0         # ground-truth messages of the wrong length
@@ -109,9 +123,9 @@ class TypedOutputs:
         """Publish the messages of one estimate (``stamp_ns, x, P[, x_pred, P_pred]``)."""
         fmap, frame = self._map, self._frame_id
         stamp, x, P = est.stamp_ns, est.x, est.P
-        pub, count = self._odom
-        if count.n:
-            pub.publish(fill_odometry(Odometry(), stamp, frame, self._child, x, P, fmap))
+        if self._odom is not None and self._odom[1].n:
+            self._odom[0].publish(fill_odometry(Odometry(), stamp, frame, self._child, x, P,
+                                                fmap))
         if self._pose is not None and self._pose[1].n:
             self._pose[0].publish(fill_pose_stamped(PoseWithCovarianceStamped(), stamp, frame,
                                                     x, P, fmap))
@@ -120,6 +134,9 @@ class TypedOutputs:
                                                       frame, x, P, fmap))
         if self._markers is not None and self._markers[1].n:
             self._markers[0].publish(self.markers(est))
+        if self._plot is not None and self._plot[1].n:
+            self._plot[0].publish(fill_vector(JointState(), stamp, self.channels.names,
+                                              self.channels.values(est), frame))
 
     def markers(self, est) -> MarkerArray:
         fmap, frame, k, floor = self._map, self._frame_id, self._sigma, self._min_scale
