@@ -19,6 +19,7 @@ gauss_markov_simulator:
     model.D: [0.5]
     model.G: [0.00004, 0.008]
     model.state_names: [position, velocity]
+    model.state_units: [m, m/s]
     simulator.seed: 1
     simulator.rate: 100.0
     simulator.measurement.topic: /target/position
@@ -40,6 +41,7 @@ rs_estimator:
     model.D: [0.5]
     model.G: [0.00005, 0.01]
     model.state_names: [position, velocity]
+    model.state_units: [m, m/s]
     filter.mode: rs
     filter.theta: 2.0
     filter.Q: [1.0, 0.0, 0.0, 0.01]       # risk on the position error; bound θ < 3.35

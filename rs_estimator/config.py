@@ -77,6 +77,8 @@ MODEL_PARAMS = (
               'known-input matrix G (N x U), row-major; empty: no known input', dynamic=True),
     ParamSpec('model.state_names', 'string_array', [],
               'names of the states in the outputs; empty: x0, x1, ...'),
+    ParamSpec('model.state_units', 'string_array', [],
+              'units of the states (labels of rs-demo\'s table and plot); empty: none'),
 )
 
 ESTIMATOR_PARAMS = MODEL_PARAMS + (
@@ -360,6 +362,7 @@ class EstimatorConfig:
     consistency: ConsistencyConfig
     output: OutputConfig
     params: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+    state_units: Tuple[str, ...] = ()
 
     @property
     def primary(self) -> MeasurementConfig:
@@ -609,6 +612,14 @@ def _state_names(values, n: int, key: str = 'model.state_names') -> Tuple[str, .
     return tuple(names)
 
 
+def _state_units(values, n: int) -> Tuple[str, ...]:
+    units = list(values.get('model.state_units') or [])
+    if units and len(units) != n:
+        raise ConfigError(f'parameter model.state_units must hold {n} units (one per state), '
+                          f'got {units!r}')
+    return tuple(units) if units else ('',) * n
+
+
 def check_risk(model: LinearGaussianModel, theta: float, Q: np.ndarray, R0: np.ndarray,
                name: str = 'filter.theta') -> float:
     """Raise :class:`ConfigError` unless θ keeps Theorem 1's condition along (2.15) from R0.
@@ -750,7 +761,7 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
         raise ConfigError(f'parameter step.primary={primary!r} is not one of '
                           f'measurements.names {names!r}')
     return EstimatorConfig(
-        model=model, state_names=_state_names(values, n),
+        model=model, state_names=_state_names(values, n), state_units=_state_units(values, n),
         filter=FilterConfig(mode=mode, theta=theta, Q=Q, x0=x0, P0=P0),
         measurements=tuple(measurements), control=control,
         adaptation=AdaptationConfig(
@@ -806,6 +817,7 @@ def load_simulator_config(path_or_mapping,
     values = _resolve(raw, SIMULATOR_PARAMS, 'simulator')
     model = build_model(values)
     n = model.n_states
+    _state_units(values, n)
     segments = [(0, model)]
     k_damage = values['simulator.damage.step']
     if k_damage >= 0:

@@ -7,23 +7,23 @@ ground truth and both ``~/state`` topics with plain rclpy and prints, once per s
 estimation error of each filter against the truth (RMS over the last second and the measured
 cost (2.7) so far) and the adaptive estimate Â. Runs ``--duration`` seconds of data, then
 stops every child by PID; Ctrl-C does the same at any time. Exit code 0 on a clean run.
+The table, the final summary and the ``--plot`` PNG are made by :mod:`rs_estimator.demo_report`.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import signal
 import sys
 import tempfile
 import time
-from typing import Dict, List, Optional, Sequence
+from typing import List, Optional, Sequence
 
-import numpy as np
 import yaml
 
 from rs_estimator.config import ConfigError, load_config, load_simulator_config
+from rs_estimator.demo_report import DemoMonitor
 from rs_estimator.processes import ChildProcess
 
 SIM_NAME = 'gauss_markov_simulator'
@@ -58,7 +58,12 @@ def write_graph_config(config_path: str, out_dir: str) -> str:
         raise ConfigError(f'{config_path}: rs-demo needs sections {RS_NAME} and {SIM_NAME} '
                           f'with ros__parameters') from exc
     sim['simulator.wait_for_subscribers'] = 2
-    sim['simulator.wait_for_truth_subscribers'] = 1
+    # this process, and both estimators when their markers draw the truth: waiting for one
+    # only would let an estimator's subscription start the run before ours has matched
+    truth_topic = sim.get('simulator.ground_truth.topic', '/ground_truth')
+    drawn = bool(est.get('output.markers.enabled')) and \
+        est.get('output.markers.truth_topic') == truth_topic
+    sim['simulator.wait_for_truth_subscribers'] = 3 if drawn else 1
     out = {SIM_NAME: {'ros__parameters': sim}, RS_NAME: {'ros__parameters': est},
            KF_NAME: {'ros__parameters': dict(est, **{'filter.mode': 'kf'})}}
     path = os.path.join(out_dir, 'rs_demo_graph.yaml')
@@ -67,40 +72,10 @@ def write_graph_config(config_path: str, out_dir: str) -> str:
     return path
 
 
-class _Stats:
-    def __init__(self, n: int):
-        self.sq_window = np.zeros(n)
-        self.count_window = 0
-        self.sq_total = np.zeros(n)
-        self.count_total = 0
-
-    def add(self, err: np.ndarray):
-        sq = err * err
-        self.sq_window += sq
-        self.sq_total += sq
-        self.count_window += 1
-        self.count_total += 1
-
-    def rms_window(self) -> np.ndarray:
-        return np.sqrt(self.sq_window / max(1, self.count_window))
-
-    def cost(self) -> float:
-        # Measured cost (2.7): mean over steps of |x_k - x̂_k|².
-        return float(self.sq_total.sum() / max(1, self.count_total))
-
-    def roll(self):
-        self.sq_window[:] = 0.0
-        self.count_window = 0
-
-
-def _vec(v) -> str:
-    return '[' + ' '.join(f'{x:.4f}' for x in v) + ']'
-
-
-def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) -> int:
+def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout,
+             plot: Optional[str] = None) -> int:
     est_cfg = load_config(config_path, RS_NAME)
     sim_cfg = load_simulator_config(config_path, SIM_NAME)
-    n = est_cfg.model.n_states
     names = list(est_cfg.state_names)
     tmp = tempfile.mkdtemp(prefix='rs-demo-')
     graph = write_graph_config(config_path, tmp)
@@ -127,25 +102,18 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
     code = 0
     try:
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        truth: Dict[int, np.ndarray] = {}
-        stats = {RS_NAME: _Stats(n), KF_NAME: _Stats(n)}
-        latest = {'A': None, 'k': 0, 'x': None}
+        monitor = DemoMonitor(names, est_cfg.state_units, record=plot is not None)
 
         def on_truth(msg):
-            truth[stamp_of(msg)] = np.asarray(msg.position, dtype=float)
-            latest['k'] += 1
-            latest['x'] = truth[stamp_of(msg)]
+            monitor.on_truth(stamp_of(msg), msg.position)
 
         def on_state(name):
             def callback(msg):
-                stamp, x, _ = decode_vector_cov(msg)
-                x_true = truth.get(stamp)
-                if x_true is not None:
-                    stats[name].add(x - x_true)
+                monitor.on_state(name, *decode_vector_cov(msg))
             return callback
 
         def on_model(msg):
-            latest['A'] = decode_indexed(msg).get('A')
+            monitor.on_model(stamp_of(msg), decode_indexed(msg).get('A'))
 
         node.create_subscription(JointState, sim_cfg.ground_truth_topic, on_truth, qos)
         state_subs = [node.create_subscription(JointState, f'/{name}/state', on_state(name),
@@ -170,9 +138,7 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
                 raise RuntimeError('the estimators did not come up within 60 s')
             rclpy.spin_once(node, timeout_sec=0.05)
         spawn(SIM_NAME, 'simulator_node', ['--params-file', graph])
-        print(f'{"t [s]":>6} {"k":>6}  ' + '  '.join(f'{s:>10}' for s in names)
-              + f'  {"RMS err KF":>22}  {"RMS err RS":>22}  {"W^m KF":>9} {"W^m RS":>9}  Â',
-              file=out)
+        print(monitor.header(), file=out)
         started = None
         last_print = time.monotonic()
         deadline_wait = time.monotonic() + 60.0
@@ -183,7 +149,7 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
                 if c.proc.poll() is not None:
                     raise RuntimeError(f'{c.name} exited with {c.proc.returncode}:\n{c.tail()}')
             if started is None:
-                if latest['k']:
+                if monitor.samples:
                     started = now
                     last_print = now
                 elif now > deadline_wait:
@@ -191,25 +157,15 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
                 continue
             if now - last_print >= 1.0:
                 last_print = now
-                kf, rs = stats[KF_NAME], stats[RS_NAME]
-                A = latest['A']
-                a_text = '' if A is None else '[' + '; '.join(
-                    ' '.join(f'{v:.4f}' for v in row) for row in A) + ']'
-                x = latest['x'] if latest['x'] is not None else np.full(n, math.nan)
-                print(f'{now - started:6.1f} {latest["k"]:6d}  '
-                      + '  '.join(f'{v:10.4f}' for v in x)
-                      + f'  {_vec(kf.rms_window()):>22}  {_vec(rs.rms_window()):>22}'
-                      + f'  {kf.cost():9.5f} {rs.cost():9.5f}  {a_text}', file=out, flush=True)
-                kf.roll()
-                rs.roll()
-                if len(truth) > 100000:
-                    for s in sorted(truth)[:50000]:
-                        del truth[s]
+                print(monitor.row(now - started), file=out, flush=True)
             if now - started >= duration:
                 break
-        kf, rs = stats[KF_NAME], stats[RS_NAME]
-        print(f'done: {latest["k"]} samples; measured cost (2.7) W^m: KF {kf.cost():.6g}, '
-              f'RS {rs.cost():.6g}', file=out)
+        A_true = sim_cfg.schedule.model_at(max(0, monitor.samples - 1)).A
+        print(monitor.summary(A_true), file=out, flush=True)
+        if plot is not None:
+            monitor.plot(plot, A_true, title=f'rs-demo: {os.path.basename(config_path)}, '
+                         f'{monitor.samples} samples')
+            print(f'plot written to {plot}', file=out)
     except (KeyboardInterrupt, ExternalShutdownException):
         print('rs-demo: interrupted, shutting down', file=out)
     except RuntimeError as exc:
@@ -234,13 +190,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                              'gauss_markov_simulator sections (default: config/default.yaml)')
     parser.add_argument('--domain', type=int, default=None,
                         help='ROS_DOMAIN_ID for the demo graph (default: one from the PID)')
+    parser.add_argument('--plot', metavar='FILE', default=None,
+                        help='write a PNG of the run: estimates ±3σ against the truth, '
+                             'running W^m, Â')
     args = parser.parse_args(argv)
     if not args.duration > 0:
         parser.error('--duration must be > 0')
     config = args.config or default_config_path()
     domain = args.domain if args.domain is not None else 150 + os.getpid() % 80
     try:
-        return run_demo(config, args.duration, domain)
+        return run_demo(config, args.duration, domain, plot=args.plot)
     except ConfigError as exc:
         print(f'rs-demo: invalid configuration: {exc}', file=sys.stderr)
         return 2
