@@ -117,12 +117,13 @@ def axis_block(x, P, idx: Sequence[int], unknown: float = 0.0
     return mean, cov
 
 
-def covariance6(cov3: np.ndarray, unknown: float) -> list:
-    """The 36 row-major entries: ``cov3`` as the linear block, ``unknown`` on the rotations."""
+def covariance6(cov3: np.ndarray, unknown: float) -> np.ndarray:
+    """The 36 row-major entries: ``cov3`` as the linear block, ``unknown`` on the rotations
+    (a float64 array: rclpy takes it for a float64[36] without a per-element check)."""
     C = np.zeros((6, 6))
     C[:3, :3] = cov3
     C[3, 3] = C[4, 4] = C[5, 5] = unknown
-    return C.ravel().tolist()
+    return C.ravel()
 
 
 def _set_vector(vec, values):

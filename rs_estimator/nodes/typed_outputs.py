@@ -95,6 +95,10 @@ class TypedOutputs:
                                          (chi2_ppf(alpha / 2.0, dof),
                                           chi2_ppf(1.0 - alpha / 2.0, dof)))
             self._plot = pub(JointState, plot_topic)
+        self._msgs = {'odom': Odometry(), 'pose': PoseWithCovarianceStamped(),
+                      'twist': TwistWithCovarianceStamped(), 'markers': MarkerArray(),
+                      'plot': JointState()}
+        self._marker_msgs = (Marker(), Marker(), Marker())
         self._truth = None              # (stamp_ns, x) of the latest ground truth
         self._truth_sub = None
         self.truth_rejected = 0         # ground-truth messages of the wrong length
@@ -123,34 +127,37 @@ class TypedOutputs:
         """Publish the messages of one estimate (``stamp_ns, x, P[, x_pred, P_pred]``)."""
         fmap, frame = self._map, self._frame_id
         stamp, x, P = est.stamp_ns, est.x, est.P
+        # One message instance per topic, refilled: publish serialises it at once, and an
+        # rclpy message costs 20-40 µs to construct (README.md Performance).
+        m = self._msgs
         if self._odom is not None and self._odom[1].n:
-            self._odom[0].publish(fill_odometry(Odometry(), stamp, frame, self._child, x, P,
+            self._odom[0].publish(fill_odometry(m['odom'], stamp, frame, self._child, x, P,
                                                 fmap))
         if self._pose is not None and self._pose[1].n:
-            self._pose[0].publish(fill_pose_stamped(PoseWithCovarianceStamped(), stamp, frame,
-                                                    x, P, fmap))
+            self._pose[0].publish(fill_pose_stamped(m['pose'], stamp, frame, x, P, fmap))
         if self._twist is not None and self._twist[1].n:
-            self._twist[0].publish(fill_twist_stamped(TwistWithCovarianceStamped(), stamp,
-                                                      frame, x, P, fmap))
+            self._twist[0].publish(fill_twist_stamped(m['twist'], stamp, frame, x, P, fmap))
         if self._markers is not None and self._markers[1].n:
             self._markers[0].publish(self.markers(est))
         if self._plot is not None and self._plot[1].n:
-            self._plot[0].publish(fill_vector(JointState(), stamp, self.channels.names,
+            self._plot[0].publish(fill_vector(m['plot'], stamp, self.channels.names,
                                               self.channels.values(est), frame))
 
     def markers(self, est) -> MarkerArray:
+        """The MarkerArray of one estimate (the reused instance, refilled)."""
         fmap, frame, k, floor = self._map, self._frame_id, self._sigma, self._min_scale
-        out = [covariance_marker(Marker(), est.stamp_ns, frame, 'state', est.x, est.P, fmap,
-                                 k, floor)]
+        state, pred, truth_marker = self._marker_msgs
+        out = [covariance_marker(state, est.stamp_ns, frame, 'state', est.x, est.P, fmap, k,
+                                 floor)]
         x_pred = getattr(est, 'x_pred', None)
         if x_pred is not None:
-            out.append(covariance_marker(Marker(), est.stamp_ns, frame, 'prediction', x_pred,
+            out.append(covariance_marker(pred, est.stamp_ns, frame, 'prediction', x_pred,
                                          est.P_pred, fmap, k, floor))
         if self._truth is not None:
             stamp, x = self._truth
-            out.append(point_marker(Marker(), stamp, frame, 'truth', x, fmap,
+            out.append(point_marker(truth_marker, stamp, frame, 'truth', x, fmap,
                                     self._diameter))
-        msg = MarkerArray()
+        msg = self._msgs['markers']
         msg.markers = out
         return msg
 
