@@ -304,3 +304,45 @@ def test_typed_outputs_equal_the_joint_state_layout_across_processes(ros_domain,
         rclpy.try_shutdown()
         for p in reversed(procs):
             p.stop()
+
+
+@pytest.mark.ros
+def test_ground_truth_of_the_wrong_length_is_counted_and_not_drawn(ros_domain):
+    import rclpy
+    from geometry_msgs.msg import Vector3Stamped
+    from sensor_msgs.msg import JointState
+
+    from rs_estimator.nodes.typed_outputs import TypedOutputs
+    from rs_estimator.pipeline import Pipeline
+
+    cfg = load_config(ESTIMATOR)
+    rclpy.init()
+    node = rclpy.create_node('typed_truth_probe')
+    try:
+        typed = TypedOutputs(node, cfg)
+        pipe = Pipeline(cfg)
+        est = None
+        msg = Vector3Stamped()
+        msg.header.stamp.sec = 1
+        msg.vector.x, msg.vector.y = 0.3, -0.2
+        for est in pipe.on_measurement('/typed/fix', msg, None):
+            pass
+        assert est is not None
+        on_truth = typed._truth_sub.callback
+        short, nan, good = JointState(), JointState(), JointState()
+        short.position = [1.0, 2.0]                         # N = 4
+        nan.position = [1.0, float('nan'), 2.0, 3.0]
+        good.position = [1.0, 2.0, 3.0, 4.0]
+        good.header.stamp.sec = 1
+        on_truth(short)
+        on_truth(nan)
+        assert typed.truth_rejected == 2
+        assert [m.ns for m in typed.markers(est).markers] == ['state', 'prediction']
+        on_truth(good)
+        markers = {m.ns: m for m in typed.markers(est).markers}
+        p = markers['truth'].pose.position
+        assert [p.x, p.y, p.z] == [1.0, 3.0, 0.0]           # position states 0 and 2
+        typed.destroy()
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
