@@ -33,6 +33,7 @@ import numpy as np
 import yaml
 
 from msg_adapters import FieldSpecError, compile_reader, compile_writer
+from msg_adapters.typed import FrameMap
 from rs_estimator.errors import RsEstimatorError
 from rs_estimator.filters import existence_bound
 from rs_estimator.model import LinearGaussianModel, ModelError, check_symmetric, check_theta
@@ -77,14 +78,19 @@ MODEL_PARAMS = (
               'known-input matrix G (N x U), row-major; empty: no known input', dynamic=True),
     ParamSpec('model.state_names', 'string_array', [],
               'names of the states in the outputs; empty: x0, x1, ...'),
+    ParamSpec('model.state_units', 'string_array', [],
+              'units of the states (labels of rs-demo\'s table and plot); empty: none'),
 )
 
 ESTIMATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('filter.mode', 'string', 'rs', 'kf (Kalman, 2.4) or rs (risk-sensitive, '
               'Theorem 1); switchable at run time, the state carries over',
               choices=('kf', 'rs'), dynamic=True),
+    # Open upper end: Theorem 1 bounds θ (checked on every set), and a parameter GUI maps
+    # an open range by atan (rqt_reconfigure), a slider usable at θ ~ 0.1..10; a finite
+    # [0, 1e12] would be 100 steps of 1e10.
     ParamSpec('filter.theta', 'double', 0.0, 'risk parameter θ >= 0 of (2.9); must satisfy '
-              'the existence condition of Theorem 1', 0.0, 1e12, dynamic=True),
+              'the existence condition of Theorem 1', 0.0, math.inf, dynamic=True),
     ParamSpec('filter.Q', 'double_array', [],
               'risk weight Q (N x N, > 0), row-major; empty: identity', dynamic=True),
     ParamSpec('filter.x0', 'double_array', [], 'prior mean of x_0 (N); empty: zeros'),
@@ -146,6 +152,31 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('output.decimation', 'integer', 1, 'publish the estimate of every n-th step '
               '(steps n, 2n, ...) on ~/state and ~/prediction, and ~/model while adapting; '
               'every measurement is still filtered', 1, 1000000),
+    ParamSpec('output.frame.position', 'integer_array', [], 'state indices of position x, '
+              'y, z (up to 3; -1: no state on that axis) for ~/state/odometry and '
+              '~/state/pose; empty, with output.frame.velocity empty: no typed outputs'),
+    ParamSpec('output.frame.velocity', 'integer_array', [], 'state indices of velocity x, '
+              'y, z (up to 3; -1: none) for ~/state/odometry and ~/state/twist'),
+    ParamSpec('output.frame.child_frame_id', 'string', 'base_link',
+              'child_frame_id of ~/state/odometry (axis-aligned with output.frame_id)'),
+    ParamSpec('output.frame.unknown_variance', 'double', 1e6, 'variance on the diagonal of '
+              'an axis without a state (and of the rotations) in the typed covariances',
+              1e-300, 1e300),
+    ParamSpec('output.markers.enabled', 'bool', False, 'publish ~/markers: the position '
+              'covariance ellipsoids of the state and the prediction (needs '
+              'output.frame.position)'),
+    ParamSpec('output.markers.sigma', 'double', 3.0, 'k of the k-sigma ellipsoids', 0.1, 10.0),
+    ParamSpec('output.markers.min_scale', 'double', 0.01, 'smallest marker axis (a flat '
+              'ellipsoid stays visible)', 1e-9, 1e9, unit='m'),
+    ParamSpec('output.markers.point_diameter', 'double', 0.1, 'diameter of the truth point',
+              1e-9, 1e9, unit='m'),
+    ParamSpec('output.markers.truth_topic', 'string', '', 'ground truth (sensor_msgs/'
+              'JointState, the simulator\'s layout) drawn as a point in ~/markers; empty: none'),
+    ParamSpec('output.plot.enabled', 'bool', False, 'publish ~/plot (sensor_msgs/JointState):'
+              ' x̂ with its ±k-sigma band, NIS with its chi-square bounds, θ, mode, Â, as '
+              'named numbers for plotting tools'),
+    ParamSpec('output.plot.sigma', 'double', 3.0, 'k of the ±k-sigma bands of ~/plot', 0.1,
+              10.0),
     ParamSpec('diagnostics.period', 'double', 1.0, 'period of /diagnostics', 0.01, 3600.0,
               unit='s'),
 )
@@ -297,6 +328,23 @@ class OutputConfig:
     model: bool
     diagnostics_period_ns: int
     decimation: int = 1
+    typed: Optional['TypedOutputConfig'] = None     # None: no typed outputs, no markers
+
+
+@dataclass(frozen=True)
+class TypedOutputConfig:
+    """``output.frame.*`` and ``output.markers.*``: the Odometry / Pose / Twist outputs and
+    the covariance markers (msg_adapters.typed, rs_estimator.nodes.typed_outputs)."""
+
+    frame: Any                        # msg_adapters.typed.FrameMap, None: no axes mapped
+    child_frame_id: str
+    markers: bool
+    sigma: float
+    min_scale: float
+    point_diameter: float
+    truth_topic: str
+    plot: bool = False
+    plot_sigma: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -315,6 +363,7 @@ class EstimatorConfig:
     consistency: ConsistencyConfig
     output: OutputConfig
     params: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+    state_units: Tuple[str, ...] = ()
 
     @property
     def primary(self) -> MeasurementConfig:
@@ -466,6 +515,13 @@ def _check_kind(spec: ParamSpec, value):
         if not all(math.isfinite(v) for v in value):
             raise bad('a list of finite numbers')
         return value
+    elif kind == 'integer_array':
+        if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+            raise bad('a list of integers')
+        value = list(value)
+        if any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) for v in value):
+            raise bad('a list of integers')
+        return [int(v) for v in value]
     elif kind == 'string_array':
         if isinstance(value, str) or not isinstance(value, Iterable):
             raise bad('a list of strings')
@@ -555,6 +611,14 @@ def _state_names(values, n: int, key: str = 'model.state_names') -> Tuple[str, .
     if len(names) != n or len(set(names)) != n:
         raise ConfigError(f'parameter {key} must hold {n} distinct names, got {names!r}')
     return tuple(names)
+
+
+def _state_units(values, n: int) -> Tuple[str, ...]:
+    units = list(values.get('model.state_units') or [])
+    if units and len(units) != n:
+        raise ConfigError(f'parameter model.state_units must hold {n} units (one per state), '
+                          f'got {units!r}')
+    return tuple(units) if units else ('',) * n
 
 
 def check_risk(model: LinearGaussianModel, theta: float, Q: np.ndarray, R0: np.ndarray,
@@ -702,7 +766,7 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
         raise ConfigError(f'parameter step.primary={primary!r} is not one of '
                           f'measurements.names {names!r}')
     return EstimatorConfig(
-        model=model, state_names=_state_names(values, n),
+        model=model, state_names=_state_names(values, n), state_units=_state_units(values, n),
         filter=FilterConfig(mode=mode, theta=theta, Q=Q, x0=x0, P0=P0),
         measurements=tuple(measurements), control=control,
         adaptation=AdaptationConfig(
@@ -724,8 +788,31 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
             qos=_qos('output.qos', values['output.qos'], values['output.depth']),
             prediction=values['output.prediction'], model=values['output.model'],
             diagnostics_period_ns=int(round(values['diagnostics.period'] * 1e9)),
-            decimation=values['output.decimation']),
+            decimation=values['output.decimation'], typed=typed_output_config(values, n)),
         params=values)
+
+
+def typed_output_config(values: Mapping[str, Any], n: int) -> Optional[TypedOutputConfig]:
+    """The typed outputs' configuration, or None when no axis is mapped and no ~/plot."""
+    try:
+        frame = FrameMap.build(values['output.frame.position'], values['output.frame.velocity'],
+                               n, values['output.frame.unknown_variance'])
+    except ValueError as exc:
+        raise ConfigError(f'parameter {exc}') from exc
+    markers = values['output.markers.enabled']
+    if markers and not frame.has_position:
+        raise ConfigError('parameter output.markers.enabled=True needs output.frame.position '
+                          f'(got {values["output.frame.position"]!r})')
+    plot = values['output.plot.enabled']
+    if not frame.enabled and not plot:
+        return None
+    return TypedOutputConfig(
+        frame=frame if frame.enabled else None, plot=plot,
+        plot_sigma=values['output.plot.sigma'],
+        child_frame_id=values['output.frame.child_frame_id'], markers=markers,
+        sigma=values['output.markers.sigma'], min_scale=values['output.markers.min_scale'],
+        point_diameter=values['output.markers.point_diameter'],
+        truth_topic=values['output.markers.truth_topic'])
 
 
 def load_simulator_config(path_or_mapping,
@@ -735,6 +822,7 @@ def load_simulator_config(path_or_mapping,
     values = _resolve(raw, SIMULATOR_PARAMS, 'simulator')
     model = build_model(values)
     n = model.n_states
+    _state_units(values, n)
     segments = [(0, model)]
     k_damage = values['simulator.damage.step']
     if k_damage >= 0:
