@@ -50,7 +50,7 @@ def _closure(names):
     return seen
 
 
-def test_only_imports():
+def dev_only_imports():
     """Top-level import names of the distributions only the tests and benchmarks need."""
     runtime = _closure(_names(os.path.join(REPO, 'requirements.txt')))
     dev_only = _names(os.path.join(REPO, 'requirements-dev.txt')) - runtime
@@ -79,7 +79,7 @@ def run_blocked(code: str, blocked, cwd):
 
 
 def test_the_blocker_really_blocks(tmp_path):
-    dev_only, blocked = test_only_imports()
+    dev_only, blocked = dev_only_imports()
     assert {'scipy', 'pykalman', 'filterpy', 'hypothesis'} <= dev_only
     assert {'scipy', 'pykalman', 'filterpy', 'hypothesis'} <= blocked
     out = run_blocked('import scipy.signal', blocked, tmp_path)
@@ -88,7 +88,7 @@ def test_the_blocker_really_blocks(tmp_path):
 
 @pytest.mark.parametrize('bag', ['example1', 'example2', 'damage'])
 def test_shipped_bags_replay_with_runtime_requirements_only(bag, tmp_path):
-    _, blocked = test_only_imports()
+    _, blocked = dev_only_imports()
     code = ('import sys\nfrom rs_estimator.bag.cli import main\n'
             f'sys.exit(main(["replay", {os.path.join(REPO, "bags", bag)!r}, "--config", '
             f'{os.path.join(REPO, "bags", bag + ".yaml")!r}, "--compare", "kf,rs"]))')
@@ -98,7 +98,7 @@ def test_shipped_bags_replay_with_runtime_requirements_only(bag, tmp_path):
 
 
 def test_every_runtime_module_imports_with_runtime_requirements_only(tmp_path):
-    _, blocked = test_only_imports()
+    _, blocked = dev_only_imports()
     modules = []
     for root, _, files in os.walk(os.path.join(REPO, 'rs_estimator')):
         for f in files:
