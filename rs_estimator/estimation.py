@@ -35,8 +35,33 @@ Feedback (adaptive filtering, :class:`AdaptiveFilter`): the estimates can be sub
 the filter's model after each step. That lets the filter follow the plant (damage) but closes
 a loop the paper does not analyse: a biased Ĉ or an early noisy Â feeds into x̂ and from there
 into the next estimate, which can bias or destabilise both. The feedback is therefore off by
-default, waits for the warm-up, and for the risk-sensitive filter is skipped (with a reason)
-whenever the substituted model would violate Theorem 1's existence condition at the next step.
+default and waits for the warm-up.
+
+**The adaptation loop** (filter step, estimator update, feedback) is :class:`AdaptationLoop`,
+one object used by :class:`AdaptiveFilter` and by the node's pipeline
+(:class:`rs_estimator.pipeline.Pipeline`, also what ``rs-bag replay`` drives);
+:func:`batch_adaptive_filter` is its vectorised form over seeds: it calls the same decision
+function (:func:`feedback_margins`) in batched form, and its equality with
+:class:`AdaptiveFilter` run seed by seed is tested (test_estimation.py). Two rules:
+
+1. *A step without a measurement update* (``step(None)``, or a measurement refused by the
+   node's NIS gate, which the node then runs as ``step(None)``) does not update the
+   estimator, and the next pair (x̂_k-1, x̂_k) is not formed across it: the step after it
+   updates only the C statistics (y_k, x̂_k) and the A regression resumes with the pair after
+   that, between two consecutive measurement-updated estimates. (A predict-only x̂ is A x̂ of
+   the filter's own model: regressing on it would pull Â toward the model being estimated.)
+2. *An adapted model under which θ would be inadmissible* is refused: the feedback is skipped
+   (the filter keeps its model, θ stays the user's), with the reason, whenever the substituted
+   model would violate Theorem 1 at the next step, or would lose the A-independent bound
+   θQ <= C'D^-1C that the initial model had (:func:`feedback_existence_problem`). The node
+   counts it ``feedback_rejected`` and reports WARN while the latest feedback was refused.
+   Should Theorem 1 still fail at a later step under a fed-back model (R_k grew since the
+   check), that step is redone under the *initial* model (the one the user vouched for; the
+   step is atomic), and the reason says so. The last resort, a failure under the initial model
+   itself: :class:`AdaptiveFilter` and :func:`batch_adaptive_filter` raise
+   :class:`ExistenceError` (the caller's model and θ are inadmissible on this path); the node,
+   which must not stop on data, lowers θ to 0.9 of that step's bound and reports it
+   (``theta_clamped``, WARN).
 """
 
 from __future__ import annotations
@@ -343,6 +368,11 @@ class AdaptiveEstimator:
         return self._k
 
     @property
+    def pairs(self) -> int:
+        """(x̂_k-1, x̂_k) pairs in the A regression since the last reset."""
+        return self._pairs
+
+    @property
     def ready(self) -> bool:
         """True once every estimated parameter has been formed from data at least once."""
         return self._A_ready and self._C_ready
@@ -555,31 +585,123 @@ def filter_step_terms(prev: FilterState, state: FilterState, A: np.ndarray):
     return state.x_pred, L
 
 
+def feedback_margins(theta, Q_chol, P_prop, A, C, BBt, DDt):
+    """The two quantities rule 2 of the module docstring decides on, for the model (A, C)
+    substituted into a risk-sensitive filter whose propagated covariance is ``P_prop``.
+
+    Returns (smallest eigenvalue of R_k+1^-1 + C'D^-1C - θQ with R_k+1 = A P̃_k A' + BB'
+    (Theorem 1 at the next step needs it > 0), the A-independent bound of C: the largest θ
+    with C'D^-1C - θQ >= 0, clipped at 0). Every argument may carry leading batch
+    dimensions: :func:`batch_adaptive_filter` calls it over seeds, :class:`AdaptationLoop`
+    on one filter.
+    """
+    R_next = _sym(A @ P_prop @ _T(A) + BBt)
+    CDC = _T(C) @ np.linalg.solve(DDt, C)
+    Q = Q_chol @ _T(Q_chol)
+    info = np.linalg.inv(R_next) + CDC - np.asarray(theta, dtype=float)[..., None, None] * Q
+    margin = np.linalg.eigvalsh(_sym(info))[..., 0]
+    Linv = np.linalg.inv(Q_chol)
+    uniform = np.maximum(np.linalg.eigvalsh(_sym(Linv @ CDC @ _T(Linv)))[..., 0], 0.0)
+    return margin, uniform
+
+
 def existence_after_feedback(theta: float, Q, P_prop, model: LinearGaussianModel) -> float:
     """Smallest eigenvalue of R_k+1^-1 + C'D^-1C - θQ if ``model`` replaced the filter's
     model now (P_prop: the filter's propagated covariance): Theorem 1 needs it > 0."""
-    R_next = _sym(model.A @ P_prop @ model.A.T + model.BBt)
-    info = np.linalg.inv(R_next) + model.C.T @ np.linalg.solve(model.DDt, model.C)
-    return float(np.min(np.linalg.eigvalsh(_sym(info - theta * np.asarray(Q)))))
+    Q_chol = np.linalg.cholesky(np.asarray(Q, dtype=float))
+    margin, _ = feedback_margins(theta, Q_chol, P_prop, model.A, model.C, model.BBt,
+                                 model.DDt)
+    return float(margin)
 
 
 def feedback_existence_problem(theta: float, Q, P_prop, new: LinearGaussianModel,
                                initial: LinearGaussianModel) -> str:
-    """Why substituting ``new`` into a risk-sensitive filter is refused ('' if it is not).
+    """Why substituting ``new`` into a risk-sensitive filter is refused ('' if it is not):
+    rule 2 of the module docstring.
 
     Two conditions: Theorem 1 must hold at the next step with the new model; and if the
     initial model satisfied the A-independent bound θQ <= C'D^-1C (:func:`uniform_theta_bound`,
     existence at every step whatever Â does), the new model must keep satisfying it — this
     matters when Ĉ is fed back, since a smaller Ĉ lowers the bound.
     """
-    margin = existence_after_feedback(theta, Q, P_prop, new)
+    Q_chol = np.linalg.cholesky(np.asarray(Q, dtype=float))
+    margin, uniform = feedback_margins(theta, Q_chol, P_prop, new.A, new.C, new.BBt, new.DDt)
     if not margin > 0.0:
         return (f'the estimated model would violate the existence condition at the next step '
-                f'(margin {margin:.3g})')
-    if theta > uniform_theta_bound(new, Q) and theta <= uniform_theta_bound(initial, Q):
+                f'(margin {float(margin):.3g})')
+    if theta > uniform and theta <= uniform_theta_bound(initial, Q):
         return (f'the estimated model loses the A-independent existence bound: θ={theta:.6g} '
-                f'> {uniform_theta_bound(new, Q):.6g}')
+                f'> {float(uniform):.6g}')
     return ''
+
+
+class AdaptationLoop:
+    """Filter step, estimator update, feedback: the one loop of adaptive filtering, with the
+    two rules of the module docstring. :class:`AdaptiveFilter` is this loop around one filter;
+    the node's pipeline drives it around its filters (it steps them itself, for its gate).
+
+    ``model0`` is the initial model, the one a failure of Theorem 1 under a fed-back model
+    reverts to (:meth:`reverts`).
+    """
+
+    def __init__(self, estimator: AdaptiveEstimator, feedback: bool = False,
+                 model0: Optional[LinearGaussianModel] = None):
+        self.estimator = estimator
+        self.feedback = bool(feedback)
+        self.model0 = estimator.model if model0 is None else model0
+        self.last_reason = ''
+        self._gap = False
+
+    def reset(self, model0: Optional[LinearGaussianModel] = None):
+        """Estimator back to Â_0, Ĉ_0; a new run starts (no pair with the last one)."""
+        self.estimator.reset()
+        if model0 is not None:
+            self.model0 = model0
+        self.last_reason = ''
+        self._gap = False
+
+    def reverts(self, model: LinearGaussianModel) -> bool:
+        """Rule 2: whether a step that failed Theorem 1 under ``model`` is redone under the
+        initial model (it is, unless ``model`` is the initial model: the last resort)."""
+        return model is not self.model0
+
+    def skip(self, reason: str = 'no measurement: estimator not updated'):
+        """Rule 1: a step without a measurement update; the next step forms no pair."""
+        self._gap = True
+        self.last_reason = reason
+
+    def update(self, prev: FilterState, state: FilterState, y, A_used: np.ndarray):
+        """The estimator update of a measurement-updated step from ``prev`` to ``state``
+        (y_k incorporated), predicted with ``A_used``. Raises ValueError on bad data (nothing
+        accumulated)."""
+        est = self.estimator
+        pair = prev.k >= 0 and not self._gap
+        self._gap = False
+        kwargs = {}
+        if pair and est.statistics == 'covariance':
+            # The exact cross term of Ĵ needs this step's x̂_k|k-1 (with its input) and
+            # smoother gain under the A the filter used, which feedback may have changed.
+            kwargs['x_pred'], kwargs['smoother_gain'] = filter_step_terms(prev, state, A_used)
+        est.update(prev.x if pair else None, state.x, y, P_prev=prev.P if pair else None,
+                   P=state.P, **kwargs)
+        self.last_reason = est.last_reason
+
+    def proposal(self, model: LinearGaussianModel, theta: float = 0.0, Q=None,
+                 P_prop: Optional[np.ndarray] = None):
+        """The model to feed back after this step, or None with the reason why not (rule 2:
+        for a risk-sensitive filter, pass its θ, Q and propagated covariance ``P_prop``)."""
+        est = self.estimator
+        if not self.feedback or not est.ready:
+            return None, ''
+        try:
+            new = est.model_with_estimates(model)
+        except ModelError as exc:
+            return None, f'feedback skipped: {exc}'
+        if P_prop is not None:
+            why = feedback_existence_problem(theta, Q, P_prop, new, self.model0)
+            if why:
+                return None, f'feedback skipped: {why}'
+        return new, ''
 
 
 @dataclass(frozen=True)
@@ -599,73 +721,62 @@ class AdaptiveFilter:
 
     ``step(y, u)`` runs the filter step (y_k after u_k-1), hands (x̂_k-1, x̂_k, y_k) and the
     covariances to the estimator, and, with ``feedback=True`` and a ready estimator,
-    substitutes Â_k/Ĉ_k into the filter's model for the next step (adaptive filtering). For a
-    risk-sensitive filter the substitution is skipped, with a reason, if it would violate
-    Theorem 1 at the next step; the filter keeps its previous model.
+    substitutes Â_k/Ĉ_k into the filter's model for the next step (adaptive filtering). The
+    loop and its two rules (a step without measurement, an adapted model under which θ is
+    inadmissible) are :class:`AdaptationLoop`'s, see the module docstring.
     """
 
     def __init__(self, filt: KalmanFilter, estimator: AdaptiveEstimator,
                  feedback: bool = False):
         self.filter = filt
-        self.estimator = estimator
-        self.feedback = bool(feedback)
-        self._model0 = filt.model
-        self.last_reason = ''
+        self.loop = AdaptationLoop(estimator, feedback, model0=filt.model)
         self.fed_back = False
-        self._gap = False
+
+    @property
+    def estimator(self) -> AdaptiveEstimator:
+        return self.loop.estimator
+
+    @property
+    def feedback(self) -> bool:
+        return self.loop.feedback
+
+    @property
+    def last_reason(self) -> str:
+        return self.loop.last_reason
 
     def reset(self):
         """Filter back to its prior and initial model, estimator back to Â_0, Ĉ_0."""
-        self.filter.set_model(self._model0)
+        self.filter.set_model(self.loop.model0)
         self.filter.reset()
-        self.estimator.reset()
-        self.last_reason = ''
+        self.loop.reset()
         self.fed_back = False
-        self._gap = False
 
     def step(self, y, u=None) -> np.ndarray:
-        f, est = self.filter, self.estimator
+        f, loop = self.filter, self.loop
         prev = f.state
         try:
             x = f.step(y, u)
             reverted = ''
         except ExistenceError as exc:
-            if f.model is self._model0:
+            if not loop.reverts(f.model):
                 raise
-            # A fed-back model passed the check at its step but R_k has grown since; the
-            # initial model is the one the user vouched for (the step is atomic, so retry).
-            f.set_model(self._model0)
+            # Rule 2: the step is atomic, so it is redone under the initial model.
+            f.set_model(loop.model0)
             x = f.step(y, u)
             reverted = f'existence lost with the fed-back model ({exc}); reverted to the ' \
                 'initial model; '
         A_used = f.model.A          # the A this step predicted with
         self.fed_back = False
         if y is None:
-            # A prediction-only step carries no information for the regressions.
-            self.last_reason = reverted + 'no measurement: estimator not updated'
-            self._gap = True
+            loop.skip()             # rule 1
+            loop.last_reason = reverted + loop.last_reason
             return x
-        s = f.state
-        pair = prev.k >= 0 and not self._gap
-        self._gap = False
-        kwargs = {}
-        if pair and est.statistics == 'covariance':
-            kwargs['x_pred'], kwargs['smoother_gain'] = filter_step_terms(prev, s, A_used)
-        est.update(prev.x if pair else None, x, y, P_prev=prev.P if pair else None, P=s.P,
-                   **kwargs)
-        self.last_reason = reverted + est.last_reason
-        if self.feedback and est.ready:
-            try:
-                new = est.model_with_estimates(f.model)
-            except ModelError as exc:
-                self.last_reason = f'{reverted}feedback skipped: {exc}'
-                return x
-            if isinstance(f, RiskSensitiveFilter):
-                why = feedback_existence_problem(f.theta, f.Q, f.state.P_prop, new,
-                                                 self._model0)
-                if why:
-                    self.last_reason = f'{reverted}feedback skipped: {why}'
-                    return x
+        loop.update(prev, f.state, y, A_used)
+        rs = isinstance(f, RiskSensitiveFilter)
+        new, why = loop.proposal(f.model, f.theta if rs else 0.0, f.Q if rs else None,
+                                 f.state.P_prop if rs else None)
+        loop.last_reason = reverted + (why or loop.last_reason)
+        if new is not None:
             f.set_model(new)
             self.fed_back = True
         return x
@@ -720,15 +831,20 @@ def batch_adaptive_filter(model: LinearGaussianModel, Y, theta: float = 0.0, Q=N
     """:class:`AdaptiveFilter` over many records Y (S, T, P) at once, same semantics.
 
     Every record has its own filter, estimator and (with feedback) its own model; the step
-    functions are the filters' (``posterior``, ``risk_sensitive_cov``). Equal to running
-    ``AdaptiveFilter(make_filter(model.replace(A=A0, C=C0), ...), AdaptiveEstimator(...))``
-    record by record, to round-off. No input (G u) and no missing measurements.
+    functions are the filters' (``posterior``, ``risk_sensitive_cov``) and the feedback
+    decision is :func:`feedback_margins`, batched, with both rules of the module docstring:
+    a refused model is not fed back, and a seed whose step fails Theorem 1 under a fed-back
+    model redoes it under the initial model (an :class:`ExistenceError` under the initial
+    model is raised). Equal to running ``AdaptiveFilter(make_filter(model.replace(A=A0,
+    C=C0), ...), AdaptiveEstimator(...))`` record by record, to round-off (tested). No input
+    (G u) and no missing measurements, so rule 1 does not arise here.
     """
     Y = np.asarray(Y, dtype=float)
     if Y.ndim != 3:
         raise ValueError(f'Y must be (S, T, P), got shape {Y.shape}')
     if not np.all(np.isfinite(Y)):
         raise ValueError('batch_adaptive_filter: Y has non-finite entries')
+    theta = float(theta)
     est0 = AdaptiveEstimator(model, estimate=estimate, statistics=statistics,
                              forgetting=forgetting, warmup=warmup,
                              max_condition=max_condition, A0=A0, C0=C0)
@@ -744,6 +860,10 @@ def batch_adaptive_filter(model: LinearGaussianModel, Y, theta: float = 0.0, Q=N
     C_est = np.broadcast_to(est0.C_hat, (S, p, n)).copy()
     # The filter starts with the initial guesses, like AdaptiveFilter(make_filter(m0)).
     A_f, C_f = A_est.copy(), C_est.copy()
+    A_est0, C_est0 = A_est.copy(), C_est.copy()
+    fed = np.zeros(S, dtype=bool)      # the seed's filter runs a fed-back model
+    eye = np.eye(n)
+    rs = theta != 0.0                 # make_filter's choice: a RiskSensitiveFilter
     J = np.zeros((S, n, n))
     OA = np.zeros((S, n, n))
     Tm = np.zeros((S, p, n))
@@ -757,18 +877,24 @@ def batch_adaptive_filter(model: LinearGaussianModel, Y, theta: float = 0.0, Q=N
     out = BatchAdaptiveRun(x=np.empty((S, T, n)), A_hat=np.empty((S, T, n, n)),
                            C_hat=np.empty((S, T, p, n)), ready=np.empty((S, T), bool),
                            fed_back=np.zeros((S, T), bool))
-    theta = float(theta)
     uniform0 = theta <= uniform_theta_bound(est0.model_with_estimates(), Q)
     for k in range(T):
         x_prev, P_prev, P_prop_prev = x, P_post, P_prop
-        if k == 0:
-            x_pred, P_pred = x, P_prop
-        else:
-            x_pred = (A_f @ x[..., None])[..., 0]
-            P_pred = _sym(A_f @ P_prop @ _T(A_f) + BBt)
-        K, Sigma, _ = posterior(P_pred, C_f, DDt)
-        nu = Y[:, k, :] - (C_f @ x_pred[..., None])[..., 0]
-        x = x_pred + (K @ nu[..., None])[..., 0]
+        x_pred, P_pred, Sigma, x = _batch_measure(k, x_prev, P_prop_prev, A_f, C_f, BBt, DDt,
+                                                  Y[:, k, :])
+        if theta != 0.0:
+            lost = np.linalg.eigvalsh(_sym(eye - theta * (_T(Q_chol) @ Sigma @ Q_chol)))[:, 0] \
+                <= 0.0
+            if np.any(lost & fed):
+                # Rule 2: those seeds redo the step under the initial model.
+                back = lost & fed
+                A_f = np.where(back[:, None, None], A_est0, A_f)
+                C_f = np.where(back[:, None, None], C_est0, C_f)
+                fed = fed & ~back
+                redo = _batch_measure(k, x_prev, P_prop_prev, A_f, C_f, BBt, DDt, Y[:, k, :])
+                x_pred, P_pred, Sigma, x = (np.where(back.reshape((S,) + (1,) * (r.ndim - 1)),
+                                                     r, o) for r, o in
+                                            zip(redo, (x_pred, P_pred, Sigma, x)))
         P_prop = risk_sensitive_cov(Sigma, theta, Q_chol, k)
         P_post = Sigma
         y = Y[:, k, :]
@@ -797,21 +923,31 @@ def batch_adaptive_filter(model: LinearGaussianModel, Y, theta: float = 0.0, Q=N
             A_try = A_est if eA else A_f
             C_try = C_est if eC else C_f
             ok = ready.copy()
-            if theta != 0.0:
-                # The same two conditions as feedback_existence_problem.
-                R_next = _sym(A_try @ P_prop @ _T(A_try) + BBt)
-                CDC = _T(C_try) @ np.linalg.solve(DDt, C_try)
-                info = np.linalg.inv(R_next) + CDC - theta * Q
-                ok &= np.linalg.eigvalsh(_sym(info))[:, 0] > 0.0
+            if rs:
+                # feedback_existence_problem's two conditions, batched (rule 2).
+                margin, uniform = feedback_margins(theta, Q_chol, P_prop, A_try, C_try, BBt,
+                                                   DDt)
+                ok &= margin > 0.0
                 if uniform0:
-                    Linv = np.linalg.inv(Q_chol)
-                    bound = np.linalg.eigvalsh(_sym(Linv @ CDC @ Linv.T))[:, 0]
-                    ok &= theta <= np.maximum(bound, 0.0)
+                    ok &= theta <= uniform
             A_f = np.where(ok[:, None, None], A_try, A_f)
             C_f = np.where(ok[:, None, None], C_try, C_f)
+            fed = fed | ok
             out.fed_back[:, k] = ok
         out.x[:, k], out.A_hat[:, k], out.C_hat[:, k], out.ready[:, k] = x, A_est, C_est, ready
     return out
+
+
+def _batch_measure(k, x, P_prop, A_f, C_f, BBt, DDt, y):
+    """One batched time and measurement update: (x̂_k|k-1, R_k, Σ_k, x̂_k) per seed."""
+    if k == 0:
+        x_pred, P_pred = x, P_prop
+    else:
+        x_pred = (A_f @ x[..., None])[..., 0]
+        P_pred = _sym(A_f @ P_prop @ _T(A_f) + BBt)
+    K, Sigma, _ = posterior(P_pred, C_f, DDt)
+    nu = y - (C_f @ x_pred[..., None])[..., 0]
+    return x_pred, P_pred, Sigma, x_pred + (K @ nu[..., None])[..., 0]
 
 
 def _batch_solve_right(M, Og, max_condition):
@@ -1048,5 +1184,6 @@ __all__: Sequence[str] = (
     'AdaptiveEstimator', 'AdaptiveFilter', 'AdaptiveRun', 'BatchAdaptiveRun',
     'BatchMultiPassResult', 'ExtendedLeastSquares', 'MultiPassResult', 'PARAMETERS',
     'STATISTICS', 'batch_adaptive_filter', 'batch_multi_pass', 'existence_after_feedback',
-    'filter_step_terms', 'least_squares_A', 'make_filter', 'multi_pass', 'steps_to_converge',
+    'filter_step_terms', 'least_squares_A', 'AdaptationLoop', 'feedback_margins',
+    'feedback_existence_problem', 'make_filter', 'multi_pass', 'steps_to_converge',
     'uniform_theta_bound')

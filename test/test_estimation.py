@@ -11,7 +11,7 @@ from rs_estimator.estimation import (
     AdaptiveEstimator, AdaptiveFilter, ExtendedLeastSquares, batch_adaptive_filter,
     batch_multi_pass, feedback_existence_problem, least_squares_A, make_filter, multi_pass,
     steps_to_converge, uniform_theta_bound)
-from rs_estimator.filters import ExistenceError, KalmanFilter
+from rs_estimator.filters import ExistenceError, KalmanFilter, existence_bound
 from rs_estimator.model import LinearGaussianModel
 from rs_estimator.plant import Schedule, simulate
 
@@ -212,6 +212,38 @@ def test_batched_adaptive_filter_equals_serial(model, theta, kwargs):
         np.testing.assert_allclose(r.C_hat, b.C_hat[s], rtol=1e-10, atol=1e-13)
         np.testing.assert_array_equal(r.fed_back, b.fed_back[s])
         np.testing.assert_array_equal(r.ready, b.ready[s])
+
+
+def test_batched_adaptive_filter_follows_rule_2_like_the_serial_one():
+    """θ between the bounds of the assumed (A = 0.5) and the true (A = 0.99) model, Â fed
+    back: per seed some feedback is refused, some steps fail under the fed-back model and are
+    redone under the initial one (rule 2 of the module docstring). The batch does the same,
+    seed by seed; a seed failing under the initial model raises in both."""
+    plant = LinearGaussianModel(0.99, 1.0, 1.0, 0.5)
+    assumed = plant.replace(A=0.5)
+    theta = 0.5 * (existence_bound(assumed, R0=np.eye(1)) + existence_bound(plant, R0=np.eye(1)))
+    kwargs = dict(estimate='A', forgetting=0.99, warmup=5)
+    seeds = [0, 1, 4, 5, 7]            # none, and several of both events
+    Y = np.stack([simulate(plant, 14, seed=s).y for s in seeds])
+    b = batch_adaptive_filter(assumed, Y, theta=theta, P0=1.0, feedback=True, **kwargs)
+    events = np.zeros(2, dtype=int)
+    for i in range(len(seeds)):
+        af = AdaptiveFilter(make_filter(assumed, theta, P0=1.0),
+                            AdaptiveEstimator(assumed, **kwargs), feedback=True)
+        r = af.run(Y[i])
+        events += [sum('reverted' in x for x in r.reasons),
+                   sum('feedback skipped' in x for x in r.reasons)]
+        np.testing.assert_allclose(r.x, b.x[i], rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(r.A_hat, b.A_hat[i], rtol=1e-10, atol=1e-13)
+        np.testing.assert_array_equal(r.fed_back, b.fed_back[i])
+    assert events[0] >= 4 and events[1] >= 10
+    y2 = simulate(plant, 14, seed=2).y      # fails under the initial model at some step
+    with pytest.raises(ExistenceError):
+        AdaptiveFilter(make_filter(assumed, theta, P0=1.0), AdaptiveEstimator(assumed, **kwargs),
+                       feedback=True).run(y2)
+    with pytest.raises(ExistenceError):
+        batch_adaptive_filter(assumed, np.stack([Y[0], y2]), theta=theta, P0=1.0,
+                              feedback=True, **kwargs)
 
 
 def test_covariance_fallback_cross_term_equals_exact_terms_for_a_kf():

@@ -174,7 +174,7 @@ def test_run_time_change_is_validated_the_same_way():
     p = Pipeline(load_config(with_(filter__theta=1.0)))
     with pytest.raises(ConfigError, match=r'filter\.Q must be positive definite'):
         p.apply({'filter.Q': [1.0, 0.0, 0.0, -1.0]})
-    with pytest.raises(ConfigError, match=r"filter\.mode must be kf or rs, got 'ukf'"):
+    with pytest.raises(ConfigError, match=r"filter\.mode must be one of kf, rs, got 'ukf'"):
         p.apply({'filter.mode': 'ukf'})
     with pytest.raises(ConfigError, match=r'filter\.theta must be a number'):
         p.apply({'filter.theta': 'abc'})

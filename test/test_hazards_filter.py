@@ -13,6 +13,7 @@ import pytest
 from scipy import stats
 
 from rs_estimator.config import load_config
+from rs_estimator.estimation import AdaptiveEstimator, AdaptiveFilter
 from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
                                   RiskSensitiveFilter, existence_bound)
 from rs_estimator.model import LinearGaussianModel
@@ -257,41 +258,123 @@ def adapted_run():
 
 
 def test_adapted_model_never_violates_theorem_1(adapted_run):
-    """Every step keeps the existence condition; the model that would break it is refused
-    and the refusal names the largest admissible θ."""
+    """Every step keeps the existence condition with the user's θ: an adapted model under
+    which θ would be inadmissible is refused, and a step that fails under a fed-back model
+    is redone under the user's model (rule 2 of rs_estimator.estimation)."""
     p, ests, theta, _ = adapted_run
     assert min(e.existence_margin for e in ests) > 0.0
+    assert all(e.theta == theta for e in ests)
     d = p.diagnostics()
-    assert d['feedback_rejected'] + d['theta_clamped'] > 0
-    assert 'largest admissible θ' in d['last_event']
+    assert d['feedback_rejected'] >= 1 and d['model_reverted'] >= 1
+    assert d['theta_clamped'] == 0
     assert np.all(np.isfinite(p.filter.x)) and np.all(np.isfinite(p.filter.P))
 
 
-def test_theta_clamped_when_the_model_changes_under_it():
+def test_a_model_changed_under_theta_reverts_to_the_users_model():
     """A model changed on the filter object (no admissibility check) makes the next step
-    violate Theorem 1: the pipeline clamps θ below that step's bound and says so."""
+    violate Theorem 1: the step is redone under the user's model, θ stays."""
     theta = 4.2            # admissible for A = 0.5 (bound 4.25), not for A = 3
     p = Pipeline(config(filter__mode='rs', filter__theta=theta, model__A=[0.5]))
     run(p, simulate(MODEL, 30, seed=4).y)
+    user_model = p.model
     worse = LinearGaussianModel(A=3.0, B=3.0, C=1.0, D=0.5)
+    before = p.filter.state
     p.filter.set_model(worse)
     probe = RiskSensitiveFilter(worse, theta=theta, Q=p.Q)
-    probe.state = p.filter.state
+    probe.state = before
     with pytest.raises(ExistenceError):              # the unprotected step fails
         probe.step(0.1)
     est = p.on_measurement('/y', msg(30, 0.1))[0]
+    ref = RiskSensitiveFilter(user_model, theta=theta, Q=p.Q)
+    ref.state = before
+    np.testing.assert_allclose(est.x, ref.step(0.1), **FAST)
     d = p.diagnostics()
-    assert d['theta_clamped'] >= 1 and d['level'] == 'WARN'
+    assert d['model_reverted'] == 1 and d['theta_clamped'] == 0
+    assert 'model_reverted' in d['last_event'] and p.filter.model is user_model
+    assert est.theta == theta and est.existence_margin > 0.0
+
+
+def test_last_resort_theta_fails_under_the_users_model_is_clamped_and_warned():
+    """The last resort of rule 2: θ fails Theorem 1 under the user's own model (here from a
+    state whose propagated covariance is large): θ is lowered to 0.9 of that step's bound,
+    WARN."""
+    theta = 4.2
+    p = Pipeline(config(filter__mode='rs', filter__theta=theta, model__A=[0.5]))
+    run(p, simulate(MODEL, 30, seed=4).y)
+    s = p.filter.state
+    # Σ with Σ^-1 - θQ = 1/100: the propagated covariance (Σ^-1 - θQ)^-1 is 100.
+    p.filter.state = FilterState(**{**s.__dict__, 'P': np.array([[1.0 / (theta + 0.01)]]),
+                                    'P_prop': np.array([[100.0]])})
+    probe = RiskSensitiveFilter(p.model, theta=theta, Q=p.Q)
+    probe.state = p.filter.state
+    with pytest.raises(ExistenceError) as info:
+        probe.step(0.1)
+    est = p.on_measurement('/y', msg(30, 0.1))[0]
+    d = p.diagnostics()
+    assert d['theta_clamped'] == 1 and d['model_reverted'] == 0 and d['level'] == 'WARN'
     assert 'clamped' in d['last_event'] and 'theta was clamped' in d['message']
-    assert est.theta < theta and est.existence_margin > 0.0
-    assert np.all(np.isfinite(est.x))
+    assert est.theta == pytest.approx(0.9 * info.value.max_theta, rel=1e-12)
+    assert est.existence_margin > 0.0 and np.all(np.isfinite(est.x))
 
 
-def test_theta_near_the_bound_on_the_adapted_model_is_clamped_and_warned(adapted_run):
-    p, _, theta, b_true = adapted_run
-    d = p.diagnostics()
-    assert d['level'] == 'WARN'
-    assert d['theta'] < theta and d['theta_clamped'] >= 1
+def test_theta_near_the_bound_on_the_adapted_model_is_kept_and_the_feedback_refused():
+    """Rule 2 in the node and in the library on the same data: the same Â and the same model
+    in the filter at every step, the same refusals, θ unchanged; at the step where θ fails
+    under the user's model itself, the library raises and the node clamps θ (last resort)."""
+    assumed = LinearGaussianModel(0.5, 1.0, 1.0, 0.5)
+    b_start = existence_bound(assumed, Q=np.eye(1), R0=np.eye(1))
+    b_true = existence_bound(LinearGaussianModel(0.99, 1.0, 1.0, 0.5), Q=np.eye(1),
+                             R0=np.eye(1))
+    theta = 0.5 * (b_start + b_true)
+    cfg = adapted_config(theta, consistency__window=1000)
+    p = Pipeline(cfg)
+    af = AdaptiveFilter(RiskSensitiveFilter(cfg.model, theta=theta, x0=cfg.filter.x0,
+                                            R0=cfg.filter.P0),
+                        AdaptiveEstimator(cfg.model, estimate='A', forgetting=0.99, warmup=5),
+                        feedback=True)
+    Y = simulate(LinearGaussianModel(0.99, 1.0, 1.0, 0.5), 40, seed=1).y[:, 0]
+    refused = reverted = 0
+    for k, y in enumerate(Y):
+        try:
+            af.step(np.array([y]))
+        except ExistenceError as exc:
+            last_resort = (k, exc.max_theta)
+            break
+        est = p.on_measurement('/y', msg(k, y))[0]
+        refused += 'feedback skipped' in af.last_reason
+        reverted += 'reverted to the initial model' in af.last_reason
+        np.testing.assert_allclose(est.A_hat, af.estimator.A_hat, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(p.model.A, af.filter.model.A, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(est.x, af.filter.x, **FAST)
+        assert est.theta == theta
+        d = p.diagnostics()
+        assert (d['feedback_rejected'], d['model_reverted']) == (refused, reverted)
+        assert (d['level'] == 'WARN') == ('feedback skipped' in af.last_reason)
+    assert refused >= 2 and reverted >= 1
+    k, bound = last_resort
+    est = p.on_measurement('/y', msg(k, Y[k]))[0]
+    assert est.theta == pytest.approx(0.9 * bound, rel=1e-9)
+    assert p.diagnostics()['theta_clamped'] == 1
+
+
+def test_gating_and_adaptation_node_equals_library():
+    """A gated outlier is a step without measurement update for the estimator too (rule 1):
+    the node's Â equals AdaptiveFilter's with None at that step, to 1e-12, with the same
+    number of (x̂_k-1, x̂_k) pairs."""
+    cfg = config(filter__mode='kf', gating__enabled=True, gating__probability=0.999,
+                 adaptation__enabled=True, adaptation__driver='kf', adaptation__warmup=10,
+                 model__A=[0.8])
+    p = Pipeline(cfg)
+    Y = simulate(MODEL, 200, seed=3).y[:, 0]
+    Y[30] = 50.0                                    # NIS ~ 1e4 >> χ²_1(0.999) = 10.8
+    ests = run(p, Y)
+    assert [k for k, e in enumerate(ests) if e.gated] == [30]
+    af = AdaptiveFilter(KalmanFilter(cfg.model, x0=cfg.filter.x0, P0=cfg.filter.P0),
+                        AdaptiveEstimator(cfg.model, estimate='A', warmup=10))
+    for k, y in enumerate(Y):
+        af.step(None if k == 30 else np.array([y]))
+        np.testing.assert_allclose(ests[k].A_hat, af.estimator.A_hat, rtol=1e-12, atol=1e-12)
+    assert p.estimator.pairs == af.estimator.pairs == 197
 
 
 @pytest.mark.filterwarnings('ignore::RuntimeWarning')

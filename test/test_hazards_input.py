@@ -127,7 +127,7 @@ def test_protection_is_what_keeps_nan_out(monkeypatch):
     """Without the pipeline's value check the bad message reaches the filter and raises."""
     p = Pipeline(config())
     feed(p, good_stream(3))
-    monkeypatch.setattr(p, '_check_values', lambda *a: None)
+    monkeypatch.setattr(p._steps, '_check_values', lambda *a: None)
     with pytest.raises(ValueError, match='non-finite'):
         p.on_measurement('/y', v3(T0 + 10 * DT, float('nan')))
 

@@ -1,0 +1,82 @@
+"""Run-time parameter changes: which keys may change, how each is validated, and whether θ
+stays admissible (Theorem 1) from the filter's current state.
+
+The keys and their validation come from the configuration's ParamSpec table
+(:data:`rs_estimator.config.ESTIMATOR_PARAMS`, the entries marked ``dynamic``): the same type,
+choice and range checks as at start, so a value is refused with the same text whether it
+comes from a params file or a parameter set. What the table cannot say (the shape of Q and
+the model matrices, definiteness, unchanged dimensions, Theorem 1) is checked here.
+:func:`parse_changes` validates a change set without touching any filter; the pipeline then
+checks θ on its state and applies everything, or nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, Mapping
+
+import numpy as np
+
+from rs_estimator.config import ESTIMATOR_PARAMS, ConfigError, ParamSpec, _check_kind, \
+    build_model
+from rs_estimator.model import LinearGaussianModel, ModelError, check_symmetric
+
+RUNTIME_SPECS: Dict[str, ParamSpec] = {s.name: s for s in ESTIMATOR_PARAMS if s.dynamic}
+"""The parameters that can change at run time, by name."""
+
+
+@dataclass(frozen=True)
+class Changes:
+    """A validated change set: the values after it (unchanged ones as they were)."""
+
+    mode: str
+    theta: float
+    Q: np.ndarray
+    model: LinearGaussianModel
+    action: str
+
+    def model_changed(self, model: LinearGaussianModel) -> bool:
+        return self.model is not model
+
+
+def _matrix_like(name: str, value, n: int, m: int) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.size != n * m:
+        raise ConfigError(f'parameter {name} has {arr.size} entries, expected {n}x{m}={n * m} '
+                          f'(row-major): {np.ravel(arr).tolist()}')
+    return arr.reshape(n, m)
+
+
+def parse_changes(changes: Mapping[str, object], *, mode: str, theta: float, Q: np.ndarray,
+                  model: LinearGaussianModel, action: str) -> Changes:
+    """Validate ``changes`` (ROS names -> values) against the current values; raise
+    :class:`ConfigError` naming the first bad key and its value."""
+    unknown = sorted(set(changes) - set(RUNTIME_SPECS))
+    if unknown:
+        raise ConfigError(f'parameter {unknown[0]} cannot change at run time')
+    values = {k: _check_kind(RUNTIME_SPECS[k], v) for k, v in changes.items()}
+    n = model.n_states
+    mode = values.get('filter.mode', mode)
+    action = values.get('consistency.action', action)
+    theta = float(values.get('filter.theta', theta))
+    if 'filter.Q' in values:
+        flat = np.asarray(values['filter.Q'], dtype=float).reshape(-1)
+        Q = np.eye(n) if flat.size == 0 else _matrix_like('filter.Q', flat, n, n)
+        try:
+            check_symmetric('filter.Q', Q, definite=True)
+        except ModelError as exc:
+            raise ConfigError(f'parameter {exc}') from exc
+    model_keys = [k for k in values if k.startswith('model.')]
+    if model_keys:
+        current = {'model.n_states': n, 'model.A': model.A.ravel().tolist(),
+                   'model.B': model.B.ravel().tolist(), 'model.C': model.C.ravel().tolist(),
+                   'model.D': model.D.ravel().tolist(),
+                   'model.G': [] if model.G is None else model.G.ravel().tolist()}
+        new = build_model(current, overrides={k: values[k] for k in model_keys})
+        dims = (model.n_states, model.n_outputs, model.n_inputs)
+        new_dims = (new.n_states, new.n_outputs, new.n_inputs)
+        if new_dims != dims:
+            raise ConfigError(f'parameters {", ".join(model_keys)} change the dimensions '
+                              f'(N, P, U) from {dims} to {new_dims}')
+        model = new
+    return Changes(mode=mode, theta=theta, Q=Q, model=model, action=action)
