@@ -34,15 +34,15 @@ from typing import Dict, List, NamedTuple, Optional
 
 import numpy as np
 
-from rs_estimator.config import ConfigError, EstimatorConfig, check_risk
+from rs_estimator.config import ConfigError, EstimatorConfig
 from rs_estimator.consistency import NisWatch, chi2_cdf, chi2_ppf, chi2_sf, gate_threshold
 from rs_estimator.estimation import AdaptationLoop, AdaptiveEstimator
 from rs_estimator.fast import FastStepper
 from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
-                                  RiskSensitiveFilter, max_theta_for)
+                                  RiskSensitiveFilter)
 from rs_estimator.model import LinearGaussianModel
 from rs_estimator.steps import MAX_ABS, Step, StepAssembler
-from rs_estimator.tuning import parse_changes
+from rs_estimator.tuning import ThetaBound, parse_changes
 
 MODES = ('kf', 'rs')
 
@@ -63,6 +63,8 @@ class Estimate(NamedTuple):
     the covariance carried into the next step (RS: R_k+1 of (2.15)). ``A_hat``/``C_hat``: the
     model estimates (3.3)-(3.6), or the filter model's A, C when adaptation is off.
     ``existence_margin``: smallest eigenvalue of Σ_k^-1 - θQ (RS; > 0 by Theorem 1).
+    ``max_theta_step``: the one-step bound 1/λ_max(L'Σ_k L) of this Σ_k alone (RS; the bound
+    along the path, which parameter sets are checked against, is :meth:`Pipeline.max_theta`).
     ``gated``: the measurement failed the NIS gate and only the prediction was used.
     """
 
@@ -81,7 +83,7 @@ class Estimate(NamedTuple):
     y: np.ndarray
     u: Optional[np.ndarray]
     existence_margin: Optional[float]
-    max_theta: Optional[float]
+    max_theta_step: Optional[float]
     gated: bool = False
 
 
@@ -126,6 +128,7 @@ class Pipeline:
         self._counters = {'steps': 0, 'resets': 0, 'theta_clamped': 0, 'feedback_rejected': 0,
                           'model_reverted': 0, 'consistency_actions': 0}
         self._refusing = False        # the latest feedback decision was a refusal (rule 2)
+        self._bound = ThetaBound()
         self.last_reset_reason = ''
         self.last_event = ''
         self._init_run()
@@ -318,11 +321,11 @@ class Pipeline:
     def _estimate(self, stamp_ns, y, u, nis, gated) -> Estimate:
         filt = self._filters[self._mode]
         u_next = self._steps.input_at(stamp_ns, count=False)
-        margin = max_theta = None
+        margin = max_theta_step = None
         P_next = filt.prediction_cov()
         if self._mode == 'rs':
             margin = filt.existence_margin()
-            max_theta = filt.max_theta_now()
+            max_theta_step = filt.max_theta_now()
         if self._loop is not None:
             A_hat, C_hat = self._loop.estimator.A_hat, self._loop.estimator.C_hat
         else:
@@ -334,7 +337,7 @@ class Pipeline:
                        C_hat=C_hat, mode=self._mode, theta=filt.theta,
                        nis=None if gated else nis, innovation=filt.innovation, y=y, u=u,
                        existence_margin=margin,
-                       max_theta=max_theta, gated=gated)
+                       max_theta_step=max_theta_step, gated=gated)
         self._last_estimate = est
         self._last_nis = est.nis
         return est
@@ -388,34 +391,48 @@ class Pipeline:
             self._transfer(self._filters[self._mode], self._filters[mode])
         self._mode = mode
 
-    def _check_model_admissible(self, model: LinearGaussianModel, theta=None, Q=None):
-        """Raise ConfigError unless θ keeps Theorem 1 along (2.15) from the current state."""
-        theta = self._rs.theta if theta is None else theta
-        Q = self._Q if Q is None else Q
+    def _bound_inputs(self):
+        """The state θ would act on (the RS filter's while it steps, else the active one's,
+        which the RS filter is seeded from on a switch): its step k, R_k and Σ_k."""
+        src = self._rs if 'rs' in self._stepped_modes() else self._filters[self._mode]
+        if src.k < 0:
+            return -1, self.config.filter.P0, None
+        s = src.state
+        return s.k, s.P_pred, s.P
+
+    def max_theta(self, model: Optional[LinearGaussianModel] = None,
+                  Q: Optional[np.ndarray] = None) -> float:
+        """The largest admissible θ now (:class:`~rs_estimator.tuning.ThetaBound`): what a
+        parameter set is checked against and its rejection quotes."""
+        k, R, Sigma = self._bound_inputs()
+        return self._bound(self._model if model is None else model,
+                           self._Q if Q is None else Q, R, Sigma, k)
+
+    def _check_model_admissible(self, model: LinearGaussianModel, theta: float,
+                                Q: np.ndarray):
+        """Raise ConfigError unless θ is below the run-time bound of Theorem 1 from the
+        current state under ``model`` and ``Q`` (the bound is in the message)."""
         if theta <= 0.0:
             return
-        src = self._filters[self._mode]
-        s = src.state
-        if s.k < 0:
-            check_risk(model, theta, Q, self.config.filter.P0)
-            return
-        Q_chol = np.linalg.cholesky(Q)
-        step_bound = max_theta_for(s.P, Q_chol)
-        if not theta < step_bound:
+        k, R, Sigma = self._bound_inputs()
+        bound = self._bound(model, Q, R, Sigma, k)
+        where = 'the prior' if k < 0 else f'the current state (k={k})'
+        if theta < bound and Sigma is not None:
+            # The bound caps θ at the one-step bound of Σ_k, so this holds; it is what
+            # set_risk needs, checked here so that a round-off case is a ConfigError.
+            trial = RiskSensitiveFilter(model, theta=0.0, Q=Q)
+            s = self._filters[self._mode].state if 'rs' not in self._stepped_modes() \
+                else self._rs.state
+            trial.state = FilterState(**{**s.__dict__, 'P_prop': s.P})
+            try:
+                trial.set_risk(theta)
+            except ExistenceError:
+                bound = theta
+        if not theta < bound:
             raise ConfigError(
                 f'parameter filter.theta={theta!r} violates the existence condition of '
-                f'Theorem 1 at the current step k={s.k}; the largest admissible θ is '
-                f'{step_bound:.6g}')
-        trial = RiskSensitiveFilter(model, theta=theta, Q=Q)
-        trial.state = FilterState(**{**s.__dict__, 'P_prop': s.P})
-        try:
-            trial.set_risk(theta)
-        except ExistenceError as exc:
-            raise ConfigError(f'parameter filter.theta={theta!r}: {exc}') from exc
-        try:
-            check_risk(model, theta, Q, trial.prediction_cov())
-        except ConfigError as exc:
-            raise ConfigError(f'{exc} (from the current state, k={s.k})') from exc
+                f'Theorem 1 (R_k^-1 + C\'D^-1C - θQ > 0) along (2.15) from {where}; the '
+                f'largest admissible θ is {bound:.6g}')
 
     def apply(self, changes: Dict[str, object]):
         """Validate and apply run-time parameter changes atomically (all or nothing).
@@ -459,6 +476,21 @@ class Pipeline:
         self.apply({f'model.{k}': np.ravel(v).tolist() for k, v in matrices.items()})
 
     # -- diagnostics ----------------------------------------------------------------------------
+    # A bisection along the path costs up to ~1.5 s: while the Riccati still moves (every
+    # step a new R_k), diagnostics (once a second) refresh it at most every this many steps.
+    BOUND_REFRESH_STEPS = 1000
+
+    def _diagnostic_bound(self, filt):
+        """``max_theta`` and the step whose state it is from: the current one, except in a
+        Riccati transient, where a value up to BOUND_REFRESH_STEPS old is shown."""
+        k, R, Sigma = self._bound_inputs()
+        bound = self._bound
+        if bound.cached(self._model, self._Q, R, Sigma) is None and bound.value is not None \
+                and not filt.steady and bound.k is not None and k >= 0 \
+                and 0 <= k - bound.k < self.BOUND_REFRESH_STEPS:
+            return bound.value, bound.k
+        return self._bound(self._model, self._Q, R, Sigma, k), k
+
     def diagnostics(self, now_ns: Optional[int] = None) -> Dict[str, object]:
         """Everything /diagnostics reports, as plain values; ``level`` is OK/WARN/ERROR."""
         filt = self._filters[self._mode]
@@ -468,7 +500,8 @@ class Pipeline:
         }
         if self._mode == 'rs' and filt.k >= 0:
             d['existence_margin'] = filt.existence_margin()
-            d['max_theta'] = filt.max_theta_now()
+            d['max_theta_step'] = filt.max_theta_now()
+        d['max_theta'], d['max_theta_k'] = self._diagnostic_bound(filt)
         d['nis'] = self._last_nis
         watch = self._watch
         d['nis_window_mean'] = watch.mean

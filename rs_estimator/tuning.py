@@ -7,18 +7,24 @@ choice and range checks as at start, so a value is refused with the same text wh
 comes from a params file or a parameter set. What the table cannot say (the shape of Q and
 the model matrices, definiteness, unchanged dimensions, Theorem 1) is checked here.
 :func:`parse_changes` validates a change set without touching any filter; the pipeline then
-checks θ on its state and applies everything, or nothing.
+checks θ against :class:`ThetaBound` on its state and applies everything, or nothing.
+
+**One θ bound.** The bound a rejection quotes, the one diagnostics report (``max_theta``) and
+the one the acceptance test uses is :class:`ThetaBound`: Theorem 1 along (2.15) from the
+filter's current state. The one-step bound 1/λ_max(L'Σ_k L) of the current Σ_k alone (what
+``max_theta_now`` returns) is larger, and is reported only as ``max_theta_step``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Mapping
+from typing import Dict, Mapping, Optional
 
 import numpy as np
 
 from rs_estimator.config import ESTIMATOR_PARAMS, ConfigError, ParamSpec, _check_kind, \
     build_model
+from rs_estimator.filters import existence_bound, max_theta_for
 from rs_estimator.model import LinearGaussianModel, ModelError, check_symmetric
 
 RUNTIME_SPECS: Dict[str, ParamSpec] = {s.name: s for s in ESTIMATOR_PARAMS if s.dynamic}
@@ -80,3 +86,51 @@ def parse_changes(changes: Mapping[str, object], *, mode: str, theta: float, Q: 
                               f'(N, P, U) from {dims} to {new_dims}')
         model = new
     return Changes(mode=mode, theta=theta, Q=Q, model=model, action=action)
+
+
+class ThetaBound:
+    """The largest admissible θ from a filter's current state: the run-time bound of Theorem 1.
+
+    It is :func:`rs_estimator.filters.existence_bound` started from R_k, the a-priori
+    covariance of the current step k (that function's R0 is the prior *before* the measurement
+    update, so Σ_k is recomputed from it, and a new θ re-propagates (2.15) from Σ_k, which is
+    what :meth:`RiskSensitiveFilter.set_risk` does); before the first measurement R_0 is the
+    configured prior P0. Where the filter's actual Σ_k is not the update of R_k under the
+    model checked (a model change, a predict-only step) the one-step bound of the actual Σ_k,
+    1/λ_max(L'Σ_k L), caps it, so that θ below the bound can always be set. Every rejection
+    quotes this bound, diagnostics report it as ``max_theta``, and θ is accepted iff θ < it.
+
+    A bisection along the path costs 0.2-1.5 s here (slow modes converge slowly), so the last
+    value is kept with its inputs and reused while they are unchanged (in the steady state of
+    the Riccati, always).
+    """
+
+    def __init__(self):
+        self._key = None
+        self.value: Optional[float] = None
+        self.k: Optional[int] = None          # the step whose state gave ``value``
+
+    @staticmethod
+    def _make_key(model, Q, R_prior, Sigma):
+        return (model, Q, np.asarray(R_prior).tobytes(),
+                None if Sigma is None else np.asarray(Sigma).tobytes())
+
+    def _same(self, key) -> bool:
+        old = self._key
+        return old is not None and old[0] is key[0] and old[1] is key[1] and \
+            old[2:] == key[2:]
+
+    def cached(self, model, Q, R_prior, Sigma=None) -> Optional[float]:
+        """The bound if it was computed for exactly these inputs, else None."""
+        return self.value if self._same(self._make_key(model, Q, R_prior, Sigma)) else None
+
+    def __call__(self, model: LinearGaussianModel, Q: np.ndarray, R_prior: np.ndarray,
+                 Sigma: Optional[np.ndarray] = None, k: int = -1) -> float:
+        key = self._make_key(model, Q, R_prior, Sigma)
+        if self._same(key):
+            return self.value
+        bound = float(existence_bound(model, Q=Q, R0=R_prior))
+        if Sigma is not None:
+            bound = min(bound, float(max_theta_for(Sigma, np.linalg.cholesky(Q))))
+        self._key, self.value, self.k = key, bound, k
+        return bound

@@ -6,13 +6,14 @@ References are independent of the pipeline: scipy's chi-square quantiles, the co
 stepped by hand (an update skipped = ``step(None)``), and the state before an event.
 """
 
+import re
 from types import SimpleNamespace as NS
 
 import numpy as np
 import pytest
 from scipy import stats
 
-from rs_estimator.config import load_config
+from rs_estimator.config import ConfigError, load_config
 from rs_estimator.estimation import AdaptiveEstimator, AdaptiveFilter
 from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
                                   RiskSensitiveFilter, existence_bound)
@@ -403,3 +404,88 @@ def test_feedback_check_does_not_bisect_every_step(monkeypatch):
     run(p, simulate(MODEL, 30, seed=2).y)
     assert p.diagnostics()['feedback_rejected'] == 0
     assert len(calls) <= 1, f'{len(calls)} bisections in 30 steps'
+
+
+# -- one θ bound ----------------------------------------------------
+
+def _quoted_bound(p, theta):
+    with pytest.raises(ConfigError) as info:
+        p.set_theta(theta)
+    m = re.search(r'largest admissible θ is ([-+.e0-9]+)$', str(info.value))
+    assert m and 'along (2.15)' in str(info.value), str(info.value)
+    return float(m.group(1))
+
+
+def _survives(model, state, theta, steps=3000):
+    """Brute force, independent of the bound's search: the reference RS filter from
+    ``state`` at ``theta`` for ``steps`` steps (the Riccati does not depend on y)."""
+    rs = RiskSensitiveFilter(model, theta=0.0, Q=np.eye(1))
+    if state is not None:
+        rs.state = FilterState(**{**state.__dict__, 'P_prop': state.P})
+    try:
+        rs.set_risk(theta)
+        for _ in range(steps):
+            rs.step(0.0)
+    except ExistenceError:
+        return False
+    return True
+
+
+@pytest.mark.parametrize('mode, steps, gate_last', [('rs', 0, False), ('rs', 3, False),
+                                                    ('rs', 200, False), ('kf', 20, False),
+                                                    ('rs', 40, True)])
+def test_one_theta_bound_quoted_reported_and_applied(mode, steps, gate_last):
+    """θ = 10, 51, 21 are rejected quoting one bound b, the one diagnostics report as
+    max_theta; b (1 - 1e-3) is accepted and b (1 + 1e-3) rejected, from several states
+    (the prior, the Riccati transient, the steady state, KF mode, after a gated step). The
+    brute-force run of the reference filter from the same state agrees on both sides."""
+    A = LinearGaussianModel(A=0.99, B=1.0, C=1.0, D=0.5)   # the true bound is well below 10
+    p = Pipeline(config(filter__mode=mode, filter__theta=0.5 if mode == 'rs' else 0.0,
+                        model__A=[0.99], gating__enabled=gate_last,
+                        gating__probability=0.999))
+    Y = simulate(A, max(steps, 1), seed=6).y[:steps, 0]
+    if gate_last:
+        Y[-1] = 100.0
+    ests = run(p, Y)
+    assert not gate_last or ests[-1].gated
+    state = p.filter.state if steps else None
+    bounds = [_quoted_bound(p, theta) for theta in (10.0, 51.0, 21.0)]
+    b = bounds[0]
+    assert bounds == [b, b, b] and b < 10.0
+    d = p.diagnostics()
+    assert f'{d["max_theta"]:.6g}' == f'{b:.6g}' and d['max_theta_k'] == steps - 1
+    if mode == 'rs' and steps:
+        assert d['max_theta_step'] >= d['max_theta']    # the one-step bound, named so
+    assert _survives(p.model, state, b * (1 - 1e-3))
+    assert not _survives(p.model, state, b * (1 + 1e-3))
+    assert _quoted_bound(p, b * (1 + 1e-3)) == b
+    p.set_theta(b * (1 - 1e-3))
+    assert p.theta == b * (1 - 1e-3)
+    assert _quoted_bound(p, b * (1 + 1e-3)) == b
+    if mode == 'rs' and steps:
+        est = p.on_measurement('/y', msg(steps, 0.0))[0]
+        assert est.existence_margin > 0.0 and p.diagnostics()['theta_clamped'] == 0
+
+
+def test_theta_bound_is_computed_once_per_state(monkeypatch):
+    """Diagnostics run once a second: the bound is cached while the state is unchanged (in
+    the steady state always), and recomputed at most every BOUND_REFRESH_STEPS steps in a
+    transient."""
+    import rs_estimator.tuning as tuning
+    calls = []
+    real = tuning.existence_bound
+
+    def counting(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(tuning, 'existence_bound', counting)
+    p = Pipeline(config(filter__mode='rs', filter__theta=0.5))
+    run(p, simulate(MODEL, 400, seed=2).y)
+    assert p.filter.steady
+    for _ in range(5):
+        p.diagnostics()
+    run(p, simulate(MODEL, 50, seed=3).y, k0=400)
+    for _ in range(5):
+        p.diagnostics()
+    assert len(calls) == 1
