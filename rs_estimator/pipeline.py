@@ -202,6 +202,14 @@ class Pipeline:
         return self._steps.rejected_total
 
     @property
+    def control_rejected(self) -> Dict[str, int]:
+        return self._steps.control_rejected
+
+    @property
+    def control_rejected_total(self) -> int:
+        return self._steps.control_rejected_total
+
+    @property
     def last_rejection(self) -> str:
         return self._steps.last_rejection
 
@@ -406,7 +414,7 @@ class Pipeline:
         parameter set is checked against and its rejection quotes."""
         k, R, Sigma = self._bound_inputs()
         return self._bound(self._model if model is None else model,
-                           self._Q if Q is None else Q, R, Sigma, k)
+                           self._Q if Q is None else Q, R, Sigma, k, self._counters['steps'])
 
     def _check_model_admissible(self, model: LinearGaussianModel, theta: float,
                                 Q: np.ndarray):
@@ -415,7 +423,7 @@ class Pipeline:
         if theta <= 0.0:
             return
         k, R, Sigma = self._bound_inputs()
-        bound = self._bound(model, Q, R, Sigma, k)
+        bound = self._bound(model, Q, R, Sigma, k, self._counters['steps'])
         where = 'the prior' if k < 0 else f'the current state (k={k})'
         if theta < bound and Sigma is not None:
             # The bound caps θ at the one-step bound of Σ_k, so this holds; it is what
@@ -482,14 +490,15 @@ class Pipeline:
 
     def _diagnostic_bound(self, filt):
         """``max_theta`` and the step whose state it is from: the current one, except in a
-        Riccati transient, where a value up to BOUND_REFRESH_STEPS old is shown."""
+        Riccati transient, where a value up to BOUND_REFRESH_STEPS steps old is shown."""
         k, R, Sigma = self._bound_inputs()
         bound = self._bound
+        steps = self._counters['steps']
         if bound.cached(self._model, self._Q, R, Sigma) is None and bound.value is not None \
-                and not filt.steady and bound.k is not None and k >= 0 \
-                and 0 <= k - bound.k < self.BOUND_REFRESH_STEPS:
+                and not filt.steady and k >= 0 and bound.stamp is not None \
+                and steps - bound.stamp < self.BOUND_REFRESH_STEPS:
             return bound.value, bound.k
-        return self._bound(self._model, self._Q, R, Sigma, k), k
+        return bound(self._model, self._Q, R, Sigma, k, steps), k
 
     def diagnostics(self, now_ns: Optional[int] = None) -> Dict[str, object]:
         """Everything /diagnostics reports, as plain values; ``level`` is OK/WARN/ERROR."""
@@ -509,9 +518,14 @@ class Pipeline:
         d['consistency'] = watch.status
         d.update(self._steps.counters)
         d.update(self._counters)
+        # received = used + rejected_total; control_received = control_used +
+        # control_rejected_total (rs_estimator.steps)
         d['rejected_total'] = self.rejected_total
         for reason, count in sorted(self.rejected.items()):
             d[f'rejected.{reason}'] = count
+        d['control_rejected_total'] = self.control_rejected_total
+        for reason, count in sorted(self.control_rejected.items()):
+            d[f'control_rejected.{reason}'] = count
         d['last_rejection'] = self.last_rejection
         d['last_reset_reason'] = self.last_reset_reason
         d['last_event'] = self.last_event
@@ -543,6 +557,8 @@ class Pipeline:
                             'under it')
         if self.rejected_total:
             messages.append(f'{self.rejected_total} messages rejected')
+        if self.control_rejected_total:
+            messages.append(f'{self.control_rejected_total} control messages rejected')
         if self._adaptation_error:
             level = 'WARN' if level == 'OK' else level
             messages.append(f'adaptation: {self._adaptation_error}')

@@ -23,6 +23,12 @@ starts a new run with that message.
 wrong length (``wrong_length``), NaN/inf (``non_finite``), |y| > ``MAX_ABS`` (``out_of_range``)
 or a zero header stamp (``zero_stamp``) is counted by reason and skipped.
 
+**Counters, per stream.** Measurements: ``received = used + rejected_total`` (``rejected``
+by reason, the NIS gate's ``gated`` included). Control inputs, counted apart with the same
+reason names: ``control_received = control_used + control_rejected_total``
+(``control_rejected`` by reason). ``control_stale`` counts *steps* that applied a zero input
+because the latest one had timed out; it is in neither identity.
+
 **The time seam.** :meth:`StepAssembler._close` is the one place a step is formed from the
 held values; a time model (the step's Δt from the stamps, missing steps between two
 stamps) belongs there, and the filter side only sees the :class:`Step` records it returns.
@@ -71,8 +77,9 @@ class StepAssembler:
     """Sensors, stamps and value checks for one estimator configuration.
 
     :meth:`on_measurement` returns the steps a message closes (none or one), :meth:`on_control`
-    holds the input; both count what they receive, use and reject in :attr:`counters` and
-    :attr:`rejected` (``received = used + rejected_total``). :meth:`reset_run` starts a new run.
+    holds the input; both count what they receive, use and reject in :attr:`counters` and, by
+    reason, :attr:`rejected` / :attr:`control_rejected` (the identities of the module
+    docstring). :meth:`reset_run` starts a new run.
     """
 
     def __init__(self, config: EstimatorConfig,
@@ -94,11 +101,13 @@ class StepAssembler:
         self._use_header = config.time.use_header_stamp
         self._jump_ns = config.time.jump_threshold_ns
         self._p = config.model.n_outputs
-        # Every measurement is received, then used or rejected with a reason: received = used
-        # + rejected (less control_*); control_received = control_used + rejected control_*.
+        # Every message is received, then used or rejected with a reason, per stream:
+        # received = used + rejected_total, control_received = control_used +
+        # control_rejected_total.
         self.counters = {'received': 0, 'used': 0, 'control_received': 0, 'control_used': 0,
                          'control_stale': 0}
         self.rejected: Dict[str, int] = {}
+        self.control_rejected: Dict[str, int] = {}
         self.last_rejection = ''
         self.reset_run()
 
@@ -127,9 +136,10 @@ class StepAssembler:
         return self._use_header and self._sensors[topic].stamped
 
     # -- rejection bookkeeping ---------------------------------------------------------------
-    def reject(self, reason: str, detail: str):
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        self.last_rejection = f'{reason}: {detail}'
+    def reject(self, reason: str, detail: str, control: bool = False):
+        counts = self.control_rejected if control else self.rejected
+        counts[reason] = counts.get(reason, 0) + 1
+        self.last_rejection = f'{"control " if control else ""}{reason}: {detail}'
 
     def reject_used(self, reason: str, detail: str):
         """A measurement counted used is refused after all (the NIS gate)."""
@@ -140,33 +150,42 @@ class StepAssembler:
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
 
+    @property
+    def control_rejected_total(self) -> int:
+        return sum(self.control_rejected.values())
+
     # -- input --------------------------------------------------------------------------------
-    def _check_values(self, where: str, values: np.ndarray, size: int) -> Optional[str]:
+    def _check_values(self, where: str, values: np.ndarray, size: int,
+                      control: bool = False) -> Optional[str]:
         if values.shape[0] != size:
-            self.reject('wrong_length', f'{where}: {values.shape[0]} values, expected {size}')
+            self.reject('wrong_length', f'{where}: {values.shape[0]} values, expected {size}',
+                        control)
             return 'wrong_length'
         if np.abs(values).max() <= MAX_ABS:     # one reduction; False for NaN and inf too
             return None
         if not np.all(np.isfinite(values)):
-            self.reject('non_finite', f'{where}: {values.tolist()}')
+            self.reject('non_finite', f'{where}: {values.tolist()}', control)
             return 'non_finite'
         if np.any(np.abs(values) > MAX_ABS):
-            self.reject('out_of_range', f'{where}: {values.tolist()} (|y| > {MAX_ABS:g})')
+            self.reject('out_of_range', f'{where}: {values.tolist()} (|y| > {MAX_ABS:g})',
+                        control)
             return 'out_of_range'
         return None
 
-    def _stamp(self, where: str, header_stamp, stamped: bool, stamp_ns: int) -> Optional[int]:
+    def _stamp(self, where: str, header_stamp, stamped: bool, stamp_ns: int,
+               control: bool = False) -> Optional[int]:
         if stamped and self._use_header:
             if header_stamp <= 0:
-                self.reject('zero_stamp', f'{where}: header stamp {header_stamp}')
+                self.reject('zero_stamp', f'{where}: header stamp {header_stamp}', control)
                 return None
             return int(header_stamp)
         if stamp_ns is None:
-            self.reject('no_stamp', f'{where}: no header and no receive time')
+            self.reject('no_stamp', f'{where}: no header and no receive time', control)
             return None
         if stamp_ns <= 0:
             # use_sim_time before the first /clock message: the clock reads zero.
-            self.reject('zero_stamp', f'{where}: receive time {stamp_ns} (no clock yet?)')
+            self.reject('zero_stamp', f'{where}: receive time {stamp_ns} (no clock yet?)',
+                        control)
             return None
         return int(stamp_ns)
 
@@ -225,22 +244,22 @@ class StepAssembler:
         """Take one known-input message: u for the steps after its stamp (via G)."""
         self.counters['control_received'] += 1
         if self._control_read is None or topic != self.config.control.topic:
-            self.reject('unknown_topic', f'{topic!r} is not the control topic')
+            self.reject('unknown_topic', f'{topic!r} is not the control topic', True)
             return
         try:
             header_stamp, u = self._control_read(msg)
-            stamp = self._stamp(topic, header_stamp, header_stamp is not None, stamp_ns)
+            stamp = self._stamp(topic, header_stamp, header_stamp is not None, stamp_ns, True)
         except _MALFORMED as exc:
-            self.reject('control_malformed', f'{topic}: {type(exc).__name__}: {exc}')
+            self.reject('malformed', f'{topic}: {type(exc).__name__}: {exc}', True)
             return
         if stamp is None:
             return
-        if self._check_values(topic, u, self._control_size) is not None:
+        if self._check_values(topic, u, self._control_size, True) is not None:
             return
         if self._control_last_stamp is not None and stamp < self._control_last_stamp:
             if self._control_last_stamp - stamp <= self._jump_ns:
-                self.reject('control_stale_stamp', f'{topic}: stamp {stamp} < previous '
-                            f'{self._control_last_stamp}')
+                self.reject('stale_stamp', f'{topic}: stamp {stamp} < previous '
+                            f'{self._control_last_stamp}', True)
                 return
         self._control_last_stamp = stamp
         self._control = (stamp, u)

@@ -17,6 +17,7 @@ filter's current state. The one-step bound 1/λ_max(L'Σ_k L) of the current Σ_
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Dict, Mapping, Optional
 
@@ -88,6 +89,10 @@ def parse_changes(changes: Mapping[str, object], *, mode: str, theta: float, Q: 
     return Changes(mode=mode, theta=theta, Q=Q, model=model, action=action)
 
 
+_BOUNDS: 'OrderedDict[tuple, float]' = OrderedDict()   # shared by all pipelines, LRU
+_BOUNDS_SIZE = 64
+
+
 class ThetaBound:
     """The largest admissible θ from a filter's current state: the run-time bound of Theorem 1.
 
@@ -101,36 +106,45 @@ class ThetaBound:
     quotes this bound, diagnostics report it as ``max_theta``, and θ is accepted iff θ < it.
 
     A bisection along the path costs 0.2-1.5 s here (slow modes converge slowly), so the last
-    value is kept with its inputs and reused while they are unchanged (in the steady state of
-    the Riccati, always).
+    value is kept with its inputs (by value, in a small process-wide LRU table) and reused
+    while they are unchanged (in the steady state of the Riccati, always).
     """
 
     def __init__(self):
-        self._key = None
-        self.value: Optional[float] = None
+        self.value: Optional[float] = None    # the latest value computed or reused
         self.k: Optional[int] = None          # the step whose state gave ``value``
+        self.stamp: Optional[int] = None      # the caller's counter at that time
 
     @staticmethod
     def _make_key(model, Q, R_prior, Sigma):
-        return (model, Q, np.asarray(R_prior).tobytes(),
-                None if Sigma is None else np.asarray(Sigma).tobytes())
+        # By value, not identity: a model rebuilt from the same parameters, or another
+        # pipeline on the same configuration, finds the bound already computed.
+        parts = [model.A, model.BBt, model.C, model.DDt, Q, R_prior] + \
+            ([] if Sigma is None else [Sigma])
+        return (model.n_states, model.n_outputs) + tuple(
+            np.ascontiguousarray(m, dtype=float).tobytes() for m in parts)
 
-    def _same(self, key) -> bool:
-        old = self._key
-        return old is not None and old[0] is key[0] and old[1] is key[1] and \
-            old[2:] == key[2:]
+    def _find(self, key) -> Optional[float]:
+        value = _BOUNDS.get(key)
+        if value is not None:
+            _BOUNDS.move_to_end(key)
+        return value
 
     def cached(self, model, Q, R_prior, Sigma=None) -> Optional[float]:
         """The bound if it was computed for exactly these inputs, else None."""
-        return self.value if self._same(self._make_key(model, Q, R_prior, Sigma)) else None
+        return self._find(self._make_key(model, Q, R_prior, Sigma))
 
     def __call__(self, model: LinearGaussianModel, Q: np.ndarray, R_prior: np.ndarray,
-                 Sigma: Optional[np.ndarray] = None, k: int = -1) -> float:
+                 Sigma: Optional[np.ndarray] = None, k: int = -1,
+                 stamp: Optional[int] = None) -> float:
         key = self._make_key(model, Q, R_prior, Sigma)
-        if self._same(key):
-            return self.value
-        bound = float(existence_bound(model, Q=Q, R0=R_prior))
-        if Sigma is not None:
-            bound = min(bound, float(max_theta_for(Sigma, np.linalg.cholesky(Q))))
-        self._key, self.value, self.k = key, bound, k
+        bound = self._find(key)
+        if bound is None:
+            bound = float(existence_bound(model, Q=Q, R0=R_prior))
+            if Sigma is not None:
+                bound = min(bound, float(max_theta_for(Sigma, np.linalg.cholesky(Q))))
+            _BOUNDS[key] = bound
+            while len(_BOUNDS) > _BOUNDS_SIZE:
+                _BOUNDS.popitem(last=False)
+        self.value, self.k, self.stamp = bound, k, stamp
         return bound

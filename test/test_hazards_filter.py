@@ -470,7 +470,7 @@ def test_one_theta_bound_quoted_reported_and_applied(mode, steps, gate_last):
 def test_theta_bound_is_computed_once_per_state(monkeypatch):
     """Diagnostics run once a second: the bound is cached while the state is unchanged (in
     the steady state always), and recomputed at most every BOUND_REFRESH_STEPS steps in a
-    transient."""
+    transient; a second pipeline on the same configuration finds it computed."""
     import rs_estimator.tuning as tuning
     calls = []
     real = tuning.existence_bound
@@ -480,6 +480,7 @@ def test_theta_bound_is_computed_once_per_state(monkeypatch):
         return real(*a, **kw)
 
     monkeypatch.setattr(tuning, 'existence_bound', counting)
+    monkeypatch.setattr(tuning, '_BOUNDS', type(tuning._BOUNDS)())
     p = Pipeline(config(filter__mode='rs', filter__theta=0.5))
     run(p, simulate(MODEL, 400, seed=2).y)
     assert p.filter.steady
@@ -489,3 +490,17 @@ def test_theta_bound_is_computed_once_per_state(monkeypatch):
     for _ in range(5):
         p.diagnostics()
     assert len(calls) == 1
+    q = Pipeline(config(filter__mode='rs', filter__theta=0.5))
+    q.BOUND_REFRESH_STEPS = 5
+    for _ in range(3):
+        q.diagnostics()                       # the prior's bound: computed once
+    assert len(calls) == 2
+    run(q, simulate(MODEL, 3, seed=4).y)
+    d = q.diagnostics()                       # a transient: the prior's value, marked so
+    assert len(calls) == 2 and d['max_theta_k'] == -1
+    run(q, simulate(MODEL, 3, seed=5).y, k0=3)
+    d = q.diagnostics()                       # 6 steps since: refreshed, for step 5
+    assert len(calls) == 3 and d['max_theta_k'] == 5
+    assert Pipeline(config(filter__mode='rs', filter__theta=0.5)).max_theta() == \
+        pytest.approx(existence_bound(MODEL, Q=np.eye(1), R0=np.eye(1)))
+    assert len(calls) == 3                    # another pipeline: from the table

@@ -310,10 +310,16 @@ def test_bad_control_input_is_counted_and_keeps_the_last_good_one():
     p.on_control('/u', v3(T0 + 2, 1e300))
     p.on_control('/u', NS(header=NS(stamp=NS(sec=100, nanosec=3))))   # no .vector
     p.on_control('/v', v3(T0 + 4, 1.0))                                 # wrong topic
-    assert p.rejected == {'non_finite': 1, 'out_of_range': 1, 'control_malformed': 1,
-                          'unknown_topic': 1}
+    assert p.control_rejected == {'non_finite': 1, 'out_of_range': 1, 'malformed': 1,
+                                  'unknown_topic': 1}
+    assert p.rejected == {}                  # the measurement stream's counts are its own
     feed(p, good_stream(3))
     np.testing.assert_array_equal(p.last_estimate.u, [2.0])
+    d = p.diagnostics()
+    assert d['control_received'] == 5 and d['control_used'] == 1
+    assert d['control_rejected_total'] == 4 and d['control_rejected.malformed'] == 1
+    assert_accounting(p)
+    assert d['used'] + d['rejected_total'] == d['received'] == 3
 
 
 # -- wrong type --------------------------------------------------------------------------------
@@ -465,29 +471,40 @@ def test_fuzz_fake_messages_with_sequences(messages):
     assert_accounting(p)
 
 
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.tuples(st.sampled_from(['/y', '/u', '/nope']), fake_message()),
-                min_size=1, max_size=30))
-def test_fuzz_measurements_and_control_interleaved(items):
-    """Measurements, control inputs and messages on an unknown topic, interleaved: every
-    call is taken or rejected (exactly one count), and the sums close over both streams."""
-    cfg = config(model__G=[1.0], control__topic='/u', control__timeout=0.5)
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(['measurement', 'control']),
+                          st.sampled_from(['/y', '/u', '/nope']), fake_message()),
+                min_size=1, max_size=40),
+       st.booleans())
+def test_fuzz_measurements_and_control_interleaved(items, gating):
+    """Measurements and control inputs, on their topics, each other's and an unknown one,
+    interleaved (and the NIS gate on or off): every call is taken or rejected with exactly
+    one count in its own stream, and both documented identities hold after every call:
+    received = used + rejected_total, control_received = control_used +
+    control_rejected_total."""
+    cfg = config(model__G=[1.0], control__topic='/u', control__timeout=0.5,
+                 gating__enabled=gating, gating__probability=0.9)
     p = Pipeline(cfg)
-    controls_used = 0
-    for topic, msg in items:
-        before = p.rejected_total
-        if topic == '/u':
+    n = {'measurement': 0, 'control': 0}
+    for call, topic, msg in items:
+        before = (p.rejected_total, p.control_rejected_total)
+        if call == 'control':
             p.on_control(topic, msg)
-            controls_used += p.rejected_total == before
+            assert p.rejected_total == before[0]
+            assert p.control_rejected_total - before[1] in (0, 1)
         else:
             out = p.on_measurement(topic, msg)
-            assert bool(out) == (p.rejected_total == before)
-        assert p.rejected_total - before in (0, 1)
-    d = p.diagnostics()
-    assert d['control_received'] == sum(t == '/u' for t, _ in items)
-    assert d['received'] == len(items) - d['control_received']
-    assert d['steps'] + controls_used + d['rejected_total'] == \
-        d['received'] + d['control_received']
+            assert p.control_rejected_total == before[1]
+            assert (p.rejected_total - before[0]) == (0 if out and not out[0].gated else 1)
+        n[call] += 1
+        d = p.diagnostics()
+        assert d['received'] == n['measurement'] and d['control_received'] == n['control']
+        assert d['used'] + d['rejected_total'] == d['received']
+        assert d['control_used'] + d['control_rejected_total'] == d['control_received']
+        assert d['rejected_total'] == sum(v for k, v in d.items()
+                                          if k.startswith('rejected.'))
+        assert d['control_rejected_total'] == sum(v for k, v in d.items()
+                                                  if k.startswith('control_rejected.'))
     if p.filter.k >= 0:
         assert np.all(np.isfinite(p.filter.x)) and np.all(np.isfinite(p.filter.P))
 
