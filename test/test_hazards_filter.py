@@ -358,24 +358,39 @@ def test_theta_near_the_bound_on_the_adapted_model_is_kept_and_the_feedback_refu
     assert p.diagnostics()['theta_clamped'] == 1
 
 
-def test_gating_and_adaptation_node_equals_library():
+@pytest.mark.parametrize('mode, theta, over', [
+    ('kf', 0.0, {}),
+    ('rs', 0.5, dict(adaptation__feedback=True, adaptation__statistics='covariance',
+                     adaptation__estimate='both', adaptation__forgetting=0.995)),
+])
+def test_gating_and_adaptation_node_equals_library(mode, theta, over):
     """A gated outlier is a step without measurement update for the estimator too (rule 1):
     the node's Â equals AdaptiveFilter's with None at that step, to 1e-12, with the same
-    number of (x̂_k-1, x̂_k) pairs."""
-    cfg = config(filter__mode='kf', gating__enabled=True, gating__probability=0.999,
-                 adaptation__enabled=True, adaptation__driver='kf', adaptation__warmup=10,
-                 model__A=[0.8])
+    number of (x̂_k-1, x̂_k) pairs (KF-driven; RS-driven with feedback of Â and Ĉ)."""
+    cfg = config(filter__mode=mode, filter__theta=theta, gating__enabled=True,
+                 gating__probability=0.999, adaptation__enabled=True, adaptation__driver=mode,
+                 adaptation__warmup=10, model__A=[0.8], **over)
+    ac = cfg.adaptation
     p = Pipeline(cfg)
     Y = simulate(MODEL, 200, seed=3).y[:, 0]
     Y[30] = 50.0                                    # NIS ~ 1e4 >> χ²_1(0.999) = 10.8
     ests = run(p, Y)
     assert [k for k, e in enumerate(ests) if e.gated] == [30]
-    af = AdaptiveFilter(KalmanFilter(cfg.model, x0=cfg.filter.x0, P0=cfg.filter.P0),
-                        AdaptiveEstimator(cfg.model, estimate='A', warmup=10))
+    filt = KalmanFilter(cfg.model, x0=cfg.filter.x0, P0=cfg.filter.P0) if mode == 'kf' else \
+        RiskSensitiveFilter(cfg.model, theta=theta, Q=cfg.filter.Q, x0=cfg.filter.x0,
+                            R0=cfg.filter.P0)
+    af = AdaptiveFilter(filt, AdaptiveEstimator(cfg.model, estimate=ac.estimate,
+                                                statistics=ac.statistics,
+                                                forgetting=ac.forgetting, warmup=10),
+                        feedback=ac.feedback)
     for k, y in enumerate(Y):
         af.step(None if k == 30 else np.array([y]))
         np.testing.assert_allclose(ests[k].A_hat, af.estimator.A_hat, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ests[k].C_hat, af.estimator.C_hat, rtol=1e-12, atol=1e-12)
     assert p.estimator.pairs == af.estimator.pairs == 197
+    if ac.feedback:                                  # the loop was closed, in both
+        assert p.model.A[0, 0] != 0.8
+        np.testing.assert_allclose(p.model.A, af.filter.model.A, rtol=1e-12)
 
 
 @pytest.mark.filterwarnings('ignore::RuntimeWarning')
