@@ -6,13 +6,15 @@ References are independent of the pipeline: scipy's chi-square quantiles, the co
 stepped by hand (an update skipped = ``step(None)``), and the state before an event.
 """
 
+import re
 from types import SimpleNamespace as NS
 
 import numpy as np
 import pytest
 from scipy import stats
 
-from rs_estimator.config import load_config
+from rs_estimator.config import ConfigError, load_config
+from rs_estimator.estimation import AdaptiveEstimator, AdaptiveFilter
 from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
                                   RiskSensitiveFilter, existence_bound)
 from rs_estimator.model import LinearGaussianModel
@@ -257,41 +259,138 @@ def adapted_run():
 
 
 def test_adapted_model_never_violates_theorem_1(adapted_run):
-    """Every step keeps the existence condition; the model that would break it is refused
-    and the refusal names the largest admissible θ."""
+    """Every step keeps the existence condition with the user's θ: an adapted model under
+    which θ would be inadmissible is refused, and a step that fails under a fed-back model
+    is redone under the user's model (rule 2 of rs_estimator.estimation)."""
     p, ests, theta, _ = adapted_run
     assert min(e.existence_margin for e in ests) > 0.0
+    assert all(e.theta == theta for e in ests)
     d = p.diagnostics()
-    assert d['feedback_rejected'] + d['theta_clamped'] > 0
-    assert 'largest admissible θ' in d['last_event']
+    assert d['feedback_rejected'] >= 1 and d['model_reverted'] >= 1
+    assert d['theta_clamped'] == 0
     assert np.all(np.isfinite(p.filter.x)) and np.all(np.isfinite(p.filter.P))
 
 
-def test_theta_clamped_when_the_model_changes_under_it():
+def test_a_model_changed_under_theta_reverts_to_the_users_model():
     """A model changed on the filter object (no admissibility check) makes the next step
-    violate Theorem 1: the pipeline clamps θ below that step's bound and says so."""
+    violate Theorem 1: the step is redone under the user's model, θ stays."""
     theta = 4.2            # admissible for A = 0.5 (bound 4.25), not for A = 3
     p = Pipeline(config(filter__mode='rs', filter__theta=theta, model__A=[0.5]))
     run(p, simulate(MODEL, 30, seed=4).y)
+    user_model = p.model
     worse = LinearGaussianModel(A=3.0, B=3.0, C=1.0, D=0.5)
+    before = p.filter.state
     p.filter.set_model(worse)
     probe = RiskSensitiveFilter(worse, theta=theta, Q=p.Q)
-    probe.state = p.filter.state
+    probe.state = before
     with pytest.raises(ExistenceError):              # the unprotected step fails
         probe.step(0.1)
     est = p.on_measurement('/y', msg(30, 0.1))[0]
+    ref = RiskSensitiveFilter(user_model, theta=theta, Q=p.Q)
+    ref.state = before
+    np.testing.assert_allclose(est.x, ref.step(0.1), **FAST)
     d = p.diagnostics()
-    assert d['theta_clamped'] >= 1 and d['level'] == 'WARN'
+    assert d['model_reverted'] == 1 and d['theta_clamped'] == 0
+    assert 'model_reverted' in d['last_event'] and p.filter.model is user_model
+    assert est.theta == theta and est.existence_margin > 0.0
+
+
+def test_last_resort_theta_fails_under_the_users_model_is_clamped_and_warned():
+    """The last resort of rule 2: θ fails Theorem 1 under the user's own model (here from a
+    state whose propagated covariance is large): θ is lowered to 0.9 of that step's bound,
+    WARN."""
+    theta = 4.2
+    p = Pipeline(config(filter__mode='rs', filter__theta=theta, model__A=[0.5]))
+    run(p, simulate(MODEL, 30, seed=4).y)
+    s = p.filter.state
+    # Σ with Σ^-1 - θQ = 1/100: the propagated covariance (Σ^-1 - θQ)^-1 is 100.
+    p.filter.state = FilterState(**{**s.__dict__, 'P': np.array([[1.0 / (theta + 0.01)]]),
+                                    'P_prop': np.array([[100.0]])})
+    probe = RiskSensitiveFilter(p.model, theta=theta, Q=p.Q)
+    probe.state = p.filter.state
+    with pytest.raises(ExistenceError) as info:
+        probe.step(0.1)
+    est = p.on_measurement('/y', msg(30, 0.1))[0]
+    d = p.diagnostics()
+    assert d['theta_clamped'] == 1 and d['model_reverted'] == 0 and d['level'] == 'WARN'
     assert 'clamped' in d['last_event'] and 'theta was clamped' in d['message']
-    assert est.theta < theta and est.existence_margin > 0.0
-    assert np.all(np.isfinite(est.x))
+    assert est.theta == pytest.approx(0.9 * info.value.max_theta, rel=1e-12)
+    assert est.existence_margin > 0.0 and np.all(np.isfinite(est.x))
 
 
-def test_theta_near_the_bound_on_the_adapted_model_is_clamped_and_warned(adapted_run):
-    p, _, theta, b_true = adapted_run
-    d = p.diagnostics()
-    assert d['level'] == 'WARN'
-    assert d['theta'] < theta and d['theta_clamped'] >= 1
+def test_theta_near_the_bound_on_the_adapted_model_is_kept_and_the_feedback_refused():
+    """Rule 2 in the node and in the library on the same data: the same Â and the same model
+    in the filter at every step, the same refusals, θ unchanged; at the step where θ fails
+    under the user's model itself, the library raises and the node clamps θ (last resort)."""
+    assumed = LinearGaussianModel(0.5, 1.0, 1.0, 0.5)
+    b_start = existence_bound(assumed, Q=np.eye(1), R0=np.eye(1))
+    b_true = existence_bound(LinearGaussianModel(0.99, 1.0, 1.0, 0.5), Q=np.eye(1),
+                             R0=np.eye(1))
+    theta = 0.5 * (b_start + b_true)
+    cfg = adapted_config(theta, consistency__window=1000)
+    p = Pipeline(cfg)
+    af = AdaptiveFilter(RiskSensitiveFilter(cfg.model, theta=theta, x0=cfg.filter.x0,
+                                            R0=cfg.filter.P0),
+                        AdaptiveEstimator(cfg.model, estimate='A', forgetting=0.99, warmup=5),
+                        feedback=True)
+    Y = simulate(LinearGaussianModel(0.99, 1.0, 1.0, 0.5), 40, seed=1).y[:, 0]
+    refused = reverted = 0
+    for k, y in enumerate(Y):
+        try:
+            af.step(np.array([y]))
+        except ExistenceError as exc:
+            last_resort = (k, exc.max_theta)
+            break
+        est = p.on_measurement('/y', msg(k, y))[0]
+        refused += 'feedback skipped' in af.last_reason
+        reverted += 'reverted to the initial model' in af.last_reason
+        np.testing.assert_allclose(est.A_hat, af.estimator.A_hat, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(p.model.A, af.filter.model.A, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(est.x, af.filter.x, **FAST)
+        assert est.theta == theta
+        d = p.diagnostics()
+        assert (d['feedback_rejected'], d['model_reverted']) == (refused, reverted)
+        assert (d['level'] == 'WARN') == ('feedback skipped' in af.last_reason)
+    assert refused >= 2 and reverted >= 1
+    k, bound = last_resort
+    est = p.on_measurement('/y', msg(k, Y[k]))[0]
+    assert est.theta == pytest.approx(0.9 * bound, rel=1e-9)
+    assert p.diagnostics()['theta_clamped'] == 1
+
+
+@pytest.mark.parametrize('mode, theta, over', [
+    ('kf', 0.0, {}),
+    ('rs', 0.5, dict(adaptation__feedback=True, adaptation__statistics='covariance',
+                     adaptation__estimate='both', adaptation__forgetting=0.995)),
+])
+def test_gating_and_adaptation_node_equals_library(mode, theta, over):
+    """A gated outlier is a step without measurement update for the estimator too (rule 1):
+    the node's Â equals AdaptiveFilter's with None at that step, to 1e-12, with the same
+    number of (x̂_k-1, x̂_k) pairs (KF-driven; RS-driven with feedback of Â and Ĉ)."""
+    cfg = config(filter__mode=mode, filter__theta=theta, gating__enabled=True,
+                 gating__probability=0.999, adaptation__enabled=True, adaptation__driver=mode,
+                 adaptation__warmup=10, model__A=[0.8], **over)
+    ac = cfg.adaptation
+    p = Pipeline(cfg)
+    Y = simulate(MODEL, 200, seed=3).y[:, 0]
+    Y[30] = 50.0                                    # NIS ~ 1e4 >> χ²_1(0.999) = 10.8
+    ests = run(p, Y)
+    assert [k for k, e in enumerate(ests) if e.gated] == [30]
+    filt = KalmanFilter(cfg.model, x0=cfg.filter.x0, P0=cfg.filter.P0) if mode == 'kf' else \
+        RiskSensitiveFilter(cfg.model, theta=theta, Q=cfg.filter.Q, x0=cfg.filter.x0,
+                            R0=cfg.filter.P0)
+    af = AdaptiveFilter(filt, AdaptiveEstimator(cfg.model, estimate=ac.estimate,
+                                                statistics=ac.statistics,
+                                                forgetting=ac.forgetting, warmup=10),
+                        feedback=ac.feedback)
+    for k, y in enumerate(Y):
+        af.step(None if k == 30 else np.array([y]))
+        np.testing.assert_allclose(ests[k].A_hat, af.estimator.A_hat, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ests[k].C_hat, af.estimator.C_hat, rtol=1e-12, atol=1e-12)
+    assert p.estimator.pairs == af.estimator.pairs == 197
+    if ac.feedback:                                  # the loop was closed, in both
+        assert p.model.A[0, 0] != 0.8
+        np.testing.assert_allclose(p.model.A, af.filter.model.A, rtol=1e-12)
 
 
 @pytest.mark.filterwarnings('ignore::RuntimeWarning')
@@ -320,3 +419,103 @@ def test_feedback_check_does_not_bisect_every_step(monkeypatch):
     run(p, simulate(MODEL, 30, seed=2).y)
     assert p.diagnostics()['feedback_rejected'] == 0
     assert len(calls) <= 1, f'{len(calls)} bisections in 30 steps'
+
+
+# -- one θ bound ----------------------------------------------------
+
+def _quoted_bound(p, theta):
+    with pytest.raises(ConfigError) as info:
+        p.set_theta(theta)
+    m = re.search(r'largest admissible θ is ([-+.e0-9]+)$', str(info.value))
+    assert m and 'along (2.15)' in str(info.value), str(info.value)
+    return float(m.group(1))
+
+
+def _survives(model, state, theta, steps=3000):
+    """Brute force, independent of the bound's search: the reference RS filter from
+    ``state`` at ``theta`` for ``steps`` steps (the Riccati does not depend on y)."""
+    rs = RiskSensitiveFilter(model, theta=0.0, Q=np.eye(1))
+    if state is not None:
+        rs.state = FilterState(**{**state.__dict__, 'P_prop': state.P})
+    try:
+        rs.set_risk(theta)
+        for _ in range(steps):
+            rs.step(0.0)
+    except ExistenceError:
+        return False
+    return True
+
+
+@pytest.mark.parametrize('mode, steps, gate_last', [('rs', 0, False), ('rs', 3, False),
+                                                    ('rs', 200, False), ('kf', 20, False),
+                                                    ('rs', 40, True)])
+def test_one_theta_bound_quoted_reported_and_applied(mode, steps, gate_last):
+    """θ = 10, 51, 21 are rejected quoting one bound b, the one diagnostics report as
+    max_theta; b (1 - 1e-3) is accepted and b (1 + 1e-3) rejected, from several states
+    (the prior, the Riccati transient, the steady state, KF mode, after a gated step). The
+    brute-force run of the reference filter from the same state agrees on both sides."""
+    A = LinearGaussianModel(A=0.99, B=1.0, C=1.0, D=0.5)   # the true bound is well below 10
+    p = Pipeline(config(filter__mode=mode, filter__theta=0.5 if mode == 'rs' else 0.0,
+                        model__A=[0.99], gating__enabled=gate_last,
+                        gating__probability=0.999))
+    Y = simulate(A, max(steps, 1), seed=6).y[:steps, 0]
+    if gate_last:
+        Y[-1] = 100.0
+    ests = run(p, Y)
+    assert not gate_last or ests[-1].gated
+    state = p.filter.state if steps else None
+    bounds = [_quoted_bound(p, theta) for theta in (10.0, 51.0, 21.0)]
+    b = bounds[0]
+    assert bounds == [b, b, b] and b < 10.0
+    d = p.diagnostics()
+    assert f'{d["max_theta"]:.6g}' == f'{b:.6g}' and d['max_theta_k'] == steps - 1
+    if mode == 'rs' and steps:
+        assert d['max_theta_step'] >= d['max_theta']    # the one-step bound, named so
+    assert _survives(p.model, state, b * (1 - 1e-3))
+    assert not _survives(p.model, state, b * (1 + 1e-3))
+    assert _quoted_bound(p, b * (1 + 1e-3)) == b
+    p.set_theta(b * (1 - 1e-3))
+    assert p.theta == b * (1 - 1e-3)
+    assert _quoted_bound(p, b * (1 + 1e-3)) == b
+    if mode == 'rs' and steps:
+        est = p.on_measurement('/y', msg(steps, 0.0))[0]
+        assert est.existence_margin > 0.0 and p.diagnostics()['theta_clamped'] == 0
+
+
+def test_theta_bound_is_computed_once_per_state(monkeypatch):
+    """Diagnostics run once a second: the bound is cached while the state is unchanged (in
+    the steady state always), and recomputed at most every BOUND_REFRESH_STEPS steps in a
+    transient; a second pipeline on the same configuration finds it computed."""
+    import rs_estimator.tuning as tuning
+    calls = []
+    real = tuning.existence_bound
+
+    def counting(*a, **kw):
+        calls.append(1)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(tuning, 'existence_bound', counting)
+    monkeypatch.setattr(tuning, '_BOUNDS', type(tuning._BOUNDS)())
+    p = Pipeline(config(filter__mode='rs', filter__theta=0.5))
+    run(p, simulate(MODEL, 400, seed=2).y)
+    assert p.filter.steady
+    for _ in range(5):
+        p.diagnostics()
+    run(p, simulate(MODEL, 50, seed=3).y, k0=400)
+    for _ in range(5):
+        p.diagnostics()
+    assert len(calls) == 1
+    q = Pipeline(config(filter__mode='rs', filter__theta=0.5))
+    q.BOUND_REFRESH_STEPS = 5
+    for _ in range(3):
+        q.diagnostics()                       # the prior's bound: computed once
+    assert len(calls) == 2
+    run(q, simulate(MODEL, 3, seed=4).y)
+    d = q.diagnostics()                       # a transient: the prior's value, marked so
+    assert len(calls) == 2 and d['max_theta_k'] == -1
+    run(q, simulate(MODEL, 3, seed=5).y, k0=3)
+    d = q.diagnostics()                       # 6 steps since: refreshed, for step 5
+    assert len(calls) == 3 and d['max_theta_k'] == 5
+    assert Pipeline(config(filter__mode='rs', filter__theta=0.5)).max_theta() == \
+        pytest.approx(existence_bound(MODEL, Q=np.eye(1), R0=np.eye(1)))
+    assert len(calls) == 3                    # another pipeline: from the table
