@@ -9,8 +9,10 @@ Estimates are checked against the core filters run in this process on the same d
 
 import os
 import re
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -419,3 +421,63 @@ def states_in_bag(path):
     except BagError:
         pass
     return out
+
+
+# -- stops at any moment ------------------------------------------------------------------------
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+STOPS_PER_RATE = int(os.environ.get('RS_SHUTDOWN_STOPS', '6'))   # 20 for the full stress test
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.parametrize('rate_factor', [1.0, 30.0], ids=['100Hz', '3kHz'])
+def test_stop_signals_while_data_flows_end_both_nodes_cleanly(tmp_path, ros_domain,
+                                                              rclpy_context, rate_factor):
+    """SIGINT, SIGTERM and SIGHUP, in turn, reach the estimator and the simulator while
+    measurements flow (100 Hz, then 3 kHz) and the estimator publishes states and /diagnostics
+    every 10 ms: every stop ends both with rc 0 and no traceback. Without the ordered teardown
+    of nodes/common.py, rclpy's signal handler shut the context under a running callback:
+    'Failed to publish: publisher's context is invalid', rc 1 (SIGHUP: rc -1, no handler)."""
+    est_params = dict(ESTIMATOR, **{'diagnostics.period': 0.01})
+    sim_params = dict(SIMULATOR, **{'simulator.steps': 0, 'simulator.rate': 100.0,
+                                    'simulator.rate_factor': rate_factor,
+                                    'simulator.wait_for_subscribers': 1})
+    probe = Probe()
+    rng = np.random.default_rng(14)
+    outcomes = []
+    try:
+        for i in range(STOPS_PER_RATE):
+            # Each run's stamps start at a time of their own: the probe's queue may still hold
+            # the previous run's samples.
+            t_start = (i + 1) * 10 ** 6 * SEC
+            path = write_config(tmp_path, rs_estimator=est_params, gauss_markov_simulator=dict(
+                sim_params, **{'simulator.start_time': float(t_start // SEC)}))
+            probe.meas.clear()
+            probe.states.clear()
+            est = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+            sim = NodeProcess('simulator_node', ros_domain, ['--params-file', path])
+            procs = [est, sim]
+            try:
+                def flowing():
+                    return sum(stamp_of(m) >= t_start for m in probe.meas[-20:]) >= 20 and \
+                        sum(stamp_of(m) >= t_start for m in probe.states[-20:]) >= 20
+                probe.spin_until(flowing, 60.0, f'stop {i}: measurements and estimates flowing')
+                # A moment anywhere inside a publishing period.
+                time.sleep(float(rng.uniform(0.0, 0.05)))
+                sig = STOP_SIGNALS[i % len(STOP_SIGNALS)]
+                order = procs if rng.random() < 0.5 else procs[::-1]
+                for p in order:
+                    p.proc.send_signal(sig)
+                for p in order:
+                    code = p.wait(20.0)
+                    text = p.output()
+                    outcomes.append((p.name, sig.name, code))
+                    assert code == 0, f'stop {i}: {p.name} on {sig.name}: rc {code}\n{text}'
+                    assert 'Traceback' not in text and 'Failed to publish' not in text, text
+            finally:
+                for p in procs:
+                    p.stop()
+    finally:
+        probe.node.destroy_node()
+    assert len(outcomes) == 2 * STOPS_PER_RATE

@@ -1,5 +1,5 @@
 """Shared rclpy plumbing of the nodes: parameters from the config table, QoS, message classes,
-and a main loop that shuts down cleanly on SIGINT and SIGTERM."""
+and a main loop that shuts down cleanly on SIGINT, SIGTERM and SIGHUP."""
 
 from __future__ import annotations
 
@@ -12,14 +12,19 @@ from typing import Callable, Dict, Iterable, List, Optional, Sequence
 import rclpy
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.parameter import Parameter
 from rclpy.qos import (HistoryPolicy, QoSProfile, ReliabilityPolicy, DurabilityPolicy,
                        qos_profile_sensor_data)
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from msg_adapters import normalize_type
 from rs_estimator.config import ConfigError, ParamSpec, QosConfig
+
+RCLError = _rclpy.RCLError
 
 _TYPES = {
     'double': (ParameterType.PARAMETER_DOUBLE, Parameter.Type.DOUBLE),
@@ -122,12 +127,46 @@ def make_executor(kind: str):
     raise ValueError(f'executor must be events or single, got {kind!r}')
 
 
-def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, description: str
-        ) -> int:
-    """rclpy.init, build the node, spin until SIGINT/SIGTERM or the node asks to stop.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+SPIN_SLICE_S = 0.2      # the longest a stop request waits for the spin loop to notice it
 
-    Exit codes: 0 clean shutdown, 2 invalid configuration (the message names the parameter).
+
+class StopRequest:
+    """A signal handler that only records the first stop signal; the spin loop reads it.
+
+    rclpy's own handler (SignalHandlerOptions.ALL) shuts the context down from its signal
+    thread while a callback may be publishing: 'Failed to publish: publisher's context is
+    invalid', rc 1 (issue 14). Here nothing is torn down until the loop has returned, so no
+    callback runs during the teardown.
     """
+
+    def __init__(self):
+        self.signum: Optional[int] = None
+
+    def __call__(self, signum, frame):
+        if self.signum is None:
+            self.signum = signum
+
+    def install(self):
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, self)
+        return self
+
+
+def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, description: str,
+        stop: Optional[StopRequest] = None, check_config: Optional[Callable] = None) -> int:
+    """rclpy.init, build the node, spin until SIGINT/SIGTERM/SIGHUP or the node finishes.
+
+    The stop is ordered (:func:`close_node`): the spin loop returns, timers and subscriptions
+    stop, publishers and services are destroyed, the node, and only then the context. A
+    publish that still finds the context gone (shut by someone else) is dropped and counted
+    in the last log line, not turned into a crash. ``check_config(args, prog)`` may raise
+    :class:`ConfigError` before the node exists (the params files, strict).
+
+    Exit codes: 0 clean shutdown (any stop signal), 2 invalid configuration or arguments
+    (the message names the parameter).
+    """
+    stop = (stop or StopRequest()).install()
     args = list(sys.argv if argv is None else argv)
     try:
         ros_args_free = rclpy.utilities.remove_ros_args(args)
@@ -138,48 +177,94 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
     parser = argparse.ArgumentParser(prog=prog, description=description)
     parser.add_argument('--executor', choices=('events', 'single'), default='events',
                         help='rclpy executor (events: rclpy.experimental.EventsExecutor)')
+    parser.add_argument('--defaults', action='store_true',
+                        help='run on the built-in defaults where no params file gives a value '
+                             '(without it, a params file with a section for this node is '
+                             'required)')
     opts = parser.parse_args(ros_args_free[1:])
-    rclpy.init(args=args)
-    node = None
+    if check_config is not None:
+        try:
+            check_config(args, prog, opts.defaults)
+        except ConfigError as exc:
+            print(f'{prog}: invalid configuration: {exc}', file=sys.stderr, flush=True)
+            return 2
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = executor = None
     code = 0
+    raced = 0
     try:
         try:
             node = make_node()
         except ConfigError as exc:
             print(f'{prog}: invalid configuration: {exc}', file=sys.stderr, flush=True)
             return 2
-        executor = make_executor(opts.executor)
-        executor.add_node(node)
-        try:
-            # Spin in slices until shutdown: this build's EventsExecutor.spin() never runs
-            # timers and holds the GIL, while spin_until_future_complete with a timeout runs
-            # both and, unlike a spin_once loop, dispatches in C++ between its returns (~12 µs
-            # less per message, README.md Performance). A node that finishes (the simulator after
-            # simulator.steps) shuts the context down, which ends the loop like SIGTERM does;
-            # SIGINT arrives as KeyboardInterrupt.
-            never = Future()
-            while rclpy.ok(context=node.context):
-                executor.spin_until_future_complete(never, timeout_sec=0.5)
-        except (KeyboardInterrupt, ExternalShutdownException):
-            pass
+        if stop.signum is None:
+            executor = make_executor(opts.executor)
+            executor.add_node(node)
+        # Spin in slices until a stop: this build's EventsExecutor.spin() never runs timers
+        # and holds the GIL, while spin_until_future_complete with a timeout runs both and,
+        # unlike a spin_once loop, dispatches in C++ between its returns (~12 µs less per
+        # message, README.md Performance). A node that finishes (the simulator after
+        # simulator.steps) sets ``finished``, which ends the loop like a signal does.
+        never = Future()
+        while stop.signum is None and not getattr(node, 'finished', False) \
+                and rclpy.ok(context=node.context):
+            try:
+                executor.spin_until_future_complete(never, timeout_sec=SPIN_SLICE_S)
+            except (RCLError, InvalidHandle, ExternalShutdownException):
+                if rclpy.ok(context=node.context):
+                    raise
+                raced += 1      # the context went down under a callback: the run is over
         code = int(getattr(node, 'exit_code', 0))
+    except KeyboardInterrupt:   # SIGINT before our handler was installed (cannot happen now)
+        pass
     finally:
-        # A second SIGINT/SIGTERM (a supervisor stopping a node that is already finishing)
-        # must not interrupt the teardown or kill the interpreter on its way out: it would
-        # turn a clean exit into a traceback or a death by signal (-2).
+        # A second signal (a supervisor stopping a node that is already finishing) must not
+        # interrupt the teardown or kill the interpreter on its way out.
         _ignore_stop_signals()
         if node is not None:
-            try:
-                node.destroy_node()
-            except Exception:  # shutdown already tore the context down
-                pass
+            raced += close_node(node, executor)
+            if raced:
+                print(f'{prog}: {raced} publish(es) raced the shutdown and were dropped',
+                      file=sys.stderr, flush=True)
         rclpy.try_shutdown()
-        _ignore_stop_signals()      # try_shutdown restores the handlers rclpy replaced
+    if stop.signum is not None:
+        print(f'{prog}: stopped by {signal.Signals(stop.signum).name}', file=sys.stderr,
+              flush=True)
     return code
 
 
+def close_node(node, executor=None) -> int:
+    """Stop ``node`` in order: timers and subscriptions first (no callback can start),
+    then publishers and services, then the node. Returns how many entities could not be
+    destroyed because the context was already gone (counted, not raised)."""
+    failed = 0
+    if executor is not None:
+        try:
+            executor.remove_node(node)
+        except Exception:  # the executor's context may already be shut down
+            failed += 1
+    for timer in list(node.timers):
+        timer.cancel()
+    for group, destroy in ((node.timers, node.destroy_timer),
+                           (node.subscriptions, node.destroy_subscription),
+                           (node.publishers, node.destroy_publisher),
+                           (node.services, node.destroy_service),
+                           (node.clients, node.destroy_client)):
+        for entity in list(group):
+            try:
+                destroy(entity)
+            except Exception:
+                failed += 1
+    try:
+        node.destroy_node()
+    except Exception:
+        failed += 1
+    return failed
+
+
 def _ignore_stop_signals():
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
 
 

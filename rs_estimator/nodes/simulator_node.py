@@ -59,6 +59,7 @@ class SimulatorNode(Node):
         self._t0_ns: Optional[int] = None
         self._wall0 = None
         self.exit_code = 0
+        self.finished = False
         self._done_at = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
         period = min(0.01, 1.0 / self._wall_rate)
@@ -97,7 +98,7 @@ class SimulatorNode(Node):
             # Linger briefly after the last sample so reliable subscribers get everything.
             if time.monotonic() - self._done_at > 1.0:
                 self._timer.cancel()
-                self.context.try_shutdown()
+                self.finished = True        # ends the spin loop of nodes.common.run
             return
         if self._t0_ns is None and not self._start():
             return
