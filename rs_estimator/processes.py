@@ -25,7 +25,8 @@ class ChildProcess:
         return self.proc.pid
 
     def output(self) -> str:
-        self._log.flush()
+        if not self._log.closed:        # still running, or stopped (then read the file)
+            self._log.flush()
         with open(self.log_path, encoding='utf-8', errors='replace') as f:
             return f.read()
 

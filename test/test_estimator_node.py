@@ -604,3 +604,135 @@ def test_outputs_as_messages_when_the_byte_writer_is_unavailable(ros_domain, mon
         np.testing.assert_allclose(a.position, b.position, rtol=1e-12)
     finally:
         rclpy.try_shutdown()
+
+
+class _LifecycleClient:
+    """A plain lifecycle_msgs client of ``/<name>`` (this process; the node is another)."""
+
+    def __init__(self, node, name, proc):
+        from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
+        self.node, self.proc = node, proc
+        self.change = node.create_client(ChangeState, f'/{name}/change_state')
+        self.get = node.create_client(GetState, f'/{name}/get_state')
+        self.available = node.create_client(GetAvailableTransitions,
+                                            f'/{name}/get_available_transitions')
+        for c in (self.change, self.get, self.available):
+            assert c.wait_for_service(timeout_sec=30.0), proc.output()
+
+    def _call(self, client, request, what):
+        fut = client.call_async(request)
+        spin_until(self.node, lambda: fut.done() or self.proc.proc.poll() is not None, 15.0,
+                   what=what)
+        assert self.proc.proc.poll() is None, f'the node exited on {what}:\n{self.proc.output()}'
+        return fut.result()
+
+    def transition(self, tid=0, label=''):
+        from lifecycle_msgs.msg import Transition
+        from lifecycle_msgs.srv import ChangeState
+        return self._call(self.change, ChangeState.Request(
+            transition=Transition(id=tid, label=label)), f'transition {tid} {label!r}').success
+
+    def state(self):
+        from lifecycle_msgs.srv import GetState
+        return self._call(self.get, GetState.Request(), 'get_state').current_state.label
+
+    def available_ids(self):
+        from lifecycle_msgs.srv import GetAvailableTransitions
+        r = self._call(self.available, GetAvailableTransitions.Request(), 'available')
+        return {t.transition.id for t in r.available_transitions}
+
+
+def test_lifecycle_every_transition_and_every_invalid_request(ros_domain, tmp_path):
+    """Three managed estimators driven by a lifecycle_msgs client in this process: every
+    transition of the graph, shutdown from each primary state, a configure that fails (an
+    inadmissible θ set while unconfigured) and recovers, and from each state (finalized
+    included) every transition id the node does not offer, by id and by label: each is
+    answered success=False, the state is unchanged, the node stays up and logs the refusal.
+    Without nodes.common.guard_transitions the first invalid request ended the process
+    (rc 1, 'Transition is not registered', ros2/rclpy#1209)."""
+    import rclpy
+    from lifecycle_msgs.msg import Transition as T
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    values = dict(ESTIMATOR, **{'filter.mode': 'rs', 'filter.theta': THETA})
+    doc = {'/**': {'ros__parameters': values}}
+    path = tmp_path / 'lifecycle.yaml'
+    path.write_text(_dump(doc))
+    names = ('lc_path', 'lc_unconfigured', 'lc_inactive')
+    procs = [NodeProcess('estimator_node', ros_domain,
+                         ['-r', f'__node:={n}', '--params-file', str(path)], args=['--lifecycle'])
+             for n in names]
+    all_ids = {T.TRANSITION_CONFIGURE, T.TRANSITION_CLEANUP, T.TRANSITION_ACTIVATE,
+               T.TRANSITION_DEACTIVATE, T.TRANSITION_UNCONFIGURED_SHUTDOWN,
+               T.TRANSITION_INACTIVE_SHUTDOWN, T.TRANSITION_ACTIVE_SHUTDOWN}
+    offered = {  # the lifecycle graph of the ROS 2 design (managed nodes)
+        'unconfigured': {T.TRANSITION_CONFIGURE, T.TRANSITION_UNCONFIGURED_SHUTDOWN},
+        'inactive': {T.TRANSITION_CLEANUP, T.TRANSITION_ACTIVATE,
+                     T.TRANSITION_INACTIVE_SHUTDOWN},
+        'active': {T.TRANSITION_DEACTIVATE, T.TRANSITION_ACTIVE_SHUTDOWN},
+        'finalized': set(),
+    }
+    labels = {T.TRANSITION_CONFIGURE: 'configure', T.TRANSITION_CLEANUP: 'cleanup',
+              T.TRANSITION_ACTIVATE: 'activate', T.TRANSITION_DEACTIVATE: 'deactivate'}
+    rclpy.init()
+    node = rclpy.create_node('lifecycle_client')
+    refused = 0
+
+    def refuses_the_rest(lc):
+        nonlocal refused
+        state = lc.state()
+        assert lc.available_ids() == offered[state]
+        for tid in sorted(all_ids - offered[state]) + [99]:
+            assert lc.transition(tid) is False, (state, tid)
+            assert lc.state() == state
+            refused += 1
+        for tid, label in labels.items():
+            if tid not in offered[state]:
+                assert lc.transition(label=label) is False, (state, label)
+                assert lc.state() == state
+                refused += 1
+        assert lc.transition(label='bogus') is False and lc.state() == state
+        refused += 1
+
+    try:
+        lc = _LifecycleClient(node, 'lc_path', procs[0])
+        assert lc.state() == 'unconfigured'
+        refuses_the_rest(lc)
+        # A configure that fails: θ far above Theorem 1's bound, accepted while unconfigured
+        # (validated at configure), refused by configure, which leaves the node unconfigured.
+        params = AsyncParameterClient(node, 'lc_path')
+        assert params.wait_for_services(timeout_sec=30.0)
+        fut = params.set_parameters([Parameter('filter.theta', value=1e6)])
+        spin_until(node, fut.done, 15.0, what='set filter.theta')
+        assert fut.result().results[0].successful
+        assert lc.transition(T.TRANSITION_CONFIGURE) is False
+        assert lc.state() == 'unconfigured'
+        fut = params.set_parameters([Parameter('filter.theta', value=THETA)])
+        spin_until(node, fut.done, 15.0, what='restore filter.theta')
+        assert lc.transition(T.TRANSITION_CONFIGURE) and lc.state() == 'inactive'
+        refuses_the_rest(lc)
+        assert lc.transition(T.TRANSITION_ACTIVATE) and lc.state() == 'active'
+        refuses_the_rest(lc)
+        assert lc.transition(T.TRANSITION_DEACTIVATE) and lc.state() == 'inactive'
+        assert lc.transition(T.TRANSITION_CLEANUP) and lc.state() == 'unconfigured'
+        assert lc.transition(label='configure') and lc.state() == 'inactive'
+        assert lc.transition(label='activate') and lc.state() == 'active'
+        assert lc.transition(T.TRANSITION_ACTIVE_SHUTDOWN) and lc.state() == 'finalized'
+        refuses_the_rest(lc)
+
+        lc = _LifecycleClient(node, 'lc_unconfigured', procs[1])
+        assert lc.transition(T.TRANSITION_UNCONFIGURED_SHUTDOWN) and lc.state() == 'finalized'
+        refuses_the_rest(lc)
+        lc = _LifecycleClient(node, 'lc_inactive', procs[2])
+        assert lc.transition(T.TRANSITION_CONFIGURE) and lc.state() == 'inactive'
+        assert lc.transition(T.TRANSITION_INACTIVE_SHUTDOWN) and lc.state() == 'finalized'
+        refuses_the_rest(lc)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        codes = [p.stop() for p in procs]
+    assert codes == [0, 0, 0], [p.output() for p in procs]
+    logs = ''.join(p.output() for p in procs)
+    assert logs.count('refused: not available in state') == refused
+    assert 'configure failed: parameter filter.theta=1000000.0 violates' in procs[0].output()

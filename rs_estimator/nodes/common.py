@@ -263,6 +263,46 @@ def close_node(node, executor=None) -> int:
     return failed
 
 
+def guard_transitions(node) -> None:
+    """Answer an invalid lifecycle request as failed instead of crashing the node.
+
+    rclpy 7.1.6's ChangeState service lets rcl's "Transition is not registered" escape from
+    its callback (ros2/rclpy#1209), which ends the process (``configure`` twice, ``activate``
+    while active). The request is checked against the transitions available in the current
+    state first; a refusal is logged and counted in ``node.refused_transitions``.
+    """
+    service = node._service_change_state          # rclpy.lifecycle.LifecycleNode's server
+    machine = node._state_machine
+    handle = service.callback
+    node.refused_transitions = 0
+
+    def refuse(response, text):
+        node.refused_transitions += 1
+        node.get_logger().error(text)
+        response.success = False
+        return response
+
+    def change_state(request, response):
+        wanted = request.transition
+        state = machine.current_state[1]
+        available = [(tid, label) for tid, label, *_ in machine.available_transitions]
+        # As rclpy does: a non-empty label is used, else the id.
+        ok = any(label == wanted.label for _, label in available) if wanted.label \
+            else any(tid == wanted.id for tid, _ in available)
+        what = f'label {wanted.label!r}' if wanted.label else f'id {wanted.id}'
+        if not ok:
+            return refuse(response, f'lifecycle transition {what} refused: not available in '
+                          f'state {state} (available: '
+                          f'{", ".join(f"{lb} ({tid})" for tid, lb in available) or "none"})')
+        try:
+            return handle(request, response)
+        except Exception as exc:  # RCLError from rcl; the state machine is unchanged
+            return refuse(response, f'lifecycle transition {what} failed in state {state}: '
+                          f'{" ".join(str(exc).split())}')
+
+    service.callback = change_state
+
+
 def _ignore_stop_signals():
     for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)

@@ -28,7 +28,8 @@ from std_srvs.srv import Trigger
 
 from msg_adapters import fill_diagnostics, ModelLayout, VectorCovLayout
 from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config)
-from rs_estimator.nodes.common import declare, message_class, parameter_value, qos_profile, run
+from rs_estimator.nodes.common import (declare, guard_transitions, message_class,
+                                       parameter_value, qos_profile, run)
 from rs_estimator.pipeline import Pipeline
 from rs_estimator.wire import CdrError, RawReader, RawVectorWriter, Unsupported
 
@@ -247,6 +248,8 @@ class _EstimatorMixin:
         level, message = d.pop('level'), d.pop('message')
         d['active'] = self._active
         d['dropped_inactive'] = self._dropped_inactive
+        if hasattr(self, 'refused_transitions'):
+            d['refused_transitions'] = self.refused_transitions
         msg = fill_diagnostics(DiagnosticArray(), DiagnosticStatus, KeyValue, now,
                                f'{self.get_name()}: estimator', self.get_fully_qualified_name(),
                                level, message, {k: v for k, v in d.items() if v is not None})
@@ -299,12 +302,16 @@ class LifecycleEstimatorNode(_EstimatorMixin, LifecycleNode):
     """The estimator as a managed node (``estimator_node --lifecycle``): parameters are
     declared at start; configure builds the pipeline (a bad config fails the transition with
     the reason), activate starts filtering, deactivate drops input (state kept), cleanup
-    destroys the pipeline. /diagnostics runs from configure on and reports ``active``."""
+    destroys the pipeline. /diagnostics runs from configure on and reports ``active``.
+    A transition not available in the current state is answered as failed, logged and
+    counted (``refused_transitions``); an exception in a callback goes through on_error,
+    which tears down to unconfigured."""
 
     _active = False
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
+        guard_transitions(self)
         self._declare_all()
 
     def on_configure(self, state):
@@ -332,6 +339,17 @@ class LifecycleEstimatorNode(_EstimatorMixin, LifecycleNode):
         self._active = False
         if self.pipeline is not None:
             self._teardown()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state):
+        self.get_logger().error(f'error while leaving {state.label}: back to unconfigured')
+        self._active = False
+        if self.pipeline is not None:
+            try:
+                self._teardown()
+            except Exception as exc:  # a _build that failed half-way left some entities out
+                self.get_logger().error(f'teardown after the error: {exc}')
+                self.pipeline = None
         return TransitionCallbackReturn.SUCCESS
 
 
