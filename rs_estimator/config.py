@@ -3,8 +3,11 @@
 The boundary speaks descriptive snake_case (``filter.theta``, ``model.A``); inside, the
 paper's symbols (θ, A, B, C, D, Q, R0). Sources:
 
-- a ``ros__parameters`` YAML file (sections ``rs_estimator:``, ``/rs_estimator:`` or ``/**:``,
-  merged in that order of precedence), nested or with dotted keys;
+- a ``ros__parameters`` YAML file: every section that applies to the node as rcl matches
+  them (``rs_estimator:``, ``/ns/rs_estimator:``, ``/**:``, ``/**/rs_estimator:``; wildcard
+  sections first, the node's own over them), nested or with dotted keys. An empty file, or
+  one with no section for the node, is an error listing the sections it has;
+- several params files, as the node gets them (:func:`read_params_files`);
 - a flat mapping of ROS parameter values (what the node reads after declaring them), so the
   node and the offline replay share one validation.
 
@@ -18,16 +21,22 @@ identity), ``filter.x0`` N (empty: zeros).
 specs; its length must equal P, the rows of C and D. (Do not name a sensor ``y``, ``n``,
 ``on`` or ``off``: rcl's YAML parser reads those as booleans.)
 
+A name that is not a parameter of the node is an error with the closest valid name ("did you
+mean filter.theta?"). The node (before rclpy declares anything), ``rs-demo``,
+``rs-bag replay`` and ``rs-tune`` share these loaders.
+
 Invalid configuration raises :class:`ConfigError`, naming the parameter and its value. YAML is
 read with ``yaml.safe_load``; no configuration text is ever evaluated.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
 import os
+import re
 from dataclasses import dataclass, field
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Tuple
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import yaml
@@ -377,49 +386,153 @@ def _flatten(mapping: Mapping, prefix: str = '') -> Dict[str, Any]:
     return out
 
 
-def _section(doc: Mapping, node_name: str, source: str) -> Dict[str, Any]:
-    """The node's ``ros__parameters``, with ``/**`` defaults under the node's own."""
+def _fully_qualified(node_name: str) -> str:
+    return node_name if node_name.startswith('/') else '/' + node_name
+
+
+def section_matches(key: str, node_name: str) -> bool:
+    """Whether the params-file section ``key`` applies to the node ``node_name`` ('name' or
+    '/ns/name'), as rcl matches them: a key without a leading '/' is absolute ('/key'),
+    ``*`` stands for one name token and ``**`` for any number of them."""
+    fq = _fully_qualified(node_name)
+    pattern = _fully_qualified(str(key))
+    regex = ''
+    i = 0
+    while i < len(pattern):
+        if pattern.startswith('/**', i):
+            regex += '(/[^/]+)*'
+            i += 3
+        elif pattern[i] == '*':
+            regex += '[^/]*'
+            i += 1
+        else:
+            regex += re.escape(pattern[i])
+            i += 1
+    return re.fullmatch(regex, fq) is not None
+
+
+def _section(doc: Mapping, node_name: str, source: str, required: bool = True
+             ) -> Optional[Dict[str, Any]]:
+    """The node's ``ros__parameters``: every section that applies to it (rcl's matching,
+    :func:`section_matches`), wildcard sections first, then the node's own.
+
+    No section for the node is an error listing the sections there are, unless ``required``
+    is false (one of several params files), when it returns None.
+    """
     if not isinstance(doc, Mapping):
         raise ConfigError(f'{source}: expected a mapping of node names, got '
                           f'{type(doc).__name__}')
+    if not doc:
+        raise ConfigError(f'{source} is empty: expected a section for node {node_name!r} '
+                          f'(or /**) with ros__parameters')
     if not any(isinstance(v, Mapping) and 'ros__parameters' in v for v in doc.values()):
         return _flatten(doc)       # already a flat (or nested) parameter mapping
+    keys = [k for k in doc if section_matches(k, node_name)]
+    keys.sort(key=lambda k: '*' not in str(k))          # stable: wildcards, then the node's
     merged: Dict[str, Any] = {}
-    found = False
-    for key in ('/**', node_name, '/' + node_name):
-        section = doc.get(key)
-        if section is None:
-            continue
+    for key in keys:
+        section = doc[key]
         if not isinstance(section, Mapping) or not isinstance(
                 section.get('ros__parameters'), Mapping):
             raise ConfigError(f'{source}: section {key!r} has no ros__parameters mapping')
         merged.update(_flatten(section['ros__parameters']))
-        found = True
-    if not found:
-        raise ConfigError(f'{source}: no section for node {node_name!r} (or /**); sections: '
-                          f'{", ".join(map(str, doc))}')
+    if not keys:
+        if not required:
+            return None
+        raise ConfigError(f'{source}: no section for node {_fully_qualified(node_name)!r} '
+                          f'(or /**); sections: {", ".join(map(str, doc))}')
     return merged
 
 
+class _TagsAsData(yaml.SafeLoader):
+    """safe_load, with an unknown tag read as the plain value it tags, as rcl's parser does
+    (``!!python/object/apply:os.system [...]`` is a list of strings, never constructed)."""
+
+
+def _untagged(loader, suffix, node):
+    if isinstance(node, yaml.ScalarNode):
+        return loader.construct_scalar(node)
+    if isinstance(node, yaml.SequenceNode):
+        return loader.construct_sequence(node, deep=True)
+    return loader.construct_mapping(node, deep=True)
+
+
+_TagsAsData.add_multi_constructor('', _untagged)
+
+
+def _load_yaml(source: str, loader=yaml.SafeLoader):
+    try:
+        with open(source, encoding='utf-8') as f:
+            return yaml.load(f, Loader=loader)   # noqa: S506 (a SafeLoader)
+    except OSError as exc:
+        raise ConfigError(f'cannot read config {source}: {exc}') from exc
+    except yaml.YAMLError as exc:
+        raise ConfigError(f'config {source} is not valid YAML: '
+                          f'{" ".join(str(exc).split())}') from exc
+
+
 def read_parameters(path_or_mapping, node_name: str) -> Dict[str, Any]:
-    """Flat parameter values of ``node_name`` from a YAML path or a mapping."""
+    """Flat parameter values of ``node_name`` from a YAML path or a mapping.
+
+    A file must hold a section that applies to the node (or be a flat parameter mapping);
+    an empty file is an error. A flat mapping given in code is taken as the values.
+    """
     if isinstance(path_or_mapping, (str, os.PathLike)):
         source = os.fspath(path_or_mapping)
-        try:
-            with open(source, encoding='utf-8') as f:
-                doc = yaml.safe_load(f)
-        except OSError as exc:
-            raise ConfigError(f'cannot read config {source}: {exc}') from exc
-        except yaml.YAMLError as exc:
-            raise ConfigError(f'config {source} is not valid YAML: {exc}') from exc
+        doc = _load_yaml(source)
         if doc is None:
             doc = {}
     elif isinstance(path_or_mapping, Mapping):
         source, doc = 'config mapping', path_or_mapping
+        if not doc:
+            return {}
     else:
         raise ConfigError(f'config must be a path or a mapping, got '
                           f'{type(path_or_mapping).__name__}')
     return _section(doc, node_name, source)
+
+
+def read_params_files(paths: Sequence[str], node_name: str) -> Dict[str, Any]:
+    """The node's values from several params files (later files override earlier ones),
+    as rcl reads ``--params-file`` arguments (tags are data, as there). Each file must be
+    valid and non-empty; at least one must have a section for the node (else the error lists
+    every file's)."""
+    merged: Dict[str, Any] = {}
+    found = False
+    seen = []
+    for path in paths:
+        doc = _load_yaml(path, _TagsAsData)
+        if doc is None:
+            doc = {}
+        section = _section(doc, node_name, path, required=False)
+        if section is not None:
+            found = True
+            merged.update(section)
+        seen.append(f'{path}: {", ".join(map(str, doc)) or "none"}')
+    if not found:
+        raise ConfigError(f'no params file has a section for node '
+                          f'{_fully_qualified(node_name)!r} (or /**); sections in '
+                          + '; '.join(seen))
+    return merged
+
+
+def check_names(raw: Mapping[str, Any], specs: Iterable[ParamSpec], what: str) -> None:
+    """Raise :class:`ConfigError` for the first name in ``raw`` that is not a parameter of
+    ``specs`` (nor a standard ROS one), with the closest valid name."""
+    known = {s.name: s for s in specs}
+    for key in raw:
+        if key in known or key in _ROS_STANDARD or key.startswith('qos_overrides.'):
+            continue
+        raise ConfigError(f'unknown {what} parameter {key!r} (value {raw[key]!r})'
+                          + _suggestion(key, known))
+
+
+def _suggestion(key: str, names: Iterable[str]) -> str:
+    """'; did you mean filter.theta?' for the closest name (case first: filter.q)."""
+    names = list(names)
+    by_case = [n for n in names if n.lower() == key.lower()]
+    close = by_case or difflib.get_close_matches(key, names, n=1, cutoff=0.6)
+    return f'; did you mean {close[0]}?' if close else ''
 
 
 # -- validation -------------------------------------------------------------------------------
@@ -483,13 +596,8 @@ def _resolve(raw: Mapping[str, Any], specs: Iterable[ParamSpec], what: str,
              extra_prefixes: Tuple[str, ...] = ()) -> Dict[str, Any]:
     """Typed values for every spec (defaults filled in); unknown names are errors."""
     specs = list(specs)
-    known = {s.name: s for s in specs}
-    for key in raw:
-        if key in known or key in _ROS_STANDARD or key.startswith('qos_overrides.'):
-            continue
-        if any(key.startswith(p) for p in extra_prefixes):
-            continue
-        raise ConfigError(f'unknown {what} parameter {key!r} (value {raw[key]!r})')
+    check_names({k: v for k, v in raw.items()
+                 if not any(k.startswith(p) for p in extra_prefixes)}, specs, what)
     return {s.name: _check_kind(s, raw[s.name]) if s.name in raw else s.default
             for s in specs}
 

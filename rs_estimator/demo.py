@@ -23,7 +23,8 @@ from typing import Dict, List, Optional, Sequence
 import numpy as np
 import yaml
 
-from rs_estimator.config import ConfigError, load_config, load_simulator_config
+from rs_estimator.config import (ConfigError, load_config, load_simulator_config,
+                                 read_parameters)
 from rs_estimator.processes import ChildProcess
 
 SIM_NAME = 'gauss_markov_simulator'
@@ -49,14 +50,9 @@ class _NoAliases(yaml.SafeDumper):
 def write_graph_config(config_path: str, out_dir: str) -> str:
     """The config with a ``kf_estimator`` section (the estimator's, mode kf) and the
     simulator waiting for both estimators and this process."""
-    with open(config_path, encoding='utf-8') as f:
-        doc = yaml.safe_load(f)
-    try:
-        est = dict(doc[RS_NAME]['ros__parameters'])
-        sim = dict(doc[SIM_NAME]['ros__parameters'])
-    except (KeyError, TypeError) as exc:
-        raise ConfigError(f'{config_path}: rs-demo needs sections {RS_NAME} and {SIM_NAME} '
-                          f'with ros__parameters') from exc
+    # The node's loader (strict): the sections that apply to each node, merged.
+    est = read_parameters(config_path, RS_NAME)
+    sim = read_parameters(config_path, SIM_NAME)
     sim['simulator.wait_for_subscribers'] = 2
     sim['simulator.wait_for_truth_subscribers'] = 1
     out = {SIM_NAME: {'ros__parameters': sim}, RS_NAME: {'ros__parameters': est},

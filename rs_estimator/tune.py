@@ -368,10 +368,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         write_plot(result, args.plot)
         print(f'plot: {args.plot}')
     if args.output:
+        from rs_estimator.config import ConfigError, load_config
+        params = node_parameters(problem, result.theta, args.node_name)
+        try:    # the node's own loader: what is written is what the node accepts
+            load_config(params, args.node_name)
+        except ConfigError as exc:
+            print(f'rs-tune: the node parameters are invalid: {exc}', file=sys.stderr)
+            return 2
         with open(args.output, 'w') as fh:
             fh.write(f'# rs-tune: θ minimising W(φ) (2.5) over {result.sweep.n_seeds} seeds\n')
-            yaml.safe_dump(node_parameters(problem, result.theta, args.node_name), fh,
-                           sort_keys=False)
+            yaml.safe_dump(params, fh, sort_keys=False)
         print(f'node parameters: {args.output}')
     return 0
 

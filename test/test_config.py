@@ -142,7 +142,7 @@ def test_yaml_is_never_evaluated(tmp_path):
 
 
 def test_missing_section_and_file():
-    with pytest.raises(ConfigError, match="no section for node 'rs_estimator'"):
+    with pytest.raises(ConfigError, match="no section for node '/rs_estimator'"):
         load_config({'someone_else': {'ros__parameters': {}}})
     with pytest.raises(ConfigError, match='cannot read config'):
         load_config('/nonexistent/config.yaml')
@@ -172,3 +172,104 @@ def test_parameter_tables_are_well_formed():
             assert spec.default in spec.choices, spec.name
         if spec.min is not None and spec.kind in ('double', 'integer'):
             assert spec.min <= spec.default <= spec.max, spec.name
+
+
+# -- strictness: sections as rcl matches them, unknown names, one loader for every tool -------
+
+SECTION_KEYS = ('rs_estimator', '/rs_estimator', '/**', '/**/rs_estimator', '/robot/*',
+                '/robot/rs_estimator', '/*/rs_estimator', 'other', '/robot/**')
+NODE_NAMES = (('rs_estimator', '/'), ('rs_estimator', '/robot'), ('other', '/'),
+              ('rs_estimator', '/a/b'))
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize('key', SECTION_KEYS)
+def test_section_matching_is_rcls(tmp_path, key, ros_domain):
+    """config.section_matches against rcl itself: a node created with the params file,
+    automatically declaring its overrides, has the section's value exactly when it
+    matches."""
+    import rclpy
+    from rclpy.context import Context
+    from rs_estimator.config import section_matches
+    path = tmp_path / 'sections.yaml'
+    path.write_text(f'"{key}":\n  ros__parameters:\n    marker: 1\n')
+    for name, ns in NODE_NAMES:
+        context = Context()
+        rclpy.init(args=['--ros-args', '--params-file', str(path)], context=context)
+        try:
+            node = rclpy.create_node(name, namespace=ns, context=context,
+                                     automatically_declare_parameters_from_overrides=True)
+            applied = node.has_parameter('marker')
+            node.destroy_node()
+        finally:
+            rclpy.shutdown(context=context)
+        fq = ns.rstrip('/') + '/' + name
+        assert section_matches(key, fq) == applied, (key, fq, applied)
+
+
+def test_unknown_names_get_the_closest_valid_one():
+    cases = {'filter.thetta': 'filter.theta', 'filter.q': 'filter.Q',
+             'adaptation.forgeting': 'adaptation.forgetting',
+             'measurements.pos.topik': 'measurements.pos.topic'}
+    for key, hint in cases.items():
+        with pytest.raises(ConfigError, match=rf"unknown estimator parameter '{key}' "
+                                              rf'\(value 1\); did you mean {hint}\?'):
+            load_config(dict(BASE, **{key: 1}))
+    with pytest.raises(ConfigError, match=r"'simulator\.rat' .*did you mean simulator\.rate\?"):
+        load_simulator_config({'model.A': [0.9], 'simulator.rat': 1})
+    with pytest.raises(ConfigError, match=r"unknown estimator parameter 'zzz' \(value 1\)$"):
+        load_config(dict(BASE, zzz=1))
+
+
+def test_empty_file_and_files_without_the_nodes_section(tmp_path):
+    from rs_estimator.config import read_params_files
+    empty = tmp_path / 'empty.yaml'
+    empty.write_text('')
+    with pytest.raises(ConfigError, match=r'empty\.yaml is empty'):
+        load_config(str(empty))
+    sim_only = tmp_path / 'sim.yaml'
+    sim_only.write_text('gauss_markov_simulator:\n  ros__parameters:\n    simulator.rate: 5.0\n'
+                        'rs_est_b:\n  ros__parameters:\n    filter.theta: 0.1\n')
+    with pytest.raises(ConfigError, match=r"no section for node '/rs_estimator' \(or /\*\*\); "
+                                          r'sections: gauss_markov_simulator, rs_est_b$'):
+        load_config(str(sim_only))
+    est = tmp_path / 'est.yaml'
+    est.write_text('rs_estimator:\n  ros__parameters:\n    filter.theta: 0.2\n'
+                   '/**:\n  ros__parameters:\n    filter.mode: kf\n    filter.theta: 0.3\n')
+    # Several files as the node gets them: one may be for other nodes; later files win; the
+    # node's own section wins over /** in a file.
+    assert read_params_files([str(sim_only), str(est)], '/rs_estimator') == {
+        'filter.mode': 'kf', 'filter.theta': 0.2}
+    root = tmp_path / 'root.yaml'
+    root.write_text('rs_estimator:\n  ros__parameters:\n    filter.theta: 0.2\n')
+    # A section without a leading '/' is /rs_estimator for rcl: not the namespaced node's.
+    with pytest.raises(ConfigError, match=r"no params file has a section for node "
+                                          r"'/robot/rs_estimator'.*sim\.yaml: "
+                                          r'gauss_markov_simulator, rs_est_b; .*root\.yaml: '
+                                          r'rs_estimator$'):
+        read_params_files([str(sim_only), str(root)], '/robot/rs_estimator')
+
+
+def test_one_loader_rejects_the_same_file_in_every_tool(tmp_path):
+    """rs-demo, rs-bag replay and rs-tune (its output) reject a typo as the node does."""
+    import subprocess
+    import sys
+    import yaml
+    from rs_estimator import tune
+    typo = tmp_path / 'typo.yaml'
+    text = open(os.path.join(REPO, 'config', 'default.yaml')).read()
+    doc = yaml.safe_load(text)
+    doc['rs_estimator']['ros__parameters']['filter.thetta'] = 2.0
+    typo.write_text(yaml.safe_dump(doc))
+    bindir = os.path.dirname(sys.executable)
+    bag = os.path.join(REPO, 'bags', 'example1')
+    for cmd in ([os.path.join(bindir, 'rs-demo'), '--config', str(typo), '--duration', '1'],
+                [os.path.join(bindir, 'rs-bag'), 'replay', bag, '--config', str(typo)]):
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2, (cmd, r.stdout, r.stderr)
+        assert "unknown estimator parameter 'filter.thetta' (value 2.0); did you mean " \
+            'filter.theta?' in r.stderr, r.stderr
+        assert 'Traceback' not in r.stderr
+    params = tune.node_parameters(tune.load_problem(os.path.join(
+        REPO, 'config', 'tune_example1.yaml')), 0.5)
+    assert load_config(params).filter.theta == 0.5

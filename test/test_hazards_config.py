@@ -67,7 +67,7 @@ def test_missing_file_is_a_config_error(tmp_path):
 @pytest.mark.parametrize('text, pattern', [
     ('- 1\n- 2\n', r'expected a mapping of node names, got list'),
     ('other_node:\n  ros__parameters:\n    filter.mode: rs\n',
-     r"no section for node 'rs_estimator'.*other_node"),
+     r"no section for node '/rs_estimator'.*other_node"),
     ('rs_estimator:\n  ros__parameters: 3\n', r"section 'rs_estimator' has no ros__parameters"),
 ])
 def test_wrong_document_structure(tmp_path, text, pattern):
@@ -340,3 +340,109 @@ def test_safety_parameters_only_through_the_parameter_service(tmp_path, ros_doma
         node.destroy_node()
         rclpy.try_shutdown()
         proc.stop()
+
+
+# -- strict parameters: what rclpy would ignore ------------------------------------------------
+
+DEFAULT_YAML = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                            'config', 'default.yaml')
+SIM_YAML = ('gauss_markov_simulator:\n  ros__parameters:\n    model.A: [0.9]\n'
+            '    simulator.rat: 50.0\n')
+
+# (executable, ros args, an extra line in the estimator section or None, stderr pattern)
+STRICT_CASES = {
+    'typo': ('estimator_node', [], '    filter.thetta: 2.0\n',
+             r"unknown estimator parameter 'filter\.thetta' \(value 2\.0\); did you mean "
+             r'filter\.theta\?'),
+    'case': ('estimator_node', [], '    filter.q: [1.0, 0.0, 0.0, 1.0]\n',
+             r"unknown estimator parameter 'filter\.q'.*did you mean filter\.Q\?"),
+    'sensor': ('estimator_node', [], '    measurements.names: [position]\n'
+               '    measurements.positon.topic: /a\n',
+               r"'measurements\.positon\.topic'.*did you mean measurements\.position\.topic\?"),
+    'cli_typo': ('estimator_node', ['-p', 'filter.tehta:=0.5'], '',
+                 r"unknown estimator parameter 'filter\.tehta' \(value 0\.5\); did you mean "
+                 r'filter\.theta\?'),
+    'sim_typo': ('simulator_node', [], None,
+                 r"unknown simulator parameter 'simulator\.rat' \(value 50\.0\); did you "
+                 r'mean simulator\.rate\?'),
+    'empty': ('estimator_node', [], 'EMPTY', r'empty\.yaml is empty'),
+    'sim_empty': ('simulator_node', [], 'EMPTY', r'empty\.yaml is empty'),
+    'remapped': ('estimator_node', ['-r', '__node:=other'], 'DEFAULT',
+                 r"no params file has a section for node '/other' \(or /\*\*\); sections in "
+                 r'.*default\.yaml: gauss_markov_simulator, rs_estimator'),
+    'namespaced': ('simulator_node', ['-r', '__ns:=/robot'], 'DEFAULT',
+                   r"no params file has a section for node '/robot/gauss_markov_simulator'"),
+    'no_file': ('estimator_node', [], 'NONE', r'no params file .*--defaults'),
+    'sim_no_file': ('simulator_node', [], 'NONE', r'no params file .*--defaults'),
+}
+
+
+@pytest.mark.ros
+def test_unknown_names_and_missing_sections_stop_both_nodes(tmp_path, ros_domain):
+    """What rclpy silently ignores (an override of an undeclared parameter, a params file
+    with no section for the node's name after remapping, an empty file, no file at all) makes
+    estimator_node and simulator_node exit 2 with one line naming it; before the strict
+    check each of these started on built-in defaults (θ = 0, /measurement) with rc 0."""
+    import re
+    procs = {}
+    for name, (exe, ros_args, line, _) in STRICT_CASES.items():
+        if line == 'EMPTY':
+            files = [write(tmp_path, '', 'empty.yaml')]
+        elif line == 'DEFAULT':
+            files = [DEFAULT_YAML]
+        elif line == 'NONE':
+            files = []
+        elif line is None:
+            files = [write(tmp_path, SIM_YAML, f'{name}.yaml')]
+        else:
+            files = [write(tmp_path, MODEL_YAML + line, f'{name}.yaml')]
+        cmd = [os.path.join(BIN, exe), '--ros-args', *ros_args]
+        for f in files:
+            cmd += ['--params-file', f]
+        procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                       text=True, env=ros_environment(ros_domain))
+    try:
+        for name, proc in procs.items():
+            try:
+                out, err = proc.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                out, err = proc.communicate()
+            assert proc.returncode == 2, (name, proc.returncode, out[-2000:], err[-2000:])
+            assert re.search(STRICT_CASES[name][3], err), (name, err[-2000:])
+            assert 'Traceback' not in err and len(err.strip().splitlines()) == 1, err
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.mark.ros
+def test_defaults_flag_and_wildcard_sections_start_the_nodes(tmp_path, ros_domain):
+    """``--defaults`` runs on the built-in defaults and says so; a ``/**/rs_estimator``
+    section applies in any namespace (rcl's matching) and the node starts there."""
+    from ros_helpers import NodeProcess
+    wild = write(tmp_path, MODEL_YAML.replace('rs_estimator:', '/**/rs_estimator:'),
+                 'wild.yaml')
+    procs = [NodeProcess('estimator_node', ros_domain, ['-p', 'filter.theta:=0.1'],
+                         args=['--defaults']),
+             NodeProcess('simulator_node', ros_domain, [], args=['--defaults']),
+             NodeProcess('estimator_node', ros_domain, ['-r', '__ns:=/robot',
+                                                        '--params-file', wild])]
+    import time
+    try:
+        deadline = time.monotonic() + 60.0
+        while not all(('filter, N=' in p.output() or 'plant N=' in p.output())
+                      for p in procs):
+            assert all(p.proc.poll() is None for p in procs), [p.output() for p in procs]
+            assert time.monotonic() < deadline, [p.output() for p in procs]
+            time.sleep(0.1)
+    finally:
+        codes = [p.stop() for p in procs]
+    assert codes == [0, 0, 0], [p.output() for p in procs]
+    assert 'running on the built-in defaults (--defaults) except filter.theta' in \
+        procs[0].output()
+    assert 'θ=0.1' in procs[0].output()
+    assert 'running on the built-in defaults (--defaults)' in procs[1].output()
+    assert 'N=2' in procs[2].output() and '[robot.rs_estimator]' in procs[2].output()

@@ -10,6 +10,7 @@ import sys
 from typing import Callable, Dict, Iterable, List, Optional, Sequence
 
 import rclpy
+import yaml
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType)
 from rclpy.exceptions import InvalidHandle
@@ -22,7 +23,8 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from msg_adapters import normalize_type
-from rs_estimator.config import ConfigError, ParamSpec, QosConfig
+from rs_estimator.config import (ConfigError, ParamSpec, QosConfig, check_names,
+                                 read_params_files)
 
 RCLError = _rclpy.RCLError
 
@@ -161,7 +163,8 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
     stop, publishers and services are destroyed, the node, and only then the context. A
     publish that still finds the context gone (shut by someone else) is dropped and counted
     in the last log line, not turned into a crash. ``check_config(args, prog)`` may raise
-    :class:`ConfigError` before the node exists (the params files, strict).
+    :class:`ConfigError` before the node exists (the params files, strict; see
+    :func:`check_node_parameters`) and return a note to print.
 
     Exit codes: 0 clean shutdown (any stop signal), 2 invalid configuration or arguments
     (the message names the parameter).
@@ -184,10 +187,12 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
     opts = parser.parse_args(ros_args_free[1:])
     if check_config is not None:
         try:
-            check_config(args, prog, opts.defaults)
+            note = check_config(args, opts.defaults)
         except ConfigError as exc:
             print(f'{prog}: invalid configuration: {exc}', file=sys.stderr, flush=True)
             return 2
+        if note:
+            print(f'{prog}: {note}', file=sys.stderr, flush=True)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = executor = None
     code = 0
@@ -261,6 +266,101 @@ def close_node(node, executor=None) -> int:
     except Exception:
         failed += 1
     return failed
+
+
+class RosArguments:
+    """What rcl will read from a command line's ``--ros-args`` sections, for the checks that
+    rclpy does not make (it ignores an override of an undeclared parameter)."""
+
+    def __init__(self, args: Sequence[str], node_name: str):
+        self.params_files: List[str] = []
+        self.node_name = node_name
+        self.namespace = '/'
+        self.overrides: Dict[str, object] = {}
+        inside = False
+        it = iter(args)
+        for arg in it:
+            if arg == '--ros-args':
+                inside = True
+            elif arg == '--':
+                inside = False
+            elif not inside:
+                continue
+            elif arg == '--params-file':
+                self.params_files.append(next(it, ''))
+            elif arg in ('-r', '--remap'):
+                self._remap(next(it, ''))
+            elif arg in ('-p', '--param'):
+                self._param(next(it, ''))
+            elif arg in ('--log-level', '--log-config-file', '-e', '--enclave',
+                         '--log-file-name'):
+                next(it, None)
+
+    def _for_me(self, rule: str):
+        """The rule without its node prefix, or None when it is for another node."""
+        head, sep, _ = rule.partition(':=')
+        if ':' in head:
+            prefix, _, rest = rule.partition(':')
+            return rest if prefix == self.node_name else None
+        return rule
+
+    def _remap(self, rule: str):
+        rule = self._for_me(rule)
+        if rule is None:
+            return
+        src, _, dst = rule.partition(':=')
+        if src in ('__node', '__name'):
+            self.node_name = dst
+        elif src == '__ns':
+            self.namespace = dst if dst.startswith('/') else '/' + dst
+
+    def _param(self, rule: str):
+        rule = self._for_me(rule)
+        if rule is not None and ':=' in rule:
+            name, _, text = rule.partition(':=')
+            try:
+                self.overrides[name] = yaml.safe_load(text)
+            except yaml.YAMLError:
+                self.overrides[name] = text       # rcl reports it
+
+    @property
+    def fully_qualified_name(self) -> str:
+        return self.namespace.rstrip('/') + '/' + self.node_name
+
+
+def check_node_parameters(args: Sequence[str], node_name: str, what: str,
+                          specs_for: Callable[[Dict[str, object]], Iterable[ParamSpec]],
+                          defaults: bool) -> Optional[str]:
+    """The strict check of what the node will be given, before rclpy declares anything.
+
+    The params files must be readable and non-empty, one of them must have a section for
+    the node's fully qualified name (after ``-r __node:=`` / ``__ns:=``), and every name in
+    that section or in ``-p`` must be a parameter of the node (:func:`config.check_names`,
+    with the closest valid name). No params file at all needs ``defaults`` (``--defaults``).
+    Returns a note for the log, or None.
+    """
+    ros = RosArguments(args, node_name)
+    fq = ros.fully_qualified_name
+    if ros.params_files:
+        raw = read_params_files(ros.params_files, fq)
+        note = None
+    elif defaults:
+        raw = {}
+        note = (f'no params file: running on the built-in defaults (--defaults) except '
+                f'{", ".join(ros.overrides) or "nothing"} given by -p')
+    else:
+        raise ConfigError(f'no params file for node {fq!r}: give --ros-args --params-file '
+                          f'FILE (with a section for {fq} or /**), or --defaults to run on '
+                          f'the built-in defaults')
+    raw.update(ros.overrides)
+    check_names(raw, specs_for(raw), what)
+    return note
+
+
+def strict_parameters(node_name: str, what: str, specs_for) -> Callable:
+    """The ``check_config`` of :func:`run` for a node of default name ``node_name``."""
+    return lambda args, defaults: check_node_parameters(args, node_name, what, specs_for,
+                                                        defaults)
 
 
 def guard_transitions(node) -> None:

@@ -27,9 +27,10 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from msg_adapters import fill_diagnostics, ModelLayout, VectorCovLayout
-from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config)
+from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config,
+                                 measurement_names)
 from rs_estimator.nodes.common import (declare, guard_transitions, message_class,
-                                       parameter_value, qos_profile, run)
+                                       parameter_value, qos_profile, run, strict_parameters)
 from rs_estimator.pipeline import Pipeline
 from rs_estimator.wire import CdrError, RawReader, RawVectorWriter, Unsupported
 
@@ -359,7 +360,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if lifecycle:
         args.remove('--lifecycle')
     return run(LifecycleEstimatorNode if lifecycle else EstimatorNode, args, 'estimator_node',
-               __doc__.splitlines()[0] + ' (--lifecycle: a managed node)')
+               __doc__.splitlines()[0] + ' (--lifecycle: a managed node)',
+               check_config=strict_parameters(NODE_NAME, 'estimator', _estimator_specs))
+
+
+def _estimator_specs(raw):
+    return estimator_specs(measurement_names(raw))
 
 
 if __name__ == '__main__':

@@ -24,7 +24,8 @@ from sensor_msgs.msg import JointState
 
 from msg_adapters import compile_writer, fill_vector
 from rs_estimator.config import SIMULATOR_PARAMS, load_simulator_config
-from rs_estimator.nodes.common import declare, message_class, qos_profile, run
+from rs_estimator.nodes.common import (declare, message_class, qos_profile, run,
+                                       strict_parameters)
 from rs_estimator.plant import PlantSimulator
 
 NODE_NAME = 'gauss_markov_simulator'
@@ -132,7 +133,9 @@ class SimulatorNode(Node):
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    return run(SimulatorNode, argv, 'simulator_node', __doc__.splitlines()[0])
+    return run(SimulatorNode, argv, 'simulator_node', __doc__.splitlines()[0],
+               check_config=strict_parameters(NODE_NAME, 'simulator',
+                                              lambda raw: SIMULATOR_PARAMS))
 
 
 if __name__ == '__main__':
