@@ -308,8 +308,11 @@ def test_parameter_change_during_a_burst_is_atomic(tmp_path, ros_domain, rclpy_c
 def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclpy_context):
     """The sensor's noise grows 10x: the estimator with consistency.action = none reports
     WARN on /diagnostics with the reason; one with fallback_kf switches RS -> KF and says so;
-    both keep every message."""
+    both keep every message. After the fallback the parameter filter.mode reads kf, with a
+    parameter event (it read rs, disagreeing with /diagnostics, before)."""
     from diagnostic_msgs.msg import DiagnosticStatus
+    from rcl_interfaces.msg import ParameterEvent
+    from rclpy.parameter_client import AsyncParameterClient
     watch = {**ESTIMATOR, 'consistency.window': 50}
     path = write_config(tmp_path, rs_estimator=watch,
                         rs_est_fb={**watch, 'consistency.action': 'fallback_kf'})
@@ -326,8 +329,12 @@ def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclp
                                          _level=st.level, _message=st.message)
     from diagnostic_msgs.msg import DiagnosticArray
     probe.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    events = []
+    probe.node.create_subscription(ParameterEvent, '/parameter_events', events.append,
+                                   probe.qos)
     try:
         wait_matched(probe.node, probe.pub, 3, 30.0, procs)      # two estimators + our own
+        wait_for_subscribers(probe.node, '/parameter_events', 1, 30.0, procs)
         Y = 10.0 * np.random.default_rng(3).normal(size=120)
         for k, y in enumerate(Y):
             probe.publish(90 * SEC + k * 5_000_000, y)
@@ -341,6 +348,20 @@ def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclp
         fb = diags['/rs_est_fb']
         assert fb['mode'] == 'kf' and fb['last_event'].startswith('fallback_kf'), fb
         assert int(fb['consistency_actions']) >= 1 and int(fb['steps']) == 120
+
+        def mode_of(name):
+            client = AsyncParameterClient(probe.node, name)
+            assert client.wait_for_services(timeout_sec=30.0)
+            fut = client.get_parameters(['filter.mode'])
+            probe.spin_until(fut.done, 15.0, f'{name} filter.mode')
+            return fut.result().values[0].string_value
+        assert mode_of('rs_est_fb') == 'kf' and mode_of('rs_estimator') == 'rs'
+
+        def mode_events():
+            return [(e.node, p.value.string_value) for e in events for p in e.changed_parameters
+                    if p.name == 'filter.mode']
+        probe.spin_until(lambda: mode_events(), 15.0, 'the parameter event of filter.mode')
+        assert mode_events() == [('/rs_est_fb', 'kf')]
     finally:
         probe.node.destroy_node()
         for p in procs:

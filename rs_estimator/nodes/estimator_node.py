@@ -22,6 +22,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
@@ -56,6 +57,7 @@ class _EstimatorMixin:
 
     _active = True
     pipeline = None
+    _syncing = False            # set while the node writes back the pipeline's own mode
     _dropped_inactive = 0       # messages that arrived while a lifecycle node was inactive
 
     def _declare_all(self):
@@ -136,6 +138,7 @@ class _EstimatorMixin:
         self._model_dirty = True
         self._rejected_seen = 0
         self._event_seen = ''
+        self._mode_param = self.pipeline.mode
         self.get_logger().info(
             f'{cfg.filter.mode} filter, N={cfg.model.n_states}, P={cfg.model.n_outputs}, '
             f'θ={cfg.filter.theta:g}; sensors: '
@@ -205,6 +208,20 @@ class _EstimatorMixin:
         if pipe.last_event != self._event_seen:
             self._event_seen = pipe.last_event
             self.get_logger().warn(pipe.last_event)
+        if pipe.mode != self._mode_param:
+            self._sync_mode(pipe.mode)
+
+    def _sync_mode(self, mode):
+        """The pipeline changed mode by itself (consistency.action fallback_kf): the
+        parameter filter.mode follows, with its parameter event, so that a parameter client
+        reads the mode that runs. Not a request: the set-parameters callback lets it pass."""
+        self._mode_param = mode
+        self._syncing = True
+        try:
+            self.set_parameters([Parameter('filter.mode', value=mode)])
+        finally:
+            self._syncing = False
+        self.get_logger().info(f'filter.mode now reads {mode!r} (automatic change)')
 
     # -- output ----------------------------------------------------------------------------
     def _publish(self, est):
@@ -268,6 +285,8 @@ class _EstimatorMixin:
         return response
 
     def _on_set_parameters(self, params):
+        if self._syncing:
+            return SetParametersResult(successful=True)     # the pipeline's own change
         changes = {}
         for p in params:
             if p.name == 'use_sim_time':
@@ -285,6 +304,7 @@ class _EstimatorMixin:
             self.get_logger().warn(f'rejected parameter change: {exc}')
             return SetParametersResult(successful=False, reason=str(exc))
         self._model_dirty = True
+        self._mode_param = self.pipeline.mode
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{k}={v!r}' for k, v in changes.items()))
         return SetParametersResult(successful=True)
