@@ -156,6 +156,9 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
               'every measurement is still filtered', 1, 1000000),
     ParamSpec('diagnostics.period', 'double', 1.0, 'period of /diagnostics', 0.01, 3600.0,
               unit='s'),
+    ParamSpec('tuning.locked', 'bool', False, 'refuse every run-time parameter change (θ, '
+              'mode, model, Q, consistency.action, use_sim_time) for operation; set at start '
+              'only (docs/SECURITY.md)'),
 )
 
 

@@ -446,3 +446,62 @@ def test_defaults_flag_and_wildcard_sections_start_the_nodes(tmp_path, ros_domai
     assert 'θ=0.1' in procs[0].output()
     assert 'running on the built-in defaults (--defaults)' in procs[1].output()
     assert 'N=2' in procs[2].output() and '[robot.rs_estimator]' in procs[2].output()
+
+
+@pytest.mark.ros
+def test_locked_tuning_refuses_every_run_time_change(tmp_path, ros_domain):
+    """With tuning.locked: true, a parameter client in another process cannot change θ, the
+    mode, the model, Q, the consistency action or use_sim_time, nor unlock: each set is
+    refused with the reason, nothing changes, and /diagnostics counts the refusals. Without
+    the lock (test above) the same set of filter.theta succeeds."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from ros_helpers import NodeProcess, spin_until
+
+    path = write(tmp_path, MODEL_YAML + '    filter.theta: 1.0\n    tuning.locked: true\n'
+                 '    diagnostics.period: 0.1\n')
+    proc = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+    rclpy.init()
+    node = rclpy.create_node('lock_probe')
+    diags = []
+    node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: diags.extend(
+        {kv.key: kv.value for kv in st.values} for st in m.status), 10)
+    try:
+        client = AsyncParameterClient(node, 'rs_estimator')
+        assert client.wait_for_services(timeout_sec=30.0), proc.output()
+
+        def call(future):
+            spin_until(node, future.done, 15.0, what='parameter call')
+            return future.result()
+
+        desc = call(client.describe_parameters(['tuning.locked'])).descriptors[0]
+        assert desc.read_only
+        attempts = [Parameter('filter.theta', value=0.5), Parameter('filter.mode', value='kf'),
+                    Parameter('model.A', value=[1.0, 0.02, 0.0, 1.0]),
+                    Parameter('filter.Q', value=[2.0, 0.0, 0.0, 0.02]),
+                    Parameter('consistency.action', value='reset'),
+                    Parameter('use_sim_time', value=True)]
+        for p in attempts:
+            res = call(client.set_parameters([p])).results[0]
+            assert not res.successful, p.name
+            assert res.reason.startswith('tuning.locked is true: run-time changes are refused '
+                                         f'({p.name})'), res.reason
+        both = call(client.set_parameters_atomically(attempts[:2])).result
+        assert not both.successful and 'tuning.locked is true' in both.reason
+        res = call(client.set_parameters([Parameter('tuning.locked', value=False)])).results[0]
+        assert not res.successful and 'read-only' in res.reason
+        values = call(client.get_parameters(['filter.theta', 'filter.mode', 'use_sim_time',
+                                             'tuning.locked'])).values
+        assert [values[0].double_value, values[1].string_value, values[2].bool_value,
+                values[3].bool_value] == [1.0, 'rs', False, True]
+        spin_until(node, lambda: diags and diags[-1].get('refused_locked') == '7', 15.0,
+                   what='refused_locked = 7 in /diagnostics')
+        assert diags[-1]['tuning_locked'] == 'true'
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+        code = proc.stop()
+    assert code == 0, proc.output()
+    assert 'tuning.locked is true (1 refused so far)' in proc.output()

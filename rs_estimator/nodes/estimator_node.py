@@ -67,6 +67,9 @@ class _EstimatorMixin:
         declare(self, specs)
         self._names = names
         self._specs = {s.name: s for s in estimator_specs(names)}
+        # Read-only, read once: nothing at run time can unlock it.
+        self._locked = bool(self.get_parameter('tuning.locked').value)
+        self._refused_locked = 0
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def _current_values(self):
@@ -266,6 +269,8 @@ class _EstimatorMixin:
         level, message = d.pop('level'), d.pop('message')
         d['active'] = self._active
         d['dropped_inactive'] = self._dropped_inactive
+        d['tuning_locked'] = self._locked
+        d['refused_locked'] = self._refused_locked
         if hasattr(self, 'refused_transitions'):
             d['refused_transitions'] = self.refused_transitions
         msg = fill_diagnostics(DiagnosticArray(), DiagnosticStatus, KeyValue, now,
@@ -287,6 +292,17 @@ class _EstimatorMixin:
     def _on_set_parameters(self, params):
         if self._syncing:
             return SetParametersResult(successful=True)     # the pipeline's own change
+        if self._locked:
+            # Anyone on the domain can call the parameter service (no SROS2 here): an
+            # operational node refuses every change, before anything is validated.
+            self._refused_locked += 1
+            names = ', '.join(p.name for p in params)
+            self.get_logger().warn(f'refused parameter change of {names}: tuning.locked is '
+                                   f'true ({self._refused_locked} refused so far)',
+                                   throttle_duration_sec=WARN_PERIOD_S)
+            return SetParametersResult(
+                successful=False, reason=f'tuning.locked is true: run-time changes are '
+                f'refused ({names}); restart the node with tuning.locked false to tune')
         changes = {}
         for p in params:
             if p.name == 'use_sim_time':
