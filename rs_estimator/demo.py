@@ -6,7 +6,13 @@ nodes on one config: ``rs_estimator`` (the config's risk-sensitive filter) and
 ground truth and both ``~/state`` topics with plain rclpy and prints, once per second, the
 estimation error of each filter against the truth (RMS over the last second and the measured
 cost (2.7) so far) and the adaptive estimate Â. Runs ``--duration`` seconds of data, then
-stops every child by PID; Ctrl-C does the same at any time. Exit code 0 on a clean run.
+stops every child by PID; SIGINT (Ctrl-C), SIGTERM or SIGHUP do the same at any time. The
+children share one process group, which is killed last, and die with the demo even if it is
+killed (PR_SET_PDEATHSIG): no node outlives it. Exit code 0 on a clean run or a stop signal.
+
+The domain is ``--domain``, else ``ROS_DOMAIN_ID`` when set, else the first free id in
+0-101 (the range ROS recommends; from 102 on a domain's discovery ports can collide with
+the ephemeral ports) counted from one derived from the PID, so two demos do not meet.
 """
 
 from __future__ import annotations
@@ -25,11 +31,67 @@ import yaml
 
 from rs_estimator.config import (ConfigError, load_config, load_simulator_config,
                                  read_parameters)
-from rs_estimator.processes import ChildProcess
+from rs_estimator.processes import ChildProcess, kill_group
 
 SIM_NAME = 'gauss_markov_simulator'
 RS_NAME = 'rs_estimator'
 KF_NAME = 'kf_estimator'
+MAX_DOMAIN_ID = 101          # ROS 2's recommended range is 0-101 (Fast DDS port formula)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+def discovery_port(domain_id: int, participant: int = 0) -> int:
+    """The RTPS unicast metatraffic port of a participant (PB 7400, DG 250, PG 2, d1 10)."""
+    return 7400 + 250 * domain_id + 10 + 2 * participant
+
+
+def domain_in_use(domain_id: int, participants: int = 4) -> bool:
+    """Whether a DDS participant on this host holds one of the domain's first discovery
+    ports (each participant binds its own unicast port: a failed bind means one is there)."""
+    import socket
+    for p in range(participants):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(('', discovery_port(domain_id, p)))
+            except OSError:
+                return True
+    return False
+
+
+def free_domain_id(start: Optional[int] = None) -> int:
+    """The first domain id in 0-101, from ``start`` on (wrapping), no participant uses."""
+    start = (os.getpid() % (MAX_DOMAIN_ID + 1)) if start is None else start
+    for i in range(MAX_DOMAIN_ID + 1):
+        d = (start + i) % (MAX_DOMAIN_ID + 1)
+        if not domain_in_use(d):
+            return d
+    raise RuntimeError('every ROS domain id in 0-101 is in use on this host')
+
+
+def choose_domain(explicit: Optional[int], environ=os.environ) -> int:
+    """--domain, else ROS_DOMAIN_ID, else a free id (:func:`free_domain_id`)."""
+    if explicit is not None:
+        value, source = explicit, '--domain'
+    elif environ.get('ROS_DOMAIN_ID', '').strip():
+        text = environ['ROS_DOMAIN_ID'].strip()
+        try:
+            value = int(text)
+        except ValueError:
+            raise ConfigError(f'ROS_DOMAIN_ID={text!r} is not an integer') from None
+        source = 'ROS_DOMAIN_ID'
+    else:
+        return free_domain_id()
+    if not 0 <= value <= 232:
+        raise ConfigError(f'{source}={value} is outside the valid domain ids 0-232')
+    return value
+
+
+class _Stopped(KeyboardInterrupt):
+    """Raised by the demo's stop-signal handler: the main loop ends, children are stopped."""
+
+
+def _raise_stop(signum, frame):
+    raise _Stopped(signal.Signals(signum).name)
 
 
 def default_config_path() -> str:
@@ -117,11 +179,15 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
 
     from msg_adapters import decode_indexed, decode_vector_cov, stamp_of
 
-    print(f'rs-demo: domain {domain_id}, config {config_path}; logs in {tmp}', file=out)
-    rclpy.init()
-    node = rclpy.create_node('rs_demo_monitor')
+    from rclpy.signals import SignalHandlerOptions
+    print(f'rs-demo: domain {domain_id}, config {config_path}; logs in {tmp}', file=out,
+          flush=True)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    group = {'pgid': 0}           # the children's process group: the first child's pid
     code = 0
     try:
+        node = rclpy.create_node('rs_demo_monitor')
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
         truth: Dict[int, np.ndarray] = {}
         stats = {RS_NAME: _Stats(n), KF_NAME: _Stats(n)}
@@ -149,9 +215,11 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
         node.create_subscription(JointState, f'/{RS_NAME}/model', on_model, qos)
 
         def spawn(name, exe, ros_args):
-            children.append(ChildProcess(
-                name, [os.path.join(bindir, exe), '--ros-args', *ros_args], env,
-                os.path.join(tmp, f'{name}.log')))
+            child = ChildProcess(name, [os.path.join(bindir, exe), '--ros-args', *ros_args],
+                                 env, os.path.join(tmp, f'{name}.log'),
+                                 process_group=group['pgid'])
+            children.append(child)
+            group['pgid'] = group['pgid'] or child.pid
 
         spawn(RS_NAME, 'estimator_node', ['--params-file', graph])
         spawn(KF_NAME, 'estimator_node', ['-r', f'__node:={KF_NAME}', '--params-file', graph])
@@ -206,14 +274,20 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
         kf, rs = stats[KF_NAME], stats[RS_NAME]
         print(f'done: {latest["k"]} samples; measured cost (2.7) W^m: KF {kf.cost():.6g}, '
               f'RS {rs.cost():.6g}', file=out)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        print('rs-demo: interrupted, shutting down', file=out)
+    except (KeyboardInterrupt, ExternalShutdownException) as exc:
+        print(f'rs-demo: {exc or "interrupted"}, shutting down', file=out, flush=True)
     except RuntimeError as exc:
         print(f'rs-demo: {exc}', file=sys.stderr)
         code = 1
     finally:
+        # A second signal must not cut the stop of the children short.
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)
         codes = [c.stop() for c in reversed(children)]
-        node.destroy_node()
+        if group['pgid']:
+            kill_group(group['pgid'])      # anything a child left in the group
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown()
     # -SIGINT: a child stopped while still importing, before rclpy installed its handler.
     if code == 0 and any(c not in (0, None, -signal.SIGINT) for c in codes):
@@ -222,6 +296,16 @@ def run_demo(config_path: str, duration: float, domain_id: int, out=sys.stdout) 
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    for sig in STOP_SIGNALS:        # from the start: a stop while importing rclpy is clean too
+        signal.signal(sig, _raise_stop)
+    try:
+        return _main(argv)
+    except _Stopped as exc:         # before the graph existed: nothing to stop
+        print(f'rs-demo: {exc}, nothing started', file=sys.stderr)
+        return 0
+
+
+def _main(argv: Optional[Sequence[str]]) -> int:
     parser = argparse.ArgumentParser(prog='rs-demo', description=__doc__.splitlines()[0])
     parser.add_argument('--duration', type=float, default=20.0,
                         help='seconds of data to run (default 20)')
@@ -229,13 +313,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         help='ros__parameters YAML with rs_estimator and '
                              'gauss_markov_simulator sections (default: config/default.yaml)')
     parser.add_argument('--domain', type=int, default=None,
-                        help='ROS_DOMAIN_ID for the demo graph (default: one from the PID)')
+                        help='ROS_DOMAIN_ID for the demo graph (default: $ROS_DOMAIN_ID, else '
+                             'a free id in 0-101)')
     args = parser.parse_args(argv)
     if not args.duration > 0:
         parser.error('--duration must be > 0')
     config = args.config or default_config_path()
-    domain = args.domain if args.domain is not None else 150 + os.getpid() % 80
     try:
+        domain = choose_domain(args.domain)
         return run_demo(config, args.duration, domain)
     except ConfigError as exc:
         print(f'rs-demo: invalid configuration: {exc}', file=sys.stderr)
