@@ -11,7 +11,12 @@
   <maintainer email="rs-estimator@example.com">rs_estimator developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- What the package imports (test/test_package.py compares them with these and with
+       requirements.txt); std_msgs, geometry_msgs and lifecycle_msgs are the message types the
+       nodes are configured with and the lifecycle services. -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
@@ -21,7 +26,11 @@
   <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-mcap</exec_depend>
+  <exec_depend>python3-mcap-ros2-support</exec_depend>
+  <exec_depend>python3-zstandard</exec_depend>
+  <exec_depend>python3-lz4</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>

@@ -392,12 +392,29 @@ class LifecycleEstimatorNode(_EstimatorMixin, LifecycleNode):
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = list(sys.argv if argv is None else argv)
-    lifecycle = '--lifecycle' in args
-    if lifecycle:
-        args.remove('--lifecycle')
-    return run(LifecycleEstimatorNode if lifecycle else EstimatorNode, args, 'estimator_node',
-               __doc__.splitlines()[0] + ' (--lifecycle: a managed node)',
+    flags = {flag: flag in args for flag in ('--lifecycle', '--autostart')}
+    for flag, given in flags.items():
+        if given:
+            args.remove(flag)
+    if flags['--autostart'] and not flags['--lifecycle']:
+        print('estimator_node: --autostart needs --lifecycle', file=sys.stderr)
+        return 2
+    make = LifecycleEstimatorNode if flags['--lifecycle'] else EstimatorNode
+    if flags['--autostart']:
+        make = _autostarted
+    return run(make, args, 'estimator_node',
+               __doc__.splitlines()[0] + ' (--lifecycle: a managed node; --autostart: '
+               'configured and activated at start, as a launch file wants it)',
                check_config=strict_parameters(NODE_NAME, 'estimator', _estimator_specs))
+
+
+def _autostarted():
+    """A managed node taken through configure and activate at once (a failed configure
+    is logged and leaves it unconfigured, for a lifecycle client to retry)."""
+    node = LifecycleEstimatorNode()
+    if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+        node.trigger_activate()
+    return node
 
 
 def _estimator_specs(raw):
