@@ -9,8 +9,10 @@ Estimates are checked against the core filters run in this process on the same d
 
 import os
 import re
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -306,8 +308,11 @@ def test_parameter_change_during_a_burst_is_atomic(tmp_path, ros_domain, rclpy_c
 def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclpy_context):
     """The sensor's noise grows 10x: the estimator with consistency.action = none reports
     WARN on /diagnostics with the reason; one with fallback_kf switches RS -> KF and says so;
-    both keep every message."""
+    both keep every message. After the fallback the parameter filter.mode reads kf, with a
+    parameter event (it read rs, disagreeing with /diagnostics, before)."""
     from diagnostic_msgs.msg import DiagnosticStatus
+    from rcl_interfaces.msg import ParameterEvent
+    from rclpy.parameter_client import AsyncParameterClient
     watch = {**ESTIMATOR, 'consistency.window': 50}
     path = write_config(tmp_path, rs_estimator=watch,
                         rs_est_fb={**watch, 'consistency.action': 'fallback_kf'})
@@ -324,8 +329,12 @@ def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclp
                                          _level=st.level, _message=st.message)
     from diagnostic_msgs.msg import DiagnosticArray
     probe.node.create_subscription(DiagnosticArray, '/diagnostics', on_diag, 10)
+    events = []
+    probe.node.create_subscription(ParameterEvent, '/parameter_events', events.append,
+                                   probe.qos)
     try:
         wait_matched(probe.node, probe.pub, 3, 30.0, procs)      # two estimators + our own
+        wait_for_subscribers(probe.node, '/parameter_events', 1, 30.0, procs)
         Y = 10.0 * np.random.default_rng(3).normal(size=120)
         for k, y in enumerate(Y):
             probe.publish(90 * SEC + k * 5_000_000, y)
@@ -339,6 +348,20 @@ def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclp
         fb = diags['/rs_est_fb']
         assert fb['mode'] == 'kf' and fb['last_event'].startswith('fallback_kf'), fb
         assert int(fb['consistency_actions']) >= 1 and int(fb['steps']) == 120
+
+        def mode_of(name):
+            client = AsyncParameterClient(probe.node, name)
+            assert client.wait_for_services(timeout_sec=30.0)
+            fut = client.get_parameters(['filter.mode'])
+            probe.spin_until(fut.done, 15.0, f'{name} filter.mode')
+            return fut.result().values[0].string_value
+        assert mode_of('rs_est_fb') == 'kf' and mode_of('rs_estimator') == 'rs'
+
+        def mode_events():
+            return [(e.node, p.value.string_value) for e in events for p in e.changed_parameters
+                    if p.name == 'filter.mode']
+        probe.spin_until(lambda: mode_events(), 15.0, 'the parameter event of filter.mode')
+        assert mode_events() == [('/rs_est_fb', 'kf')]
     finally:
         probe.node.destroy_node()
         for p in procs:
@@ -419,3 +442,63 @@ def states_in_bag(path):
     except BagError:
         pass
     return out
+
+
+# -- stops at any moment ------------------------------------------------------------------------
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+STOPS_PER_RATE = int(os.environ.get('RS_SHUTDOWN_STOPS', '6'))   # 20 for the full stress test
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.parametrize('rate_factor', [1.0, 30.0], ids=['100Hz', '3kHz'])
+def test_stop_signals_while_data_flows_end_both_nodes_cleanly(tmp_path, ros_domain,
+                                                              rclpy_context, rate_factor):
+    """SIGINT, SIGTERM and SIGHUP, in turn, reach the estimator and the simulator while
+    measurements flow (100 Hz, then 3 kHz) and the estimator publishes states and /diagnostics
+    every 10 ms: every stop ends both with rc 0 and no traceback. Without the ordered teardown
+    of nodes/common.py, rclpy's signal handler shut the context under a running callback:
+    'Failed to publish: publisher's context is invalid', rc 1 (SIGHUP: rc -1, no handler)."""
+    est_params = dict(ESTIMATOR, **{'diagnostics.period': 0.01})
+    sim_params = dict(SIMULATOR, **{'simulator.steps': 0, 'simulator.rate': 100.0,
+                                    'simulator.rate_factor': rate_factor,
+                                    'simulator.wait_for_subscribers': 1})
+    probe = Probe()
+    rng = np.random.default_rng(14)
+    outcomes = []
+    try:
+        for i in range(STOPS_PER_RATE):
+            # Each run's stamps start at a time of their own: the probe's queue may still hold
+            # the previous run's samples.
+            t_start = (i + 1) * 10 ** 6 * SEC
+            path = write_config(tmp_path, rs_estimator=est_params, gauss_markov_simulator=dict(
+                sim_params, **{'simulator.start_time': float(t_start // SEC)}))
+            probe.meas.clear()
+            probe.states.clear()
+            est = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+            sim = NodeProcess('simulator_node', ros_domain, ['--params-file', path])
+            procs = [est, sim]
+            try:
+                def flowing():
+                    return sum(stamp_of(m) >= t_start for m in probe.meas[-20:]) >= 20 and \
+                        sum(stamp_of(m) >= t_start for m in probe.states[-20:]) >= 20
+                probe.spin_until(flowing, 60.0, f'stop {i}: measurements and estimates flowing')
+                # A moment anywhere inside a publishing period.
+                time.sleep(float(rng.uniform(0.0, 0.05)))
+                sig = STOP_SIGNALS[i % len(STOP_SIGNALS)]
+                order = procs if rng.random() < 0.5 else procs[::-1]
+                for p in order:
+                    p.proc.send_signal(sig)
+                for p in order:
+                    code = p.wait(20.0)
+                    text = p.output()
+                    outcomes.append((p.name, sig.name, code))
+                    assert code == 0, f'stop {i}: {p.name} on {sig.name}: rc {code}\n{text}'
+                    assert 'Traceback' not in text and 'Failed to publish' not in text, text
+            finally:
+                for p in procs:
+                    p.stop()
+    finally:
+        probe.node.destroy_node()
+    assert len(outcomes) == 2 * STOPS_PER_RATE

@@ -22,13 +22,16 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from msg_adapters import fill_diagnostics, ModelLayout, VectorCovLayout
-from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config)
-from rs_estimator.nodes.common import declare, message_class, parameter_value, qos_profile, run
+from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config,
+                                 measurement_names)
+from rs_estimator.nodes.common import (declare, guard_transitions, message_class,
+                                       parameter_value, qos_profile, run, strict_parameters)
 from rs_estimator.nodes.typed_outputs import TypedOutputs
 from rs_estimator.pipeline import Pipeline
 from rs_estimator.wire import CdrError, RawReader, RawVectorWriter, Unsupported
@@ -55,6 +58,7 @@ class _EstimatorMixin:
 
     _active = True
     pipeline = None
+    _syncing = False            # set while the node writes back the pipeline's own mode
     _dropped_inactive = 0       # messages that arrived while a lifecycle node was inactive
     _typed = None               # nodes.typed_outputs.TypedOutputs, when configured
 
@@ -65,6 +69,9 @@ class _EstimatorMixin:
         declare(self, specs)
         self._names = names
         self._specs = {s.name: s for s in estimator_specs(names)}
+        # Read-only, read once: nothing at run time can unlock it.
+        self._locked = bool(self.get_parameter('tuning.locked').value)
+        self._refused_locked = 0
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     def _current_values(self):
@@ -138,6 +145,7 @@ class _EstimatorMixin:
         self._model_dirty = True
         self._rejected_seen = 0
         self._event_seen = ''
+        self._mode_param = self.pipeline.mode
         self.get_logger().info(
             f'{cfg.filter.mode} filter, N={cfg.model.n_states}, P={cfg.model.n_outputs}, '
             f'θ={cfg.filter.theta:g}; sensors: '
@@ -209,6 +217,20 @@ class _EstimatorMixin:
         if pipe.last_event != self._event_seen:
             self._event_seen = pipe.last_event
             self.get_logger().warn(pipe.last_event)
+        if pipe.mode != self._mode_param:
+            self._sync_mode(pipe.mode)
+
+    def _sync_mode(self, mode):
+        """The pipeline changed mode by itself (consistency.action fallback_kf): the
+        parameter filter.mode follows, with its parameter event, so that a parameter client
+        reads the mode that runs. Not a request: the set-parameters callback lets it pass."""
+        self._mode_param = mode
+        self._syncing = True
+        try:
+            self.set_parameters([Parameter('filter.mode', value=mode)])
+        finally:
+            self._syncing = False
+        self.get_logger().info(f'filter.mode now reads {mode!r} (automatic change)')
 
     # -- output ----------------------------------------------------------------------------
     def _publish(self, est):
@@ -255,6 +277,10 @@ class _EstimatorMixin:
         level, message = d.pop('level'), d.pop('message')
         d['active'] = self._active
         d['dropped_inactive'] = self._dropped_inactive
+        d['tuning_locked'] = self._locked
+        d['refused_locked'] = self._refused_locked
+        if hasattr(self, 'refused_transitions'):
+            d['refused_transitions'] = self.refused_transitions
         msg = fill_diagnostics(DiagnosticArray(), DiagnosticStatus, KeyValue, now,
                                f'{self.get_name()}: estimator', self.get_fully_qualified_name(),
                                level, message, {k: v for k, v in d.items() if v is not None})
@@ -272,6 +298,19 @@ class _EstimatorMixin:
         return response
 
     def _on_set_parameters(self, params):
+        if self._syncing:
+            return SetParametersResult(successful=True)     # the pipeline's own change
+        if self._locked:
+            # Anyone on the domain can call the parameter service (no SROS2 here): an
+            # operational node refuses every change, before anything is validated.
+            self._refused_locked += 1
+            names = ', '.join(p.name for p in params)
+            self.get_logger().warn(f'refused parameter change of {names}: tuning.locked is '
+                                   f'true ({self._refused_locked} refused so far)',
+                                   throttle_duration_sec=WARN_PERIOD_S)
+            return SetParametersResult(
+                successful=False, reason=f'tuning.locked is true: run-time changes are '
+                f'refused ({names}); restart the node with tuning.locked false to tune')
         changes = {}
         for p in params:
             if p.name == 'use_sim_time':
@@ -289,6 +328,7 @@ class _EstimatorMixin:
             self.get_logger().warn(f'rejected parameter change: {exc}')
             return SetParametersResult(successful=False, reason=str(exc))
         self._model_dirty = True
+        self._mode_param = self.pipeline.mode
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{k}={v!r}' for k, v in changes.items()))
         return SetParametersResult(successful=True)
@@ -307,12 +347,16 @@ class LifecycleEstimatorNode(_EstimatorMixin, LifecycleNode):
     """The estimator as a managed node (``estimator_node --lifecycle``): parameters are
     declared at start; configure builds the pipeline (a bad config fails the transition with
     the reason), activate starts filtering, deactivate drops input (state kept), cleanup
-    destroys the pipeline. /diagnostics runs from configure on and reports ``active``."""
+    destroys the pipeline. /diagnostics runs from configure on and reports ``active``.
+    A transition not available in the current state is answered as failed, logged and
+    counted (``refused_transitions``); an exception in a callback goes through on_error,
+    which tears down to unconfigured."""
 
     _active = False
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
+        guard_transitions(self)
         self._declare_all()
 
     def on_configure(self, state):
@@ -342,14 +386,47 @@ class LifecycleEstimatorNode(_EstimatorMixin, LifecycleNode):
             self._teardown()
         return TransitionCallbackReturn.SUCCESS
 
+    def on_error(self, state):
+        self.get_logger().error(f'error while leaving {state.label}: back to unconfigured')
+        self._active = False
+        if self.pipeline is not None:
+            try:
+                self._teardown()
+            except Exception as exc:  # a _build that failed half-way left some entities out
+                self.get_logger().error(f'teardown after the error: {exc}')
+                self.pipeline = None
+        return TransitionCallbackReturn.SUCCESS
+
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = list(sys.argv if argv is None else argv)
-    lifecycle = '--lifecycle' in args
-    if lifecycle:
-        args.remove('--lifecycle')
-    return run(LifecycleEstimatorNode if lifecycle else EstimatorNode, args, 'estimator_node',
-               __doc__.splitlines()[0] + ' (--lifecycle: a managed node)')
+    flags = {flag: flag in args for flag in ('--lifecycle', '--autostart')}
+    for flag, given in flags.items():
+        if given:
+            args.remove(flag)
+    if flags['--autostart'] and not flags['--lifecycle']:
+        print('estimator_node: --autostart needs --lifecycle', file=sys.stderr)
+        return 2
+    make = LifecycleEstimatorNode if flags['--lifecycle'] else EstimatorNode
+    if flags['--autostart']:
+        make = _autostarted
+    return run(make, args, 'estimator_node',
+               __doc__.splitlines()[0] + ' (--lifecycle: a managed node; --autostart: '
+               'configured and activated at start, as a launch file wants it)',
+               check_config=strict_parameters(NODE_NAME, 'estimator', _estimator_specs))
+
+
+def _autostarted():
+    """A managed node taken through configure and activate at once (a failed configure
+    is logged and leaves it unconfigured, for a lifecycle client to retry)."""
+    node = LifecycleEstimatorNode()
+    if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+        node.trigger_activate()
+    return node
+
+
+def _estimator_specs(raw):
+    return estimator_specs(measurement_names(raw))
 
 
 if __name__ == '__main__':

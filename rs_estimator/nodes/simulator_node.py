@@ -24,7 +24,8 @@ from sensor_msgs.msg import JointState
 
 from msg_adapters import compile_writer, fill_vector
 from rs_estimator.config import SIMULATOR_PARAMS, load_simulator_config
-from rs_estimator.nodes.common import declare, message_class, qos_profile, run
+from rs_estimator.nodes.common import (declare, message_class, qos_profile, run,
+                                       strict_parameters)
 from rs_estimator.plant import PlantSimulator
 
 NODE_NAME = 'gauss_markov_simulator'
@@ -59,6 +60,7 @@ class SimulatorNode(Node):
         self._t0_ns: Optional[int] = None
         self._wall0 = None
         self.exit_code = 0
+        self.finished = False
         self._done_at = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
         period = min(0.01, 1.0 / self._wall_rate)
@@ -97,7 +99,7 @@ class SimulatorNode(Node):
             # Linger briefly after the last sample so reliable subscribers get everything.
             if time.monotonic() - self._done_at > 1.0:
                 self._timer.cancel()
-                self.context.try_shutdown()
+                self.finished = True        # ends the spin loop of nodes.common.run
             return
         if self._t0_ns is None and not self._start():
             return
@@ -131,7 +133,9 @@ class SimulatorNode(Node):
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    return run(SimulatorNode, argv, 'simulator_node', __doc__.splitlines()[0])
+    return run(SimulatorNode, argv, 'simulator_node', __doc__.splitlines()[0],
+               check_config=strict_parameters(NODE_NAME, 'simulator',
+                                              lambda raw: SIMULATOR_PARAMS))
 
 
 if __name__ == '__main__':
