@@ -228,6 +228,7 @@ DEPENDENCIES = {
     'geometry_msgs': ('geometry_msgs', None), 'sensor_msgs': ('sensor_msgs', None),
     'diagnostic_msgs': ('diagnostic_msgs', None), 'rosgraph_msgs': ('rosgraph_msgs', None),
     'lifecycle_msgs': ('lifecycle_msgs', None),
+    'nav_msgs': ('nav_msgs', None), 'visualization_msgs': ('visualization_msgs', None),
     'launch': ('launch', None), 'launch_ros': ('launch_ros', None),
     'numpy': ('python3-numpy', 'numpy'), 'scipy': ('python3-scipy', 'scipy'),
     'yaml': ('python3-yaml', 'pyyaml'), 'mcap': ('python3-mcap', 'mcap'),
