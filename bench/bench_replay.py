@@ -69,6 +69,41 @@ def bench_mcap_ros2(mcap_file):
     return n
 
 
+def bench_mcap_raw(mcap_file):
+    """The library's reader alone, no decode: what the numpy chunk path competes with."""
+    from mcap.reader import make_reader
+    n = 0
+    with open(mcap_file, 'rb') as f:
+        for _ in make_reader(f).iter_messages(log_time_order=False):
+            n += 1
+    return n
+
+
+def bench_mcap_write(mcap_file, out_file):
+    """The library's Writer.add_message per message (payloads as read): what the numpy
+    chunk layout of the writer competes with."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+    with open(mcap_file, 'rb') as f:
+        msgs = [(m.log_time, m.data) for _, _, m in make_reader(f).iter_messages(
+            log_time_order=False)]
+    t = time.perf_counter()
+    with open(out_file, 'wb') as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start('ros2', 'bench')
+        c = w.register_channel('/measurement', 'cdr', w.register_schema('x', 'ros2msg', b''))
+        for lt, data in msgs:
+            w.add_message(c, log_time=lt, data=data, publish_time=lt)
+        w.finish()
+    return time.perf_counter() - t, len(msgs)
+
+
+def bench_ours_read(bag):
+    """rs-bag's reader alone (the library's records, numpy inside chunks), no decode."""
+    from rs_estimator.bag.bag import BagReader
+    return sum(len(b) for _, _, b in BagReader(bag).blocks())
+
+
 def bench_rosbags(bag):
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
@@ -124,7 +159,24 @@ def main(argv=None):
         rows.append(('mcap_ros2 decode', dt, n))
         dt, n = timed(lambda: bench_rosbags(bag), args.repeat)
         rows.append(('rosbags deserialize', dt, n))
+        dt, n = timed(lambda: bench_mcap_raw(mcap_file), args.repeat)
+        rows.append(('mcap iter_messages (raw, no decode)', dt, n))
+        dt, n = timed(lambda: bench_ours_read(bag), args.repeat)
+        rows.append(('rs-bag read (raw, no decode)', dt, n))
+        dt, n = bench_mcap_write(mcap_file, os.path.join(tmp, 'lib.mcap'))
+        rows.append(('mcap Writer.add_message (zstd)', dt, n))
+        t = time.perf_counter()
+        make_bag(os.path.join(tmp, 'again'), args.messages)
+        rows.append(('rs-bag write (BagWriter.write_columns, zstd)',
+                     time.perf_counter() - t, args.messages))
         out = os.path.join(tmp, 'out')
+
+        def ours_no_output():
+            r = replay(bag, vs, progress=False)
+            assert r.engine == 'batch'
+            return r.input_messages
+        dt, n = timed(ours_no_output, args.repeat)
+        rows.append(('rs-bag replay (batch, no output bag)', dt, n))
 
         def ours():
             r = replay(bag, vs, output=out, progress=False, overwrite=True)
@@ -143,11 +195,14 @@ def main(argv=None):
         ref = rows[0][2] / rows[0][1]
         print(f'output bag: {out_size / 1e6:.1f} MB, 4 x {args.messages} messages')
         print()
-        print(f'| {"path":<44} | {"s":>8} | {"msg/s":>12} | {"vs mcap_ros2":>12} |')
-        print(f'|{"-" * 46}|{"-" * 10}|{"-" * 14}|{"-" * 14}|')
+        ref2 = rows[1][2] / rows[1][1]
+        print(f'| {"path":<44} | {"s":>8} | {"msg/s":>12} | {"vs mcap_ros2":>12} | '
+              f'{"vs rosbags":>10} |')
+        print(f'|{"-" * 46}|{"-" * 10}|{"-" * 14}|{"-" * 14}|{"-" * 12}|')
         for name, dt, n in rows:
             rate = n / dt
-            print(f'| {name:<44} | {dt:8.3f} | {rate:12,.0f} | {rate / ref:11.2f}x |')
+            print(f'| {name:<44} | {dt:8.3f} | {rate:12,.0f} | {rate / ref:11.2f}x | '
+                  f'{rate / ref2:9.2f}x |')
         print()
         print(f'(min of {args.repeat} runs each; the step row is one run; 2-core machine, '
               f'shared)')

@@ -1,46 +1,47 @@
-"""MCAP files, written and read in array blocks rather than one Python call per message.
+"""MCAP files through the `mcap` library, with numpy only where a benchmark shows it matters.
 
-The `mcap` package spends about 3 µs of Python per message each way, which alone would cap a
-replay at ~150k msg/s. Here a chunk's records are built and parsed with numpy: the writer
-lays out many fixed-size messages of a channel at once, and the reader takes the per-chunk
-MessageIndex records (which follow every chunk in the data section, so they survive a lost
-summary) as arrays of offsets and gathers the payloads with one fancy index.
+The library does the container: :class:`mcap.stream_reader.StreamReader` walks every file
+(summary or not; unknown opcodes skipped as the spec says; data-section and chunk CRCs
+checked), its record classes parse every record, :func:`mcap.stream_reader.
+get_chunk_data_stream` decompresses chunks, and :class:`mcap.writer.Writer` writes the header,
+schemas, channels, metadata, statistics, indexes, summary and footer. Two fast paths remain,
+both measured against the library's per-message calls in ``bench/bench_replay.py`` (about 3 µs
+of Python per message each way, which would cap a replay at ~150k msg/s):
 
-Damage handling: the reader never trusts the summary. It walks the data section record by
-record from the start, checks every length against the bytes that are there, every chunk
-against its CRC, and proves that the indexed messages and the other records tile each chunk.
-A record cut short at the end of the file ends the walk with :class:`BagTruncatedError` after
-every complete message before the cut (including those at the front of a cut chunk) has been
-yielded; bytes that fail a CRC or make no sense raise :class:`BagCorruptError`. Both carry
-the byte offset.
+* reading: a chunk's messages come from the chunk's own MessageIndex records (the library's
+  records, taken as raw bytes so that 10^4 offsets are one ``np.frombuffer``), checked to tile
+  the decompressed chunk; a chunk without a usable index is walked by the library
+  (:func:`mcap.stream_reader.breakup_chunk`). One reader: there is no second parser of the file.
+* writing: the message records of a chunk are laid out as arrays and handed to the library's
+  ``Chunk`` / ``MessageIndex`` / ``ChunkIndex`` records (:class:`McapWriter`).
+
+Damage: reading stops at the first record that is cut short or malformed, after yielding every
+complete message before it -- including the complete messages at the front of a chunk the
+file cuts (the writer ends a zstd block every 16 KiB so that a cut loses little). The error
+(:class:`BagTruncatedError` / :class:`BagCorruptError`) names the file and the byte offset.
 """
 
 from __future__ import annotations
 
+import io
 import mmap
 import os
 import struct
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, Iterator, List, Optional, Tuple
 
 import numpy as np
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.records import (Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message,
+                          Schema, Statistics)
+from mcap.stream_reader import (breakup_chunk, CRCValidationError, get_chunk_data_stream,
+                                StreamReader)
+from mcap.writer import CompressionType, IndexType, Writer
 
 MAGIC = b'\x89MCAP0\r\n'
-
-OP_HEADER = 0x01
-OP_FOOTER = 0x02
-OP_SCHEMA = 0x03
-OP_CHANNEL = 0x04
-OP_MESSAGE = 0x05
-OP_CHUNK = 0x06
-OP_MESSAGE_INDEX = 0x07
-OP_CHUNK_INDEX = 0x08
-OP_METADATA = 0x0C
-OP_METADATA_INDEX = 0x0D
-OP_STATISTICS = 0x0B
-OP_SUMMARY_OFFSET = 0x0E
-OP_DATA_END = 0x0F
 
 # A Message record: opcode u8, length u64, channel_id u16, sequence u32, log_time u64,
 # publish_time u64, then the payload.
@@ -48,6 +49,9 @@ MESSAGE_HEAD = 1 + 8 + 2 + 4 + 8 + 8
 _MSG_HEAD_DTYPE = np.dtype([('op', 'u1'), ('length', '<u8'), ('channel', '<u2'),
                             ('sequence', '<u4'), ('log_time', '<u8'), ('publish_time', '<u8')])
 assert _MSG_HEAD_DTYPE.itemsize == MESSAGE_HEAD
+
+__all__ = ['BagError', 'BagTruncatedError', 'BagCorruptError', 'Channel', 'McapReader',
+           'McapWriter', 'MessageBlock', 'Schema', 'Summary']
 
 
 class BagError(Exception):
@@ -76,40 +80,11 @@ class BagCorruptError(BagError):
                          f'{messages_read} messages before it were read')
 
 
-# ----------------------------------------------------------------------------- encoding
-
-def _str(s: str) -> bytes:
-    b = s.encode()
-    return struct.pack('<I', len(b)) + b
-
-
-def _map_str(m: Dict[str, str]) -> bytes:
-    body = b''.join(_str(k) + _str(v) for k, v in sorted(m.items()))
-    return struct.pack('<I', len(body)) + body
-
-
-def _record(op: int, body: bytes) -> bytes:
-    return struct.pack('<BQ', op, len(body)) + body
-
-
-@dataclass(frozen=True)
-class Schema:
-    id: int
-    name: str
-    encoding: str
-    data: bytes
-
-
-@dataclass(frozen=True)
-class Channel:
-    id: int
-    schema_id: int
-    topic: str
-    message_encoding: str
-    metadata: Dict[str, str] = field(default_factory=dict)
-
+# ----------------------------------------------------------------------------- writing
 
 FLUSH_EVERY = 16384
+_COMPRESSION = {'zstd': CompressionType.ZSTD, 'lz4': CompressionType.LZ4,
+                '': CompressionType.NONE}
 
 
 def _compress(data: bytes, compression: str) -> bytes:
@@ -128,9 +103,65 @@ def _compress(data: bytes, compression: str) -> bytes:
     if compression == 'lz4':
         import lz4.frame
         return lz4.frame.compress(data)
-    if compression == '':
-        return data
-    raise ValueError(f"compression must be 'zstd', 'lz4' or '', got {compression!r}")
+    return data
+
+
+class _LibraryWriter(Writer):
+    """The library's Writer plus one call: a chunk whose message records are already laid out.
+
+    Everything else -- header, schemas, channels, metadata, DataEnd, summary, statistics,
+    chunk indexes, summary offsets, footer -- is the library's code. The attributes used are
+    mcap 1.6.0's (pinned in requirements.txt); test_bag_io reads every file back with the
+    library's own readers.
+    """
+
+    def add_chunk(self, records: bytes, t0: int, t1: int, compression: str,
+                  index: Dict[int, np.ndarray], counts: Dict[int, int]):
+        builder = self._Writer__chunk_builder
+        if builder.num_messages:
+            self._Writer__finalize_chunk()
+        # Schemas and channels registered since the last chunk wait in the library's chunk
+        # builder; they go first in this chunk, before the messages that use them.
+        head = builder.end()
+        builder.reset()
+        data = head + records
+        comp = _compress(data, compression)
+        chunk = Chunk(compression=compression, data=comp, message_start_time=t0,
+                      message_end_time=t1, uncompressed_crc=zlib.crc32(data),
+                      uncompressed_size=len(data))
+        rb = self._Writer__record_builder
+        stream = self._Writer__stream
+        self._Writer__flush()
+        start = stream.tell()
+        chunk.write(rb)
+        ci = ChunkIndex(message_start_time=t0, message_end_time=t1, chunk_start_offset=start,
+                        chunk_length=rb.count, message_index_offsets={},
+                        message_index_length=0, compression=compression,
+                        compressed_size=len(comp), uncompressed_size=len(data))
+        self._Writer__flush()
+        index_start = stream.tell()
+        for cid, pairs in index.items():
+            ci.message_index_offsets[cid] = index_start + rb.count
+            p = np.array(pairs, dtype='<u8')
+            p[:, 1] += len(head)
+            body = p.tobytes()
+            rb.start_record(Opcode.MESSAGE_INDEX)
+            rb.write2(cid)
+            rb.write4(len(body))
+            rb.write(body)
+            rb.finish_record()
+        ci.message_index_length = rb.count
+        self._Writer__flush()
+        self._Writer__chunk_indices.append(ci)
+        st = self._Writer__statistics
+        first = st.message_count == 0
+        n = sum(counts.values())
+        st.message_start_time = t0 if first else min(st.message_start_time, t0)
+        st.message_end_time = t1 if first else max(st.message_end_time, t1)
+        st.message_count += n
+        st.chunk_count += 1
+        for cid, k in counts.items():
+            st.channel_message_counts[cid] += k
 
 
 class McapWriter:
@@ -138,30 +169,30 @@ class McapWriter:
 
     Messages are buffered; :meth:`flush` sorts everything pending by log time (stable, so
     ties keep the order they were added in) and writes it as chunks of about ``chunk_size``
-    uncompressed bytes, each followed by its MessageIndex records; :meth:`close` writes the
-    summary (schemas, channels, statistics, chunk indexes, summary offsets) and the footer.
-    The output depends only on the calls made, never on the clock, so equal inputs give
-    byte-equal files.
+    uncompressed bytes; :meth:`close` has the library write the summary and footer. The
+    output depends only on the calls made, never on the clock.
     """
 
     def __init__(self, path, profile: str = 'ros2', library: str = 'rs_estimator',
                  compression: str = 'zstd', chunk_size: int = 1 << 20,
                  auto_flush: Optional[int] = None):
-        _compress(b'', compression)
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression must be 'zstd', 'lz4' or '', got {compression!r}")
         self._auto_flush = int(chunk_size if auto_flush is None else auto_flush)
         self.path = str(path)
         self._f = open(self.path, 'wb')
+        self._w = _LibraryWriter(self._f, chunk_size=chunk_size,
+                                 compression=_COMPRESSION[compression],
+                                 index_types=IndexType.ALL)
+        self._w.start(profile, library)
         self._compression = compression
         self._chunk_size = int(chunk_size)
-        self._crc = 0
-        self._pos = 0
         self.schemas: Dict[int, Schema] = {}
         self.channels: Dict[int, Channel] = {}
         self._pending: List[Tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         self._single: Dict[Tuple[int, int], list] = {}
         self._pending_bytes = 0
         self._added = 0
-        self._chunk_indexes: List[bytes] = []
         self.message_count = 0
         self.channel_counts: Dict[int, int] = {}
         self.start_time: Optional[int] = None
@@ -169,41 +200,21 @@ class McapWriter:
         self._seq: Dict[int, int] = {}
         self._metadata: List[Tuple[str, Dict[str, str]]] = []
         self._closed = False
-        self._emit(MAGIC)
-        self._emit(_record(OP_HEADER, _str(profile) + _str(library)))
-
-    def _emit(self, data: bytes, crc: bool = True):
-        self._f.write(data)
-        if crc:
-            self._crc = zlib.crc32(data, self._crc)
-        self._pos += len(data)
 
     def add_schema(self, name: str, encoding: str, data: bytes) -> int:
-        sid = len(self.schemas) + 1
-        s = Schema(sid, name, encoding, bytes(data))
-        self.schemas[sid] = s
-        self._emit(self._schema_record(s))
+        sid = self._w.register_schema(name, encoding, bytes(data))
+        self.schemas[sid] = Schema(id=sid, name=name, encoding=encoding, data=bytes(data))
         return sid
 
     def add_channel(self, topic: str, schema_id: int, message_encoding: str = 'cdr',
                     metadata: Optional[Dict[str, str]] = None) -> int:
-        cid = len(self.channels) + 1
-        c = Channel(cid, schema_id, topic, message_encoding, dict(metadata or {}))
-        self.channels[cid] = c
+        md = dict(metadata or {})
+        cid = self._w.register_channel(topic, message_encoding, schema_id, md)
+        self.channels[cid] = Channel(id=cid, schema_id=schema_id, topic=topic,
+                                     message_encoding=message_encoding, metadata=md)
         self.channel_counts[cid] = 0
         self._seq[cid] = 0
-        self._emit(self._channel_record(c))
         return cid
-
-    @staticmethod
-    def _schema_record(s: Schema) -> bytes:
-        return _record(OP_SCHEMA, struct.pack('<H', s.id) + _str(s.name) + _str(s.encoding)
-                       + struct.pack('<I', len(s.data)) + s.data)
-
-    @staticmethod
-    def _channel_record(c: Channel) -> bytes:
-        return _record(OP_CHANNEL, struct.pack('<HH', c.id, c.schema_id) + _str(c.topic)
-                       + _str(c.message_encoding) + _map_str(c.metadata))
 
     def write(self, channel_id: int, log_time: int, data: bytes,
               publish_time: Optional[int] = None):
@@ -291,66 +302,43 @@ class McapWriter:
             seqs[sel] = np.arange(s0, s0 + sel.shape[0], dtype=np.uint64).astype(np.uint32)
             self._seq[int(cid)] = s0 + sel.shape[0]
         head = np.empty(m, dtype=_MSG_HEAD_DTYPE)
-        head['op'] = OP_MESSAGE
+        head['op'] = Opcode.MESSAGE
         head['length'] = lengths - 9
         head['channel'] = c
         head['sequence'] = seqs
         head['log_time'] = lts[idx]
         head['publish_time'] = pts[idx]
-        # Each block's records are laid out contiguously (row copies), then one byte gather
-        # puts them in log-time order: cheaper than scattering heads and payloads apart.
+        # Each block's records are built as rows (one copy of heads, one of payloads) and
+        # put at their places in the chunk with one strided copy when they are evenly spaced
+        # (a topic alone, or topics at the same stamps interleaved), else one row scatter.
         bsel = blk[idx]
-        pieces = []
-        src_start = np.empty(m, dtype=np.int64)
-        base = 0
+        out = np.empty(total, dtype=np.uint8)
         for b in np.unique(bsel).tolist():
             sel = np.nonzero(bsel == b)[0]
             pay = blocks[b][4][row[idx[sel]]]
-            rec = np.empty((sel.shape[0], MESSAGE_HEAD + pay.shape[1]), dtype=np.uint8)
+            k, width = sel.shape[0], MESSAGE_HEAD + pay.shape[1]
+            rec = np.empty((k, width), dtype=np.uint8)
             rec[:, :MESSAGE_HEAD] = head[sel].view(np.uint8).reshape(-1, MESSAGE_HEAD)
             rec[:, MESSAGE_HEAD:] = pay
-            pieces.append(rec.reshape(-1))
-            src_start[sel] = base + np.arange(sel.shape[0]) * rec.shape[1]
-            base += rec.size
-        nb = len(pieces)
-        if nb == 1:
-            out = pieces[0]        # one block: already in order
-        elif m % nb == 0 and np.all(np.diff(bsel[:nb]) > 0) and np.array_equal(
-                bsel.reshape(-1, nb), np.broadcast_to(bsel[:nb], (m // nb, nb))):
-            # Blocks at the same stamps (inputs and the estimates of each step) interleave
-            # round robin: the rows side by side are the chunk.
-            out = np.hstack([p.reshape(m // nb, -1) for p in pieces]).reshape(-1)
-        else:
-            src = np.concatenate(pieces)
-            gather = np.repeat(src_start - offsets, lengths) + np.arange(total)
-            out = src[gather]
-        data = out.tobytes()
+            dest = offsets[sel]
+            step = int(dest[1] - dest[0]) if k > 1 else width
+            if k == 1 or (step >= width and np.all(np.diff(dest) == step)):
+                np.lib.stride_tricks.as_strided(out[int(dest[0]):], shape=(k, width),
+                                                strides=(step, 1), writeable=True)[:] = rec
+            else:
+                out[dest[:, None] + np.arange(width)] = rec
         t0 = int(lts[idx].min())
         t1 = int(lts[idx].max())
-        comp = _compress(data, self._compression)
-        body = (struct.pack('<QQQI', t0, t1, len(data), zlib.crc32(data)) +
-                _str(self._compression) + struct.pack('<Q', len(comp)) + comp)
-        chunk_start = self._pos
-        self._emit(_record(OP_CHUNK, body))
-        chunk_length = self._pos - chunk_start
-        index_start = self._pos
-        index_offsets = {}
-        for cid in np.unique(c):
+        index, counts = {}, {}
+        for cid in np.unique(c).tolist():
             sel = np.nonzero(c == cid)[0]
             pairs = np.empty((sel.shape[0], 2), dtype='<u8')
             pairs[:, 0] = lts[idx[sel]]
             pairs[:, 1] = offsets[sel]
-            pb = pairs.tobytes()
-            index_offsets[int(cid)] = self._pos
-            self._emit(_record(OP_MESSAGE_INDEX,
-                               struct.pack('<HI', int(cid), len(pb)) + pb))
-            self.channel_counts[int(cid)] += int(sel.shape[0])
-        mi = b''.join(struct.pack('<HQ', k, v) for k, v in index_offsets.items())
-        self._chunk_indexes.append(_record(OP_CHUNK_INDEX, (
-            struct.pack('<QQQQ', t0, t1, chunk_start, chunk_length) +
-            struct.pack('<I', len(mi)) + mi +
-            struct.pack('<Q', self._pos - index_start) + _str(self._compression) +
-            struct.pack('<QQ', len(comp), len(data)))))
+            index[cid] = pairs
+            counts[cid] = int(sel.shape[0])
+            self.channel_counts[cid] += counts[cid]
+        self._w.add_chunk(out.tobytes(), t0, t1, self._compression, index, counts)
         self.message_count += m
         self.start_time = t0 if self.start_time is None else min(self.start_time, t0)
         self.end_time = t1 if self.end_time is None else max(self.end_time, t1)
@@ -363,44 +351,9 @@ class McapWriter:
         if self._closed:
             return
         self.flush()
-        meta_index = []
         for name, data in self._metadata:
-            start = self._pos
-            self._emit(_record(OP_METADATA, _str(name) + _map_str(data)))
-            meta_index.append(_record(OP_METADATA_INDEX, struct.pack(
-                '<QQ', start, self._pos - start) + _str(name)))
-        self._emit(_record(OP_DATA_END, struct.pack('<I', self._crc)))
-        summary_start = self._pos
-        groups = []
-        summary = []
-
-        def group(op, records):
-            start = summary_start + sum(len(r) for r in summary)
-            summary.extend(records)
-            length = sum(len(r) for r in records)
-            if records:
-                groups.append((op, start, length))
-
-        group(OP_SCHEMA, [self._schema_record(s) for s in self.schemas.values()])
-        group(OP_CHANNEL, [self._channel_record(c) for c in self.channels.values()])
-        counts = b''.join(struct.pack('<HQ', k, v) for k, v in self.channel_counts.items())
-        stats = struct.pack('<QHIIII', self.message_count, len(self.schemas),
-                            len(self.channels), 0, len(self._metadata),
-                            len(self._chunk_indexes))
-        stats += struct.pack('<QQ', self.start_time or 0, self.end_time or 0)
-        stats += struct.pack('<I', len(counts)) + counts
-        group(OP_STATISTICS, [_record(OP_STATISTICS, stats)])
-        group(OP_CHUNK_INDEX, self._chunk_indexes)
-        group(OP_METADATA_INDEX, meta_index)
-        summary_offset_start = summary_start + sum(len(r) for r in summary)
-        for op, start, length in groups:
-            summary.append(_record(OP_SUMMARY_OFFSET, struct.pack('<BQQ', op, start, length)))
-        sdata = b''.join(summary)
-        footer_head = struct.pack('<BQQQ', OP_FOOTER, 20, summary_start, summary_offset_start)
-        crc = zlib.crc32(footer_head, zlib.crc32(sdata))
-        self._emit(sdata, crc=False)
-        self._emit(footer_head + struct.pack('<I', crc), crc=False)
-        self._emit(MAGIC, crc=False)
+            self._w.add_metadata(name, data)
+        self._w.finish()
         self._f.close()
         self._closed = True
 
@@ -414,11 +367,7 @@ class McapWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self.close()
-        else:
-            self.flush()
-            self.close()
+        self.close()
 
 
 # ----------------------------------------------------------------------------- reading
@@ -464,60 +413,106 @@ class MessageBlock:
         return self.buf[off[:, None] + np.arange(L)]
 
 
-_U64 = struct.Struct('<Q')
-_U32 = struct.Struct('<I')
-_U16 = struct.Struct('<H')
+def _messages_block(msgs: List[Message]) -> MessageBlock:
+    """A block from the library's Message records (payloads concatenated into one buffer)."""
+    lengths = np.array([len(m.data) for m in msgs], dtype=np.int64)
+    offsets = np.zeros(len(msgs), dtype=np.int64)
+    np.cumsum(lengths[:-1], out=offsets[1:])
+    buf = np.frombuffer(b''.join(m.data for m in msgs), dtype=np.uint8)
+    return MessageBlock(np.array([m.channel_id for m in msgs], dtype=np.uint16),
+                        np.array([m.log_time for m in msgs], dtype=np.int64),
+                        np.array([m.publish_time for m in msgs], dtype=np.int64),
+                        offsets, lengths, buf)
 
 
-class _Cut(Exception):
-    """Internal: a record runs past the end of the data it is in."""
+class _Short(Exception):
+    """Internal: the file ends inside a read of ``need`` bytes at ``pos``."""
+
+    def __init__(self, pos: int, need: int):
+        self.pos = pos
+        self.need = need
 
 
-def _read_str(b, pos: int, end: int) -> Tuple[str, int]:
-    if pos + 4 > end:
-        raise _Cut()
-    n = _U32.unpack_from(b, pos)[0]
-    if pos + 4 + n > end:
-        raise _Cut()
-    return bytes(b[pos + 4:pos + 4 + n]).decode('utf-8', errors='replace'), pos + 4 + n
+class _Exact:
+    """A read-only view of the mapped file whose reads are all or nothing: the library's
+    ReadDataStream would otherwise hand a short payload to a record at a cut."""
+
+    def __init__(self, data):
+        self._d = data
+        self.pos = 0
+
+    def read(self, n=-1):
+        if n is None or n < 0:
+            n = len(self._d) - self.pos
+        if self.pos + n > len(self._d):
+            raise _Short(self.pos, n)
+        out = self._d[self.pos:self.pos + n]
+        self.pos += n
+        return out
 
 
-def _read_map(b, pos: int, end: int) -> Tuple[Dict[str, str], int]:
-    if pos + 4 > end:
-        raise _Cut()
-    n = _U32.unpack_from(b, pos)[0]
-    stop = pos + 4 + n
-    if stop > end:
-        raise _Cut()
-    pos += 4
-    out = {}
-    while pos < stop:
-        k, pos = _read_str(b, pos, stop)
-        v, pos = _read_str(b, pos, stop)
-        out[k] = v
-    return out, stop
+class _RawIndex:
+    """A MessageIndex record kept as bytes (channel u16, length u32, (time, offset) u64 pairs)."""
+
+    __slots__ = ('body',)
+
+    def __init__(self, body: bytes):
+        self.body = body
 
 
-def _parse_schema(b, pos, end) -> Schema:
-    sid = _U16.unpack_from(b, pos)[0]
-    name, p = _read_str(b, pos + 2, end)
-    enc, p = _read_str(b, p, end)
-    if p + 4 > end:
-        raise _Cut()
-    n = _U32.unpack_from(b, p)[0]
-    if p + 4 + n > end:
-        raise _Cut()
-    return Schema(sid, name, enc, bytes(b[p + 4:p + 4 + n]))
+class _Records(StreamReader):
+    """The library's stream reader, remembering where each record starts, keeping
+    MessageIndex records as bytes, and parsing each record from exactly its own bytes (so a
+    malformed record is reported where it is, and cannot throw the walk off)."""
+
+    _PARSE = {Opcode.CHANNEL: Channel, Opcode.SCHEMA: Schema, Opcode.HEADER: Header,
+              Opcode.DATA_END: DataEnd, Opcode.FOOTER: Footer, Opcode.STATISTICS: Statistics}
+
+    def __init__(self, raw: _Exact):
+        super().__init__(raw, emit_chunks=True, validate_crcs=True, record_size_limit=None)
+        self._raw = raw
+        self.record_start = 8
+        self.record_op = None
+        self.inside = False     # in a record's body (not its 9-byte head)
+
+    def _read_record(self, opcode: int, length: int):
+        self.record_start = self._raw.pos - 9
+        self.record_op = opcode
+        self.inside = True
+        rec = self._one(opcode, length)
+        self.inside = False
+        return rec
+
+    def _one(self, opcode: int, length: int):
+        if opcode == Opcode.MESSAGE:
+            if length < 22:
+                raise _Malformed('message record shorter than its 22-byte header')
+            return Message.read(self._stream, length)
+        if opcode == Opcode.CHUNK:
+            return Chunk.read(self._stream)
+        body = self._stream.read(length)
+        if opcode == Opcode.MESSAGE_INDEX:
+            return _RawIndex(body)
+        cls = self._PARSE.get(opcode)
+        if cls is None:
+            return None     # unknown, or not needed here (indexes, attachments): skipped
+        return _parse(cls, body)
 
 
-def _parse_channel(b, pos, end) -> Channel:
-    if pos + 4 > end:
-        raise _Cut()
-    cid, sid = struct.unpack_from('<HH', b, pos)
-    topic, p = _read_str(b, pos + 4, end)
-    enc, p = _read_str(b, p, end)
-    meta, p = _read_map(b, p, end)
-    return Channel(cid, sid, topic, enc, meta)
+class _Malformed(Exception):
+    pass
+
+
+def _parse(cls, body: bytes):
+    s = ReadDataStream(io.BytesIO(body))
+    try:
+        rec = cls.read(s)
+    except (McapError, struct.error, UnicodeDecodeError, ValueError) as exc:
+        raise _Malformed(f'{cls.__name__} record does not parse: {exc}') from None
+    if s.count != len(body) and cls not in (Footer, DataEnd, Statistics, Header):
+        raise _Malformed(f'{cls.__name__} record is {len(body)} bytes, its fields '
+                         f'{s.count}')
+    return rec
 
 
 @dataclass
@@ -533,7 +528,7 @@ class Summary:
 
 
 class McapReader:
-    """Read an MCAP file by walking its data section; see the module docstring."""
+    """Read one MCAP file; see the module docstring."""
 
     def __init__(self, path):
         self.path = str(path)
@@ -541,88 +536,44 @@ class McapReader:
             # Mapped, not read: a bag of many GB costs address space, not memory.
             size = os.fstat(f.fileno()).st_size
             self._data = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if size else b''
+        self.size = size
         self.profile: Optional[str] = None
         self.library: Optional[str] = None
         self.schemas: Dict[int, Schema] = {}
         self.channels: Dict[int, Channel] = {}
         self._summary: Optional[Summary] = None
         self._summary_read = False
-        self._read_header()
-
-    # -- header, footer, summary
-
-    def _read_header(self):
         d = self._data
-        if len(d) < len(MAGIC):
-            if MAGIC.startswith(d):
+        if d[:len(MAGIC)] != MAGIC:
+            if len(d) < len(MAGIC) and MAGIC.startswith(bytes(d)):
                 raise BagTruncatedError(self.path, len(d), 'file shorter than the MCAP magic', 0)
             raise BagCorruptError(self.path, 0, 'not an MCAP file (bad magic)', 0)
-        if d[:8] != MAGIC:
-            raise BagCorruptError(self.path, 0, 'not an MCAP file (bad magic)', 0)
-        if len(d) >= 17 and d[8] == OP_HEADER:
-            n = _U64.unpack_from(d, 9)[0]
-            try:
-                self.profile, p = _read_str(d, 17, min(len(d), 17 + n))
-                self.library, _ = _read_str(d, p, min(len(d), 17 + n))
-            except _Cut:
-                pass
+        try:
+            rec = next(_Records(_Exact(d)).records)
+            if isinstance(rec, Header):
+                self.profile, self.library = rec.profile, rec.library
+        except (_Short, _Malformed, McapError, struct.error, StopIteration):
+            pass
 
     def summary(self) -> Optional[Summary]:
-        """The summary section of a complete file (fast counts), or None if it is missing."""
+        """The summary section of a complete file (fast counts), or None if it is missing
+        or does not parse."""
         if self._summary_read:
             return self._summary
         self._summary_read = True
-        d = self._data
-        if len(d) < 8 + 9 + 29 + 8 or d[-8:] != MAGIC:
-            return None
-        fpos = len(d) - 8 - 29
-        if d[fpos] != OP_FOOTER:
-            return None
-        summary_start, _, crc = struct.unpack_from('<QQI', d, fpos + 9)
-        if summary_start == 0 or summary_start > fpos:
-            return None
-        if crc and zlib.crc32(d[summary_start:fpos + 25]) != crc:
-            return None
-        schemas, channels, counts = {}, {}, {}
-        stats = None
-        pos = summary_start
+        from mcap.reader import make_reader
         try:
-            while pos < fpos:
-                op = d[pos]
-                n = _U64.unpack_from(d, pos + 1)[0]
-                b0, b1 = pos + 9, pos + 9 + n
-                if b1 > fpos:
-                    return None
-                if op == OP_SCHEMA:
-                    s = _parse_schema(d, b0, b1)
-                    schemas[s.id] = s
-                elif op == OP_CHANNEL:
-                    c = _parse_channel(d, b0, b1)
-                    channels[c.id] = c
-                elif op == OP_STATISTICS:
-                    mc = _U64.unpack_from(d, b0)[0]
-                    t0, t1 = struct.unpack_from('<QQ', d, b0 + 8 + 2 + 4 * 4)
-                    p = b0 + 8 + 2 + 16 + 16
-                    m = _U32.unpack_from(d, p)[0]
-                    for i in range(m // 10):
-                        k, v = struct.unpack_from('<HQ', d, p + 4 + 10 * i)
-                        counts[k] = v
-                    stats = (mc, t0, t1)
-                pos = b1
-        except (_Cut, struct.error):
+            with open(self.path, 'rb') as f:
+                s = make_reader(f).get_summary()
+        except Exception:  # noqa: BLE001 -- any damage means: no usable summary
             return None
-        if stats is None:
+        if s is None or s.statistics is None:
             return None
-        self._summary = Summary(stats[0], stats[1], stats[2], counts, schemas, channels)
+        st = s.statistics
+        self._summary = Summary(st.message_count, st.message_start_time, st.message_end_time,
+                                dict(st.channel_message_counts), dict(s.schemas),
+                                dict(s.channels))
         return self._summary
-
-    # -- the walk
-
-    def _cut(self, pos, detail, count):
-        return BagTruncatedError(self.path, pos, detail, count)
-
-    def _corrupt(self, pos, detail, count):
-        return BagCorruptError(self.path, pos, detail, count)
 
     def blocks(self, channel_ids=None) -> Iterator[MessageBlock]:
         """Yield every message as MessageBlocks, in file order of chunks, log-time order inside.
@@ -630,256 +581,215 @@ class McapReader:
         ``channel_ids``: a set to keep (None keeps all). Raises BagTruncatedError /
         BagCorruptError after the last good message.
         """
-        d = self._data
-        view = np.frombuffer(d, dtype=np.uint8)
-        size = len(d)
-        pos = 8
-        count = 0
-        loose: List[Tuple[int, int, int, int, int]] = []
+        raw = _Exact(self._data)
+        reader = _Records(raw)
+        state = {'count': 0}
+        loose: List[Message] = []
+        chunk: Optional[Tuple[Chunk, int]] = None
+        indexes: List[bytes] = []
 
-        def flush_loose():
-            nonlocal loose
-            if not loose:
-                return None
-            arr = np.array(loose, dtype=np.int64)
-            loose = []
-            blk = MessageBlock(arr[:, 0].astype(np.uint16), arr[:, 1], arr[:, 2], arr[:, 3],
-                               arr[:, 4], view)
-            return self._finish_block(blk, channel_ids)
+        def emit(blk):
+            blk = _finish_block(blk, channel_ids)
+            state['count'] += len(blk)
+            return blk
 
+        def pending():
+            nonlocal loose, chunk, indexes
+            out = []
+            if loose:
+                out.append(emit(_messages_block(loose)))
+                loose = []
+            if chunk is not None:
+                c, start = chunk
+                chunk = None
+                out.append(emit(self._chunk(c, start, indexes, state['count'])))
+                indexes = []
+            return out
+
+        it = reader.records
         while True:
-            if pos == size:
-                b = flush_loose()
-                if b is not None:
-                    count += len(b)
-                    yield b
-                raise self._cut(pos, 'the file ends without a DataEnd record and footer', count)
-            if size - pos < 9:
-                b = flush_loose()
-                if b is not None:
-                    count += len(b)
-                    yield b
-                raise self._cut(pos, 'record header cut short', count)
-            op = d[pos]
-            n = _U64.unpack_from(d, pos + 1)[0]
-            b0 = pos + 9
-            b1 = b0 + n
-            if op == 0 or 0x10 <= op < 0x80:
-                b = flush_loose()
-                if b is not None:
-                    count += len(b)
-                    yield b
-                raise self._corrupt(pos, f'invalid record opcode 0x{op:02x}', count)
-            if op != OP_MESSAGE:
-                b = flush_loose()
-                if b is not None:
-                    count += len(b)
-                    yield b
-            if b1 > size:
-                if op == OP_CHUNK:
-                    for b in self._partial_chunk(view, b0, size, channel_ids, pos, count):
-                        count += len(b)
-                        yield b
-                raise self._cut(pos, f'record (opcode 0x{op:02x}) of {n} bytes runs past the '
-                                f'end of the file at byte {size}', count)
             try:
-                if op == OP_SCHEMA:
-                    s = _parse_schema(d, b0, b1)
-                    self.schemas[s.id] = s
-                elif op == OP_CHANNEL:
-                    c = _parse_channel(d, b0, b1)
-                    self.channels[c.id] = c
-                elif op == OP_MESSAGE:
-                    if n < MESSAGE_HEAD - 9:
-                        raise _Cut()
-                    cid, _, lt, pt = struct.unpack_from('<HIQQ', d, b0)
-                    loose.append((cid, lt, pt, b0 + 22, n - 22))
-                    if len(loose) >= 65536:
-                        b = flush_loose()
-                        if b is not None:
-                            count += len(b)
-                            yield b
-                elif op == OP_CHUNK:
-                    # The chunk's MessageIndex records follow it directly.
-                    indexes = []
-                    q = b1
-                    while q + 9 <= size and d[q] == OP_MESSAGE_INDEX:
-                        m = _U64.unpack_from(d, q + 1)[0]
-                        if q + 9 + m > size:
-                            break
-                        indexes.append((q + 9, q + 9 + m))
-                        q += 9 + m
-                    blk = self._chunk(view, b0, b1, indexes, pos, count)
-                    blk = self._finish_block(blk, channel_ids)
-                    count += len(blk)
-                    yield blk
-                elif op in (OP_DATA_END, OP_FOOTER):
-                    self._check_end(pos, count)
-                    return
-            except (_Cut, struct.error):
-                raise self._corrupt(pos, f'record (opcode 0x{op:02x}) is malformed', count)
-            pos = b1
+                rec = next(it)
+            except StopIteration:
+                yield from pending()
+                return
+            except _Short as exc:
+                yield from pending()
+                if reader.inside and reader.record_op == Opcode.CHUNK:
+                    for b in self._partial_chunk(reader.record_start):
+                        yield emit(b)
+                raise BagTruncatedError(self.path, self.size, self._cut_detail(
+                    reader, exc, state.get('data_end', False)), state['count']) from None
+            except (_Malformed, McapError, struct.error, ValueError) as exc:
+                yield from pending()
+                raise BagCorruptError(self.path, reader.record_start,
+                                      self._bad_detail(reader, exc), state['count']) from None
+            if isinstance(rec, _RawIndex):
+                indexes.append(rec.body)
+                continue
+            if not isinstance(rec, Message) or chunk is not None or len(loose) >= 65536:
+                yield from pending()
+            if isinstance(rec, Message):
+                loose.append(rec)
+            elif isinstance(rec, Chunk):
+                chunk = (rec, reader.record_start)
+            elif isinstance(rec, Schema):
+                self.schemas[rec.id] = rec
+            elif isinstance(rec, Channel):
+                self.channels[rec.id] = rec
+            elif isinstance(rec, Header):
+                self.profile, self.library = rec.profile, rec.library
+            elif isinstance(rec, DataEnd):
+                state['data_end'] = True
 
-    def _check_end(self, pos, count):
-        d = self._data
-        if d[-8:] != MAGIC or len(d) < pos + 8:
-            raise self._cut(len(d), 'the summary or footer after the data is cut short '
-                            '(every message was read)', count)
-
-    def _finish_block(self, blk: MessageBlock, channel_ids) -> MessageBlock:
-        order = np.lexsort((blk.offset, blk.log_time))
-        blk = blk.select(order)
-        if channel_ids is not None:
-            blk = blk.select(np.isin(blk.channel, np.fromiter(channel_ids, dtype=np.int64)))
-        return blk
-
-    @staticmethod
-    def _decompress(comp: str, data, size: int, partial: bool):
-        if comp == '':
-            return bytes(data)
-        if comp == 'zstd':
-            import zstandard
-            if partial:
-                return zstandard.ZstdDecompressor().decompressobj().decompress(bytes(data))
-            return zstandard.ZstdDecompressor().decompress(bytes(data), max_output_size=size)
-        if comp == 'lz4':
-            import lz4.frame
-            if partial:
-                return lz4.frame.LZ4FrameDecompressor().decompress(bytes(data))
-            return lz4.frame.decompress(bytes(data))
-        raise ValueError(f'unsupported chunk compression {comp!r}')
-
-    def _chunk_head(self, d, b0, end):
-        if b0 + 28 > end:
-            raise _Cut()
-        t0, t1, usize, crc = struct.unpack_from('<QQQI', d, b0)
-        comp, p = _read_str(d, b0 + 28, end)
-        if p + 8 > end:
-            raise _Cut()
-        rlen = _U64.unpack_from(d, p)[0]
-        return usize, crc, comp, p + 8, rlen
-
-    def _chunk(self, view, b0, b1, indexes, pos, count) -> MessageBlock:
-        d = self._data
-        usize, crc, comp, r0, rlen = self._chunk_head(d, b0, b1)
-        if r0 + rlen != b1:
-            raise self._corrupt(pos, 'chunk record length disagrees with its data length', count)
+    def _cut_detail(self, reader, exc: _Short, data_end: bool) -> str:
+        if data_end:
+            return 'the summary or footer after the data is cut short (every message was read)'
+        if exc.pos == self.size and exc.need == 1:
+            return 'the file ends without a DataEnd record and footer'
+        if not reader.inside:
+            return f'the record header at byte {exc.pos} is cut short'
         try:
-            raw = self._decompress(comp, d[r0:b1], usize, partial=False)
-        except ValueError as exc:
-            raise self._corrupt(pos, f'chunk does not decompress ({comp}): {exc}', count)
-        except Exception as exc:  # zstd/lz4 raise their own error types
-            raise self._corrupt(pos, f'chunk does not decompress ({comp}): {exc}', count)
-        if len(raw) != usize:
-            raise self._corrupt(pos, f'chunk decompresses to {len(raw)} bytes, header says '
-                                f'{usize}', count)
-        if crc and zlib.crc32(raw) != crc:
-            raise self._corrupt(pos, 'chunk CRC mismatch', count)
-        buf = np.frombuffer(raw, dtype=np.uint8)
-        if indexes:
-            blk = self._indexed(raw, buf, indexes)
-            if blk is not None:
-                return blk
-        rows, end = self._scan(raw, 0, len(raw))
-        if end != len(raw):
-            raise self._corrupt(pos, 'chunk records do not fill the chunk', count)
-        return self._rows_block(rows, buf)
+            name = Opcode(reader.record_op).name.lower()
+        except ValueError:
+            name = f'opcode 0x{reader.record_op:02x}'
+        return (f'the {name} record at byte {reader.record_start} runs past the end of the '
+                f'file (a cut file, or a damaged length)')
 
     @staticmethod
-    def _rows_block(rows, buf) -> MessageBlock:
-        arr = np.array(rows, dtype=np.int64).reshape(-1, 5)
-        return MessageBlock(arr[:, 0].astype(np.uint16), arr[:, 1], arr[:, 2], arr[:, 3],
-                            arr[:, 4], buf)
+    def _bad_detail(reader, exc) -> str:
+        if isinstance(exc, CRCValidationError):
+            return f'{type(exc.record).__name__.lower()} CRC mismatch'
+        try:
+            name = Opcode(reader.record_op).name.lower()
+        except (ValueError, TypeError):
+            name = f'opcode {reader.record_op}'
+        return f'{name} record is malformed: {exc}'
 
-    def _scan(self, raw, start, stop):
-        """Walk records in raw[start:stop]; return message rows and where complete ones end."""
-        rows = []
-        off = start
-        while off + 9 <= stop:
-            op = raw[off]
-            n = _U64.unpack_from(raw, off + 1)[0]
-            if off + 9 + n > stop:
-                break
-            if op == OP_MESSAGE:
-                if n < 22:
-                    break
-                cid, _, lt, pt = struct.unpack_from('<HIQQ', raw, off + 9)
-                rows.append((cid, lt, pt, off + MESSAGE_HEAD, n - 22))
-            elif op == OP_SCHEMA:
-                s = _parse_schema(raw, off + 9, off + 9 + n)
-                self.schemas[s.id] = s
-            elif op == OP_CHANNEL:
-                c = _parse_channel(raw, off + 9, off + 9 + n)
-                self.channels[c.id] = c
-            off += 9 + n
-        return rows, off
+    def _chunk(self, c: Chunk, start: int, indexes: List[bytes], count: int) -> MessageBlock:
+        try:
+            stream, _ = get_chunk_data_stream(c, validate_crc=True)
+        except CRCValidationError:
+            raise BagCorruptError(self.path, start, 'chunk CRC mismatch', count) from None
+        except Exception as exc:  # noqa: BLE001 -- zstd/lz4 raise their own error types
+            raise BagCorruptError(self.path, start, f'chunk does not decompress '
+                                  f'({c.compression!r}): {exc}', count) from None
+        data = stream._stream.getvalue()
+        if len(data) != c.uncompressed_size:
+            raise BagCorruptError(self.path, start, f'chunk decompresses to {len(data)} '
+                                  f'bytes, its header says {c.uncompressed_size}', count)
+        fast = _indexed(data, indexes) if indexes else None
+        try:
+            if fast is not None:
+                first, blk = fast
+                if first:     # schemas and channels ahead of the indexed messages
+                    self._take(_records_of(data[:first]))
+                return blk
+            return self._take(_records_of(data))
+        except (McapError, struct.error, ValueError) as exc:
+            raise BagCorruptError(self.path, start, f'chunk records are malformed: {exc}',
+                                  count) from None
 
-    def _indexed(self, raw, buf, indexes) -> Optional[MessageBlock]:
-        """Messages from the MessageIndex records, checked to tile the chunk with the rest."""
-        d = self._data
-        offs, chans = [], []
-        for i0, i1 in indexes:
-            if i1 - i0 < 6:
-                return None
-            cid = _U16.unpack_from(d, i0)[0]
-            m = _U32.unpack_from(d, i0 + 2)[0]
-            if i0 + 6 + m != i1 or m % 16:
-                return None
-            pairs = np.frombuffer(d, dtype='<u8', count=m // 8, offset=i0 + 6).reshape(-1, 2)
-            offs.append(pairs[:, 1].astype(np.int64))
-            chans.append(np.full(pairs.shape[0], cid, dtype=np.int64))
-        off = np.concatenate(offs)
-        chan = np.concatenate(chans)
-        order = np.argsort(off, kind='stable')
-        off, chan = off[order], chan[order]
-        n = len(raw)
-        if off.shape[0] and (off[0] < 0 or off[-1] + MESSAGE_HEAD > n):
-            return None
-        if off.shape[0] > 1 and np.any(np.diff(off) < MESSAGE_HEAD):
-            return None
-        head = np.ascontiguousarray(buf[off[:, None] + np.arange(MESSAGE_HEAD)])
-        head = head.view(_MSG_HEAD_DTYPE).reshape(-1)
-        if np.any(head['op'] != OP_MESSAGE) or np.any(head['channel'] != chan) or \
-                np.any(head['length'] < 22):
-            return None
-        ends = off + 9 + head['length'].astype(np.int64)
-        if np.any(ends > n) or (off.shape[0] > 1 and np.any(ends[:-1] > off[1:])):
-            return None
-        # Everything between indexed messages (schemas, channels, unindexed messages) is
-        # walked, so a chunk is accepted only if every byte is accounted for.
-        starts = np.concatenate([[0], ends])
-        stops = np.concatenate([off, [n]])
-        extra = []
-        for g0, g1 in zip(starts[starts != stops].tolist(), stops[starts != stops].tolist()):
-            rows, end = self._scan(raw, g0, g1)
-            if end != g1:
-                return None
-            extra.extend(rows)
-        blk = MessageBlock(head['channel'].astype(np.uint16),
-                           head['log_time'].astype(np.int64),
-                           head['publish_time'].astype(np.int64),
-                           off + MESSAGE_HEAD, head['length'].astype(np.int64) - 22, buf)
-        if extra:
-            e = self._rows_block(extra, buf)
-            blk = MessageBlock(*(np.concatenate([a, b]) for a, b in (
-                (blk.channel, e.channel), (blk.log_time, e.log_time),
-                (blk.publish_time, e.publish_time), (blk.offset, e.offset),
-                (blk.length, e.length))), buf)
-        return blk
+    def _take(self, recs) -> MessageBlock:
+        msgs = []
+        for r in recs:
+            if isinstance(r, Message):
+                msgs.append(r)
+            elif isinstance(r, Schema):
+                self.schemas[r.id] = r
+            elif isinstance(r, Channel):
+                self.channels[r.id] = r
+        return _messages_block(msgs)
 
-    def _partial_chunk(self, view, b0, size, channel_ids, pos, count):
+    def _partial_chunk(self, start: int) -> Iterator[MessageBlock]:
         """The complete records at the front of a chunk the file cuts short."""
         d = self._data
         try:
-            usize, crc, comp, r0, rlen = self._chunk_head(d, b0, size)
-        except (_Cut, struct.error):
-            return
-        try:
-            raw = self._decompress(comp, d[r0:size], usize, partial=True)
-        except Exception:  # a damaged compressed tail: nothing in it can be trusted
+            p = start + 9 + 28
+            usize = struct.unpack_from('<Q', d, start + 9 + 16)[0]
+            n = struct.unpack_from('<I', d, p)[0]
+            comp = bytes(d[p + 4:p + 4 + n]).decode()
+            r0 = p + 4 + n + 8
+            if r0 > len(d):
+                return
+            raw = bytes(d[r0:])
+            if comp == 'zstd':
+                import zstandard
+                raw = zstandard.ZstdDecompressor().decompressobj().decompress(raw)
+            elif comp == 'lz4':
+                import lz4.frame
+                raw = lz4.frame.LZ4FrameDecompressor().decompress(raw)
+            elif comp != '':
+                return
+        except Exception:  # noqa: BLE001 -- a damaged head or tail: nothing to trust
             return
         raw = raw[:usize]
-        rows, _ = self._scan(raw, 0, len(raw))
-        if rows:
-            yield self._finish_block(self._rows_block(rows, np.frombuffer(raw, np.uint8)),
-                                     channel_ids)
+        end = 0
+        while end + 9 <= len(raw):       # the prefix of complete records
+            m = struct.unpack_from('<Q', raw, end + 1)[0]
+            if end + 9 + m > len(raw):
+                break
+            end += 9 + m
+        try:
+            recs = _records_of(raw[:end])
+        except (McapError, struct.error, ValueError):
+            return
+        blk = self._take(recs)
+        if len(blk):
+            yield blk
+
+
+def _records_of(data: bytes) -> list:
+    """The records of uncompressed chunk bytes, parsed by the library."""
+    return breakup_chunk(Chunk(compression='', data=data, message_start_time=0,
+                               message_end_time=0, uncompressed_crc=0,
+                               uncompressed_size=len(data)))
+
+
+def _finish_block(blk: MessageBlock, channel_ids) -> MessageBlock:
+    order = np.lexsort((blk.offset, blk.log_time))
+    blk = blk.select(order)
+    if channel_ids is not None:
+        blk = blk.select(np.isin(blk.channel, np.fromiter(channel_ids, dtype=np.int64)))
+    return blk
+
+
+def _indexed(raw: bytes, indexes: List[bytes]) -> Optional[Tuple[int, MessageBlock]]:
+    """(where the first message starts, the chunk's messages) from its MessageIndex records,
+    if the indexed messages tile the chunk from the first one to the end (anything before it
+    -- schemas, channels -- is the library's to parse); None sends the chunk to the library's
+    walk."""
+    offs, chans = [], []
+    for body in indexes:
+        if len(body) < 6:
+            return None
+        cid, m = struct.unpack_from('<HI', body, 0)
+        if 6 + m != len(body) or m % 16:
+            return None
+        pairs = np.frombuffer(body, dtype='<u8', count=m // 8, offset=6).reshape(-1, 2)
+        offs.append(pairs[:, 1].astype(np.int64))
+        chans.append(np.full(pairs.shape[0], cid, dtype=np.int64))
+    off = np.concatenate(offs)
+    chan = np.concatenate(chans)
+    order = np.argsort(off, kind='stable')
+    off, chan = off[order], chan[order]
+    n = len(raw)
+    if off.shape[0] == 0 or off[0] < 0 or off[-1] + MESSAGE_HEAD > n:
+        return None
+    if off.shape[0] > 1 and np.any(np.diff(off) < MESSAGE_HEAD):
+        return None
+    buf = np.frombuffer(raw, dtype=np.uint8)
+    head = np.ascontiguousarray(buf[off[:, None] + np.arange(MESSAGE_HEAD)])
+    head = head.view(_MSG_HEAD_DTYPE).reshape(-1)
+    if np.any(head['op'] != Opcode.MESSAGE) or np.any(head['channel'] != chan) or \
+            np.any(head['length'] < 22):
+        return None
+    ends = off + 9 + head['length'].astype(np.int64)
+    # Tiling: each message ends where the next begins and the last ends the chunk, so there
+    # is no byte the index does not account for.
+    if ends[-1] != n or (off.shape[0] > 1 and np.any(ends[:-1] != off[1:])):
+        return None
+    return int(off[0]), MessageBlock(
+        head['channel'].astype(np.uint16), head['log_time'].astype(np.int64),
+        head['publish_time'].astype(np.int64), off + MESSAGE_HEAD,
+        head['length'].astype(np.int64) - 22, buf)
