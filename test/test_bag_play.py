@@ -128,3 +128,65 @@ def test_estimator_node_on_played_bag_equals_offline_replay(ros_domain, tmp_path
     for part in (pos[:n], pos[n:]):
         assert np.array_equal(part[:, :N], ref.x)
         assert np.array_equal(part[:, N:].reshape(-1, N, N), ref.P)
+
+
+def test_play_skips_an_uninstalled_type_and_reports_damage(ros_domain, tmp_path):
+    """A bag written by the mcap library with a type this machine does not have, cut short:
+    play says so in one line each, publishes the other topic's messages before the cut, and
+    exits 1."""
+    import rclpy
+    from geometry_msgs.msg import Vector3Stamped
+    from mcap.writer import CompressionType, Writer
+    from rs_estimator.bag.msgdef import full_definition
+    from rs_estimator.bag import cdr
+    path = tmp_path / 'odd.mcap'
+    payloads = []
+    with open(path, 'wb') as f:
+        w = Writer(f, compression=CompressionType.NONE, use_chunking=False)
+        w.start('ros2', 'test')
+        v = w.register_channel('/measurement', 'cdr', w.register_schema(
+            'geometry_msgs/msg/Vector3Stamped', 'ros2msg',
+            full_definition('geometry_msgs/msg/Vector3Stamped').encode()))
+        t = w.register_channel('/thing', 'cdr', w.register_schema(
+            'not_installed_pkg/msg/Thing', 'ros2msg', b'float64 a\n'))
+        for k in range(40):
+            s = 1_000_000_000 + k * 10_000_000
+            data = cdr.encode_one('geometry_msgs/msg/Vector3Stamped', {
+                'header.stamp.sec': s // 10**9, 'header.stamp.nanosec': s % 10**9,
+                'vector.x': float(k)})
+            payloads.append(data)
+            w.add_message(v, log_time=s, publish_time=s, data=data)
+            w.add_message(t, log_time=s, publish_time=s, data=bytes(12))
+        w.finish()
+    data = path.read_bytes()
+    cut = data.index(payloads[30]) + 10          # inside message 30
+    path.write_bytes(data[:cut])
+    rclpy.init()
+    node = rclpy.create_node('rs_bag_play_odd')
+    got = []
+    try:
+        node.create_subscription(Vector3Stamped, '/measurement', got.append, _reliable(),
+                                 raw=True)
+        proc = subprocess.Popen(RS_BAG + ['play', str(path), '--rate', '10',
+                                          '--wait-for-subscribers', '20'],
+                                env=ros_environment(ros_domain), cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            ok = _spin_until(node, lambda: len(got) >= 30, 40)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert ok, f'received {len(got)} of 30; player: {err}'
+        assert [bytes(g) for g in got] == payloads[:30]
+        assert proc.returncode == 1, (out, err)
+        assert 'Traceback' not in err
+        lines = err.splitlines()
+        assert 'rs-bag play: skipping /thing: type not_installed_pkg/msg/Thing is not ' \
+            'installed' in lines
+        assert any(ln.startswith(f'rs-bag play: damaged: {path}: truncated at byte {cut}')
+                   for ln in lines), err
+        assert 'published 30 messages' in out
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()

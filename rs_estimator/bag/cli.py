@@ -42,20 +42,26 @@ def _ns(t: int) -> str:
 
 
 def cmd_info(args) -> int:
+    """Topics, types, counts and times of every file; damage is reported and exits 1."""
     from rs_estimator.bag.bag import BagReader
     r = BagReader(args.bag)
+    sums = r.file_summaries()
     ts = r.topics()
     meta = r.metadata or {}
     start = (meta.get('starting_time') or {}).get('nanoseconds_since_epoch')
     dur = (meta.get('duration') or {}).get('nanoseconds')
     if start is None:
-        s = r.reader(r.files[0]).summary()
-        if s is not None:
-            start, dur = s.start_time, s.end_time - s.start_time
+        spans = [(s.start_time, s.end_time) for _, s, _ in sums if s is not None and
+                 s.message_count]
+        if spans:
+            start = min(a for a, _ in spans)
+            dur = max(b for _, b in spans) - start
     print(f'bag:       {args.bag}')
     print(f'files:     {", ".join(r.files)}')
     if meta:
-        print(f'version:   {meta.get("version")} ({meta.get("storage_identifier")})')
+        print(f'version:   {meta.get("version")} ({meta.get("storage_identifier", "mcap")})')
+    elif r.storage != 'mcap':
+        print(f'storage:   {r.storage}')
     if start is not None:
         print(f'start:     {_ns(start)} s')
         print(f'duration:  {_ns(dur or 0)} s')
@@ -63,7 +69,24 @@ def cmd_info(args) -> int:
     print('topics:')
     width = max((len(t) for t in ts), default=0)
     for t in ts.values():
-        print(f'  {t.name:<{width}}  {t.type:<36} {t.count:>9}')
+        note = ''
+        if t.encoding != 'cdr':
+            note = f'  ({t.encoding} encoding, not cdr: skipped)'
+        elif t.kind in ('srv', 'action'):
+            note = f'  ({t.kind} topic: skipped by replay and play)'
+        elif t.kind == 'unknown':
+            note = '  (not a message type: skipped)'
+        print(f'  {t.name:<{width}}  {t.type:<36} {t.count:>9}{note}')
+    damaged = [err for _, _, err in sums if err is not None]
+    if len(r.files) > 1:
+        print('per file:')
+        for f, s, err in sums:
+            n = s.message_count if s is not None else 0
+            print(f'  {f}: {n} messages' + (' (damaged)' if err is not None else ''))
+    for err in damaged:
+        print(f'rs-bag: damaged: {err}', file=sys.stderr)
+    if damaged and not args.lenient:
+        return 1
     return 0
 
 
@@ -100,6 +123,8 @@ def cmd_replay(args) -> int:
     res = replay(args.bag, vs, output=args.output, engine=args.engine,
                  progress=not args.quiet, truth_topic=args.truth_topic,
                  overwrite=args.overwrite)
+    for w in res.warnings:
+        print(f'rs-bag: warning: {w}', file=sys.stderr)
     print(format_report(res))
     if args.output:
         print(f'wrote {args.output}')
@@ -124,11 +149,13 @@ def cmd_replay(args) -> int:
 
 def cmd_play(args) -> int:
     from rs_estimator.bag.play import play
+    errors = []
     n = play(args.bag, rate=args.rate, loop=args.loop, start_offset=args.start_offset,
              topics=args.topics, clock=not args.no_clock,
-             wait_for_subscribers=args.wait_for_subscribers, max_loops=args.max_loops)
+             wait_for_subscribers=args.wait_for_subscribers, max_loops=args.max_loops,
+             errors=errors)
     print(f'published {n} messages')
-    return 0
+    return 1 if errors else 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -137,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser('info', help='topics, types, counts, duration')
     s.add_argument('bag')
+    s.add_argument('--lenient', action='store_true',
+                   help='exit 0 even when a file is damaged (the damage is still reported)')
     s.set_defaults(func=cmd_info)
 
     s = sub.add_parser('record', help='record the simulator offline, or live topics')
@@ -154,7 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--count', type=int, help='stop after this many messages (live)')
     s.add_argument('--wait', type=float, default=10.0,
                    help='seconds to wait for the publishers (live)')
-    s.add_argument('--overwrite', action='store_true')
+    s.add_argument('--force', '--overwrite', dest='overwrite', action='store_true',
+                   help='replace an existing bag')
     s.set_defaults(func=cmd_record)
 
     s = sub.add_parser('replay', help='run the estimator over a bag as fast as possible')
@@ -171,7 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--truth-topic', help='ground truth (sensor_msgs/JointState); default: '
                    '/ground_truth or the one topic ending in ground_truth')
     s.add_argument('--quiet', action='store_true', help='no progress bar')
-    s.add_argument('--overwrite', action='store_true')
+    s.add_argument('--force', '--overwrite', dest='overwrite', action='store_true',
+                   help='replace an existing output bag')
     s.set_defaults(func=cmd_replay)
 
     s = sub.add_parser('play', help='publish a bag into the graph with /clock')
@@ -194,11 +225,21 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return args.func(args)
     except BagError as exc:
         from rs_estimator.bag.bag import BagTopicError
-        print(f'rs-bag: error: {exc}', file=sys.stderr)
+        print(f'rs-bag: error: {_one_line(exc)}', file=sys.stderr)
         return 2 if isinstance(exc, BagTopicError) else 1
-    except (ValueError, FileNotFoundError, FileExistsError, TimeoutError) as exc:
-        print(f'rs-bag: error: {exc}', file=sys.stderr)
+    except (ValueError, OSError, TimeoutError) as exc:
+        print(f'rs-bag: error: {_one_line(exc)}', file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print('rs-bag: interrupted', file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 -- a CLI never ends in a traceback
+        print(f'rs-bag: error: {type(exc).__name__}: {_one_line(exc)}', file=sys.stderr)
+        return 1
+
+
+def _one_line(exc) -> str:
+    return ' '.join(str(exc).split()) or type(exc).__name__
 
 
 if __name__ == '__main__':

@@ -413,7 +413,7 @@ class MessageBlock:
         return self.buf[off[:, None] + np.arange(L)]
 
 
-def _messages_block(msgs: List[Message]) -> MessageBlock:
+def messages_block(msgs: List[Message]) -> MessageBlock:
     """A block from the library's Message records (payloads concatenated into one buffer)."""
     lengths = np.array([len(m.data) for m in msgs], dtype=np.int64)
     offsets = np.zeros(len(msgs), dtype=np.int64)
@@ -597,7 +597,7 @@ class McapReader:
             nonlocal loose, chunk, indexes
             out = []
             if loose:
-                out.append(emit(_messages_block(loose)))
+                out.append(emit(messages_block(loose)))
                 loose = []
             if chunk is not None:
                 c, start = chunk
@@ -699,7 +699,7 @@ class McapReader:
                 self.schemas[r.id] = r
             elif isinstance(r, Channel):
                 self.channels[r.id] = r
-        return _messages_block(msgs)
+        return messages_block(msgs)
 
     def _partial_chunk(self, start: int) -> Iterator[MessageBlock]:
         """The complete records at the front of a chunk the file cuts short."""

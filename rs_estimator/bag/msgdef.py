@@ -29,18 +29,28 @@ def _prefixes() -> List[str]:
 
 
 def normalize_type(type_name: str) -> str:
-    """'geometry_msgs/Vector3Stamped' or 'geometry_msgs/msg/Vector3Stamped' -> the latter."""
-    parts = type_name.strip('/').split('/')
-    if len(parts) == 2:
+    """'geometry_msgs/Vector3Stamped' or 'geometry_msgs/msg/Vector3Stamped' -> the latter.
+
+    Service-event and action types (``pkg/srv/Name_Event``, ``pkg/action/...``, which
+    rosbag2 records for service introspection and action topics) keep their middle part."""
+    parts = type_name.strip('/').split('/') if isinstance(type_name, str) else []
+    if len(parts) == 2 and all(parts):
         return f'{parts[0]}/msg/{parts[1]}'
-    if len(parts) == 3 and parts[1] == 'msg':
+    if len(parts) == 3 and parts[1] in ('msg', 'srv', 'action') and parts[0] and parts[2]:
         return '/'.join(parts)
     raise ValueError(f'message type must be pkg/msg/Name, got {type_name!r}')
 
 
+def type_kind(type_name: str) -> str:
+    """'msg', 'srv' or 'action' of a normalized type name."""
+    return normalize_type(type_name).split('/')[1]
+
+
 @functools.lru_cache(maxsize=None)
 def _find(type_name: str, ext: str) -> str:
-    pkg, _, name = normalize_type(type_name).split('/')
+    pkg, kind, name = normalize_type(type_name).split('/')
+    if kind != 'msg':
+        raise FileNotFoundError(f'{type_name!r} is a {kind} type, not a message')
     for prefix in _prefixes():
         path = os.path.join(prefix, 'share', pkg, 'msg', name + ext)
         if os.path.isfile(path):

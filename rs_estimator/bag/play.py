@@ -22,11 +22,19 @@ from rs_estimator.bag.bag import BagReader
 from rs_estimator.bag.mcap_io import BagError
 
 
-def load_messages(bag: str, topics: Optional[Sequence[str]] = None
+def load_messages(bag: str, topics: Optional[Sequence[str]] = None, log=print
                   ) -> Tuple[List[Tuple[int, str, bytes]], dict, Optional[BagError]]:
-    """(log_time, topic, payload) in bag order, the topic types, and a read error if any."""
+    """(log_time, topic, payload) in bag order, the topic types, and a read error if any.
+
+    Service-event, action and non-CDR topics are skipped with a line saying so, unless
+    ``topics`` names them."""
     reader = BagReader(bag)
     info = reader.topics()
+    for t, i in info.items():
+        if not i.readable and (topics is None or t not in topics):
+            what = f'{i.encoding}-encoded, not cdr' if i.encoding != 'cdr' else \
+                f'a {i.kind} topic ({i.type})'
+            log(f'rs-bag play: skipping {t}: {what}', file=sys.stderr)
     out = []
     error = None
     try:
@@ -36,15 +44,19 @@ def load_messages(bag: str, topics: Optional[Sequence[str]] = None
                 out.append((int(lt), names[c], p))
     except BagError as exc:
         error = exc
-    types = {t: i.type for t, i in info.items() if topics is None or t in topics}
+    types = {t: i.type for t, i in info.items()
+             if (topics is None and i.readable) or (topics is not None and t in topics)}
     return out, types, error
 
 
 def play(bag: str, rate: float = 1.0, loop: bool = False, start_offset: float = 0.0,
          topics: Optional[Sequence[str]] = None, clock: bool = True,
          wait_for_subscribers: float = 0.0, max_loops: Optional[int] = None,
-         log=print) -> int:
-    """Play the bag; returns the number of messages published. Ctrl-C stops cleanly."""
+         log=print, errors: Optional[list] = None) -> int:
+    """Play the bag; returns the number of messages published. Ctrl-C stops cleanly.
+
+    A topic whose type is not installed is skipped with one line; damage in the bag is
+    reported, everything before it is played, and the error is appended to ``errors``."""
     import rclpy
     import rclpy.duration
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -53,9 +65,19 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, start_offset: float = 
 
     if rate <= 0:
         raise ValueError(f'rate must be > 0, got {rate}')
-    msgs, types, error = load_messages(bag, topics)
+    msgs, types, error = load_messages(bag, topics, log=log)
     if error is not None:
-        log(f'warning: {error}; playing the {len(msgs)} messages before it', file=sys.stderr)
+        log(f'rs-bag play: damaged: {error}; playing the {len(msgs)} messages before it',
+            file=sys.stderr)
+        if errors is not None:
+            errors.append(error)
+    classes = {}
+    for t, ty in types.items():
+        try:
+            classes[t] = get_message(ty)
+        except (ImportError, AttributeError, ValueError):
+            log(f'rs-bag play: skipping {t}: type {ty} is not installed', file=sys.stderr)
+    msgs = [m for m in msgs if m[1] in classes or m[1] == '/clock']
     if not msgs:
         raise BagError(f'{bag}: nothing to play')
     t_first = msgs[0][0]
@@ -72,7 +94,7 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, start_offset: float = 
         qos = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-        pubs = {t: node.create_publisher(get_message(ty), t, qos) for t, ty in types.items()
+        pubs = {t: node.create_publisher(cls, t, qos) for t, cls in classes.items()
                 if t != '/clock'}
         clock_pub = node.create_publisher(Clock, '/clock', QoSProfile(
             depth=10, reliability=ReliabilityPolicy.RELIABLE)) if clock else None

@@ -321,6 +321,7 @@ class ReplayResult:
     error: Optional[BagError] = None
     truth_steps: int = 0
     truth_topic: Optional[str] = None
+    warnings: List[str] = field(default_factory=list)
 
 
 def _copy_block(writer: BagWriter, names, types, blk, topic_ids):
@@ -366,36 +367,53 @@ def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None
     writer = None
     topic_ids: Dict[str, int] = {}
     if output:
-        writer = BagWriter(output, overwrite=overwrite)
-        for t in topics_info.values():
-            topic_ids[t.name] = writer.add_topic(t.name, t.type)
-        for v in variants_:
-            for t in _topics_for(v.label).values():
-                writer.add_topic(t, OUTPUT_TYPE)
-    if want_engine == 'batch':
-        result = _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth,
-                            total, progress)
-        if result is None:        # the data disqualified it: the step engine is exact
-            if writer is not None:
-                writer.mcap.abort()
-                writer = BagWriter(output, overwrite=True)
-                for t in topics_info.values():
-                    topic_ids[t.name] = writer.add_topic(t.name, t.type)
-                for v in variants_:
-                    for t in _topics_for(v.label).values():
-                        writer.add_topic(t, OUTPUT_TYPE)
-            want_engine = 'step'
-    if want_engine == 'step':
-        result = _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth,
-                           total, progress)
-    results, n_in, truth, error = result
-    if writer is not None:
-        writer.close()
+        writer, topic_ids = _open_output(reader, topics_info, variants_, output, overwrite)
+    try:
+        result = None
+        if want_engine == 'batch':
+            result = _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth,
+                                total, progress)
+            if result is None:        # the data disqualified it: the step engine is exact
+                if writer is not None:
+                    writer.discard()
+                    writer, topic_ids = _open_output(reader, topics_info, variants_, output,
+                                                     overwrite)
+                want_engine = 'step'
+        if want_engine == 'step':
+            result = _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth,
+                               total, progress)
+        results, n_in, truth, error = result
+        if writer is not None:
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.discard()     # nothing half-written is left behind
+        raise
     steps = 0
     if truth is not None:
         steps = _score(results, truth, cfg0)
     return ReplayResult(results, n_in, want_engine, time.monotonic() - t0, error, steps,
-                        truth_topic if has_truth else None)
+                        truth_topic if has_truth else None, list(reader.warnings))
+
+
+def _open_output(reader, topics_info, variants_, output, overwrite):
+    """The output bag: every CDR message topic of the input with its recorded schema and
+    channel metadata (offered QoS, type hash), then each filter's estimate topics."""
+    writer = BagWriter(output, overwrite=overwrite)
+    topic_ids: Dict[str, int] = {}
+    try:
+        for t in topics_info.values():
+            if t.readable:
+                topic_ids[t.name] = writer.add_topic(
+                    t.name, t.type, schema=reader.schema_of(t.name),
+                    metadata=reader.channel_metadata(t.name))
+        for v in variants_:
+            for t in _topics_for(v.label).values():
+                writer.add_topic(t, OUTPUT_TYPE)
+    except BaseException:
+        writer.discard()
+        raise
+    return writer, topic_ids
 
 
 def _truth_from(names, types, blk, truth_topic, store):
