@@ -162,3 +162,106 @@ def test_record_live_topics(tmp_path, ros_domain):
     xs = [m.vector.x for _, m in msgs['/v']]
     assert xs == sorted(xs) and xs == [float(i) for i in range(int(xs[0]), int(xs[0]) + len(xs))]
     assert conns['/v'].ext.offered_qos_profiles[0].reliability.name == 'RELIABLE'
+
+
+@pytest.mark.ros
+def test_replay_reproduces_live_tuning(tmp_path, ros_domain):
+    """estimator_node, `rs-bag record live` and this process (the sensor and the operator)
+    on one graph: θ and then the mode change while the node runs; the replay of the
+    recording, following the recorded /parameter_events, equals what the node published."""
+    import shutil
+    import signal
+    import rclpy
+    import yaml
+    from geometry_msgs.msg import Vector3Stamped
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from conftest import ros_environment
+    from rs_estimator.bag.replay import replay, variants
+    exe = shutil.which('estimator_node') or str(Path(sys.executable).parent / 'estimator_node')
+    params = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
+              'filter.mode': 'rs', 'filter.theta': 0.5, 'filter.P0': [2.0],
+              'measurements.names': ['imu'], 'measurements.imu.topic': '/measurement',
+              'measurements.imu.type': 'geometry_msgs/msg/Vector3Stamped',
+              'measurements.imu.fields': ['vector.x'], 'measurements.imu.qos': 'reliable'}
+    cfg = tmp_path / 'est.yaml'
+    cfg.write_text(yaml.safe_dump({'rs_estimator': {'ros__parameters': params}}))
+    env = ros_environment(ros_domain)
+    est = subprocess.Popen([exe, '--ros-args', '--params-file', str(cfg)], env=env, cwd=REPO,
+                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rec = None
+    out = tmp_path / 'live'
+    rclpy.init()
+    node = rclpy.create_node('rs_bag_operator')
+    reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+    try:
+        pub = node.create_publisher(Vector3Stamped, '/measurement', reliable)
+
+        def until(cond, timeout=30.0):
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline and not cond():
+                rclpy.spin_once(node, timeout_sec=0.05)
+            return cond()
+        assert until(lambda: node.count_publishers('/rs_estimator/state') > 0), \
+            f'no estimator_node: {est.poll() is not None and est.communicate()[0]}'
+        rec = subprocess.Popen(RS_BAG + ['record', 'live', str(out), '--topics',
+                                         '/measurement', '--wait', '30'],
+                               env=env, cwd=REPO, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+        assert until(lambda: pub.get_subscription_count() >= 2 and
+                     node.count_subscribers('/parameter_events') >= 1 and
+                     node.count_subscribers('/rs_estimator/state') >= 1, 40), \
+            'recorder did not subscribe'
+        time.sleep(0.5)         # let the recorder's subscriptions match the node's publishers
+        client = AsyncParameterClient(node, 'rs_estimator')
+        assert client.wait_for_services(timeout_sec=20)
+
+        def change(name, value):
+            fut = client.set_parameters([Parameter(name, value=value)])
+            assert until(fut.done, 20)
+            assert fut.result().results[0].successful, fut.result()
+            time.sleep(0.1)
+        k = 0
+        for stop, tune in ((40, ('filter.theta', 0.1)), (80, ('filter.mode', 'kf')),
+                           (120, None)):
+            while k < stop:
+                m = Vector3Stamped()
+                s = 5_000_000_000 + k * 20_000_000
+                m.header.stamp.sec, m.header.stamp.nanosec = s // 10**9, s % 10**9
+                m.vector.x = float(np.sin(0.3 * k) + 0.1 * k % 1.0)
+                pub.publish(m)
+                k += 1
+                time.sleep(0.02)
+            if tune:
+                change(*tune)
+        time.sleep(1.0)
+        rec.send_signal(signal.SIGINT)
+        _, err = rec.communicate(timeout=30)
+        assert rec.returncode == 0, err
+    finally:
+        if rec is not None and rec.poll() is None:
+            rec.kill()
+        node.destroy_node()
+        rclpy.shutdown()
+        est.terminate()
+        try:
+            est.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            est.kill()
+    conns, msgs = _rosbags_read(out)
+    assert {'/measurement', '/parameter_events', '/diagnostics', '/rs_estimator/state',
+            '/rs_estimator/prediction', '/rs_estimator/model'} <= set(conns)
+    assert len(msgs['/measurement']) == 120
+    live = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec: np.array(m.position)
+            for _, m in msgs['/rs_estimator/state']}
+    assert len(live) >= 100
+    r = replay(str(out), variants(str(cfg)), progress=False).results[0]
+    got = {int(s): np.concatenate([x, P.ravel()]) for s, x, P in zip(r.stamps, r.x, r.P)}
+    assert len(got) == 120
+    for s, pos in live.items():
+        assert np.array_equal(got[s], pos), s
+    # without the recorded changes the replay is another run after the first change
+    plain = replay(str(out), variants(str(cfg)), progress=False, engine='step',
+                   parameter_events=False).results[0]
+    assert np.array_equal(plain.x[:40], r.x[:40]) and not np.allclose(plain.x[41:], r.x[41:])

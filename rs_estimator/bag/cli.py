@@ -2,7 +2,8 @@
 
     rs-bag info BAG
     rs-bag record sim OUT --config FILE [--steps N] [--seed S] [--set key=value ...]
-    rs-bag record live OUT --topics /a /b [--duration S | --count N]
+    rs-bag record live OUT --topics /a /b [--duration S | --count N] [--estimator NODE]
+                  [--use-sim-time]
     rs-bag replay BAG --config FILE [--compare kf,rs | --theta 0,0.1,0.5] [--output OUT]
                   [--plot DIR] [--engine auto|step|batch]
     rs-bag play BAG [--rate F] [--loop] [--start-offset S] [--wait-for-subscribers S]
@@ -104,7 +105,9 @@ def cmd_record(args) -> int:
         if not args.topics:
             raise ValueError('record live needs --topics')
         meta = record_live(args.out, args.topics, duration=args.duration, count=args.count,
-                           wait=args.wait, overwrite=args.overwrite)
+                           wait=args.wait, overwrite=args.overwrite,
+                           estimators=args.estimator or ['rs_estimator'],
+                           use_sim_time=args.use_sim_time)
     info = meta['rosbag2_bagfile_information'] if 'rosbag2_bagfile_information' in meta \
         else meta
     print(f'wrote {args.out}: {info["message_count"]} messages, '
@@ -122,7 +125,8 @@ def cmd_replay(args) -> int:
                   thetas=_floats(args.theta) if args.theta else None, node_name=args.node_name)
     res = replay(args.bag, vs, output=args.output, engine=args.engine,
                  progress=not args.quiet, truth_topic=args.truth_topic,
-                 overwrite=args.overwrite)
+                 overwrite=args.overwrite,
+                 parameter_events=not args.ignore_parameter_events)
     for w in res.warnings:
         print(f'rs-bag: warning: {w}', file=sys.stderr)
     print(format_report(res))
@@ -183,6 +187,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--count', type=int, help='stop after this many messages (live)')
     s.add_argument('--wait', type=float, default=10.0,
                    help='seconds to wait for the publishers (live)')
+    s.add_argument('--estimator', action='append', metavar='NODE',
+                   help='estimator node whose outputs are recorded too (live; default '
+                   'rs_estimator; repeat for several)')
+    s.add_argument('--use-sim-time', action='store_true',
+                   help='log times from /clock, which is recorded too (live)')
     s.add_argument('--force', '--overwrite', dest='overwrite', action='store_true',
                    help='replace an existing bag')
     s.set_defaults(func=cmd_record)
@@ -201,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--truth-topic', help='ground truth (sensor_msgs/JointState); default: '
                    '/ground_truth or the one topic ending in ground_truth')
     s.add_argument('--quiet', action='store_true', help='no progress bar')
+    s.add_argument('--ignore-parameter-events', action='store_true',
+                   help="do not apply the node's recorded parameter changes "
+                   '(/parameter_events) during the replay')
     s.add_argument('--force', '--overwrite', dest='overwrite', action='store_true',
                    help='replace an existing output bag')
     s.set_defaults(func=cmd_replay)

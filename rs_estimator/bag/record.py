@@ -131,28 +131,63 @@ def _qos_name(value) -> str:
     return str(getattr(value, 'name', value)).lower().replace('system_default', 'keep_last')
 
 
+# Recorded beside the topics asked for, so that a replay can reproduce the live run: the
+# parameter changes (``rs-bag replay`` applies the estimator's), the diagnostics, and the
+# estimator's outputs (what the node published, to compare the replay with).
+EXTRA_TOPICS = {'/parameter_events': 'rcl_interfaces/msg/ParameterEvent',
+                '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
+OUTPUTS = ('state', 'prediction', 'model')
+OUTPUT_TYPE = 'sensor_msgs/msg/JointState'
+
+
+def live_topics(topics: Sequence[str], estimators: Sequence[str] = ('rs_estimator',),
+                use_sim_time: bool = False) -> Dict[str, Optional[str]]:
+    """Topic -> type (None: the publisher's) of a live recording: the topics asked for,
+    then /parameter_events, /diagnostics, every estimator's outputs and, with sim time,
+    /clock."""
+    out: Dict[str, Optional[str]] = {t: None for t in topics}
+    for t, ty in EXTRA_TOPICS.items():
+        out.setdefault(t, ty)
+    for e in estimators:
+        ns = '/' + e.strip('/')
+        for k in OUTPUTS:
+            out.setdefault(f'{ns}/{k}', OUTPUT_TYPE)
+    if use_sim_time:
+        out.setdefault('/clock', 'rosgraph_msgs/msg/Clock')
+    return out
+
+
 def record_live(out: str, topics: Sequence[str], duration: Optional[float] = None,
                 count: Optional[int] = None, wait: float = 10.0, overwrite: bool = False,
-                log=print) -> dict:
+                log=print, estimators: Sequence[str] = ('rs_estimator',),
+                use_sim_time: bool = False) -> dict:
     """Record ``topics`` of the running graph until ``duration`` s or ``count`` messages
-    (total), or Ctrl-C; the bag is closed properly in every case."""
+    (total), or Ctrl-C; the bag is closed properly in every case.
+
+    The topics asked for must have a publisher within ``wait`` s; the extra topics of
+    :func:`live_topics` are recorded whenever they are published. With ``use_sim_time``
+    the recorder's clock -- and so every log time -- is /clock's.
+    """
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.parameter import Parameter
     from rclpy.qos import QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPolicy
     from rs_estimator.bag.msgdef import message_class as get_message
 
+    plan = live_topics(topics, estimators, use_sim_time)
     rclpy.init(args=None)
-    node = rclpy.create_node('rs_bag_recorder')
+    node = rclpy.create_node('rs_bag_recorder', parameter_overrides=[
+        Parameter('use_sim_time', Parameter.Type.BOOL, bool(use_sim_time))])
     writer = None
     received = {'n': 0}
     try:
         deadline = time.monotonic() + wait
-        types: Dict[str, str] = {}
-        while time.monotonic() < deadline and len(types) < len(topics):
+        types: Dict[str, str] = {t: ty for t, ty in plan.items() if ty is not None}
+        while time.monotonic() < deadline and not all(t in types for t in topics):
             for name, tl in node.get_topic_names_and_types():
                 if name in topics and tl:
                     types[name] = tl[0]
-            if len(types) < len(topics):
+            if not all(t in types for t in topics):
                 rclpy.spin_once(node, timeout_sec=0.1)
         missing = [t for t in topics if t not in types]
         if missing:
@@ -160,10 +195,19 @@ def record_live(out: str, topics: Sequence[str], duration: Optional[float] = Non
                                f'{sorted(n for n, _ in node.get_topic_names_and_types())}')
         writer = BagWriter(out, overwrite=overwrite)
         subs = []
-        for topic in topics:
+        for topic in plan:
+            try:
+                cls = get_message(types[topic])
+            except (ImportError, AttributeError, ValueError):
+                if topic in topics:
+                    raise
+                continue                # an extra topic whose type is not installed here
             infos = node.get_publishers_info_by_topic(topic)
             profiles = []
-            reliable = True
+            # A reliable subscriber does not match a best-effort publisher: reliable only
+            # when every publisher seen is (and for the extras nobody publishes yet, the
+            # parameter events and diagnostics, which rclpy always publishes reliably).
+            reliable = topic in EXTRA_TOPICS if not infos else True
             for info in infos:
                 q = info.qos_profile
                 profiles.append(QosProfile(
@@ -181,9 +225,8 @@ def record_live(out: str, topics: Sequence[str], duration: Optional[float] = Non
                 writer.write(topic, node.get_clock().now().nanoseconds, data)
                 received['n'] += 1
 
-            subs.append(node.create_subscription(get_message(types[topic]), topic, cb,
-                                                 sub_qos, raw=True))
-        log(f'recording {list(topics)} to {out}', file=sys.stderr)
+            subs.append(node.create_subscription(cls, topic, cb, sub_qos, raw=True))
+        log(f'recording {list(plan)} to {out}', file=sys.stderr)
         ex = SingleThreadedExecutor()
         ex.add_node(node)
         t_end = None if duration is None else time.monotonic() + duration
@@ -194,8 +237,13 @@ def record_live(out: str, topics: Sequence[str], duration: Optional[float] = Non
                 if count is not None and received['n'] >= count:
                     break
                 ex.spin_once(timeout_sec=0.05)
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, ExternalShutdownException):
             log('interrupted; closing the bag', file=sys.stderr)
+    except BaseException:
+        if writer is not None:
+            writer.discard()
+            writer = None
+        raise
     finally:
         meta = writer.close() if writer is not None else None
         node.destroy_node()

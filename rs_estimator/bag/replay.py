@@ -42,10 +42,45 @@ GROUND_TRUTH = '/ground_truth'
 
 @dataclass
 class Variant:
-    """One filter run over the bag: a label (output namespace) and its configuration."""
+    """One filter run over the bag: a label (output namespace) and its configuration.
+
+    ``node``: the estimator node whose recorded parameter changes (``/parameter_events``)
+    this run follows, as the node did live; None for the ``--compare`` / ``--theta`` runs,
+    which hold their own mode and θ."""
 
     label: str
     config: object
+    node: Optional[str] = None
+
+
+PARAMETER_EVENTS = '/parameter_events'
+# What the estimator node lets change at run time (its ParamSpec ``dynamic`` entries), and
+# so what a recorded ParameterEvent can carry to Pipeline.apply.
+_RUNTIME = ('filter.mode', 'filter.theta', 'filter.Q', 'model.A', 'model.B', 'model.C',
+            'model.D', 'model.G', 'consistency.action')
+# rcl_interfaces/msg/ParameterType -> the ParameterValue field holding the value
+_VALUE_FIELD = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
+                5: 'byte_array_value', 6: 'bool_array_value', 7: 'integer_array_value',
+                8: 'double_array_value', 9: 'string_array_value'}
+
+
+def parameter_changes(event, node: str) -> Dict[str, object]:
+    """The run-time changes one rcl_interfaces/msg/ParameterEvent makes to ``node``'s
+    estimator (new and changed parameters; others and other nodes' events give {})."""
+    name = getattr(event, 'node', '')
+    want = node if node.startswith('/') else '/' + node
+    if name != want:
+        return {}
+    out = {}
+    for p in list(event.new_parameters) + list(event.changed_parameters):
+        if p.name not in _RUNTIME:
+            continue
+        f = _VALUE_FIELD.get(int(p.value.type))
+        if f is None:
+            continue
+        v = getattr(p.value, f)
+        out[p.name] = list(v) if f.endswith('_array_value') else v
+    return out
 
 
 @dataclass
@@ -73,7 +108,7 @@ def variants(config_path, compare: Optional[Sequence[str]] = None,
     from rs_estimator.config import load_config
     base = load_config(config_path, node_name)
     if not compare and not thetas:
-        return [Variant(node_name, base)]
+        return [Variant(node_name, base, node=node_name)]
     out = []
     params = dict(base.params)
     for mode in compare or ():
@@ -342,8 +377,12 @@ def _copy_block(writer: BagWriter, names, types, blk, topic_ids):
 
 def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None,
            engine: str = 'auto', progress: bool = True, truth_topic: Optional[str] = None,
-           overwrite: bool = False) -> ReplayResult:
-    """Replay the bag through every variant in one pass over the data; see the module doc."""
+           overwrite: bool = False, parameter_events: bool = True) -> ReplayResult:
+    """Replay the bag through every variant in one pass over the data; see the module doc.
+
+    ``parameter_events``: apply the node's recorded parameter changes (θ, mode, Q, model)
+    at their places in the bag, through :meth:`Pipeline.apply` as the node did (step
+    engine); False replays the configuration as given."""
     if engine not in ('auto', 'step', 'batch'):
         raise ValueError(f"engine must be auto, step or batch, got {engine!r}")
     t0 = time.monotonic()
@@ -355,6 +394,11 @@ def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None
     total = sum(t.count for t in topics_info.values())
     want_engine = engine
     reasons = [batch_eligible(v.config) for v in variants_]
+    follow = parameter_events and any(v.node for v in variants_) and \
+        topics_info.get(PARAMETER_EVENTS) is not None and \
+        topics_info[PARAMETER_EVENTS].count > 0
+    if follow:
+        reasons.append('the bag records parameter changes (--ignore-parameter-events)')
     if engine == 'batch' and any(reasons):
         raise ValueError(f'the batch engine does not apply: {next(r for r in reasons if r)}')
     if engine == 'auto':
@@ -365,6 +409,7 @@ def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None
         truth_topic = GROUND_TRUTH if GROUND_TRUTH in cands or not cands else cands[0]
     has_truth = truth_topic in topics_info
     writer = None
+    warnings: List[str] = []
     topic_ids: Dict[str, int] = {}
     if output:
         writer, topic_ids = _open_output(reader, topics_info, variants_, output, overwrite)
@@ -381,7 +426,7 @@ def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None
                 want_engine = 'step'
         if want_engine == 'step':
             result = _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth,
-                               total, progress)
+                               total, progress, follow, warnings)
         results, n_in, truth, error = result
         if writer is not None:
             writer.close()
@@ -393,7 +438,7 @@ def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None
     if truth is not None:
         steps = _score(results, truth, cfg0)
     return ReplayResult(results, n_in, want_engine, time.monotonic() - t0, error, steps,
-                        truth_topic if has_truth else None, list(reader.warnings))
+                        truth_topic if has_truth else None, list(reader.warnings) + warnings)
 
 
 def _open_output(reader, topics_info, variants_, output, overwrite):
@@ -563,13 +608,17 @@ def _write_result_slice(writer, r: FilterResult, a: int, b: int):
     writer.write_columns(t['model'], st, model_columns(cfg_frame, st, A, C))
 
 
-def _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth, total, progress):
+def _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth, total, progress,
+              follow=False, warnings=None):
+    from rs_estimator.config import ConfigError
     from rs_estimator.pipeline import Pipeline
     pipes = [Pipeline(v.config) for v in variants_]
     sensors = {mc.topic for mc in variants_[0].config.measurements}
     control = variants_[0].config.control.topic if variants_[0].config.control.enabled \
         else None
-    wanted = sensors | ({control} if control else set())
+    wanted = sensors | ({control} if control else set()) | \
+        ({PARAMETER_EVENTS} if follow else set())
+    warnings = [] if warnings is None else warnings
     acc = [[] for _ in variants_]
     truth_parts = []
     error = None
@@ -591,6 +640,17 @@ def _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth, tota
                 lts = sub.log_time.tolist()
                 for o, c, lt in zip(objs, chans, lts):
                     topic = names[c]
+                    if topic == PARAMETER_EVENTS:
+                        for v, p in zip(variants_, pipes):
+                            changes = parameter_changes(o, v.node) if v.node else {}
+                            if not changes:
+                                continue
+                            try:     # the node's own parameter API, at the recorded place
+                                p.apply(changes)
+                            except ConfigError as exc:
+                                warnings.append(f'recorded parameter change at {lt} ns not '
+                                                f'applied to {v.label}: {exc}')
+                        continue
                     for i, p in enumerate(pipes):
                         if topic == control:
                             p.on_control(topic, o, lt)
