@@ -91,7 +91,8 @@ def _compress(data: bytes, compression: str) -> bytes:
     if compression == 'zstd':
         import zstandard
         # A block ends every FLUSH_EVERY input bytes, so a chunk cut short still decompresses
-        # up to its last complete block: a cut loses at most ~16 KiB of messages, not the chunk.
+        # up to its last complete block: a cut loses at most ~16 KiB of messages, not the chunk
+        # (at some cost: 342 MB/s against 455 for 64 KiB blocks or one shot).
         c = zstandard.ZstdCompressor(level=1).compressobj(size=len(data))
         parts = []
         mv = memoryview(data)
@@ -121,16 +122,19 @@ class _LibraryWriter(Writer):
         if builder.num_messages:
             self._Writer__finalize_chunk()
         # Schemas and channels registered since the last chunk wait in the library's chunk
-        # builder; they go first in this chunk, before the messages that use them.
+        # builder; they are written ahead of this chunk, outside it, so that a chunk cut
+        # short or damaged never takes the channel definitions with it.
         head = builder.end()
         builder.reset()
-        data = head + records
+        rb = self._Writer__record_builder
+        stream = self._Writer__stream
+        if head:
+            rb.write(head)
+        data = records
         comp = _compress(data, compression)
         chunk = Chunk(compression=compression, data=comp, message_start_time=t0,
                       message_end_time=t1, uncompressed_crc=zlib.crc32(data),
                       uncompressed_size=len(data))
-        rb = self._Writer__record_builder
-        stream = self._Writer__stream
         self._Writer__flush()
         start = stream.tell()
         chunk.write(rb)
@@ -142,9 +146,7 @@ class _LibraryWriter(Writer):
         index_start = stream.tell()
         for cid, pairs in index.items():
             ci.message_index_offsets[cid] = index_start + rb.count
-            p = np.array(pairs, dtype='<u8')
-            p[:, 1] += len(head)
-            body = p.tobytes()
+            body = np.ascontiguousarray(pairs, dtype='<u8').tobytes()
             rb.start_record(Opcode.MESSAGE_INDEX)
             rb.write2(cid)
             rb.write4(len(body))
@@ -295,50 +297,52 @@ class McapWriter:
         offsets = np.zeros(m, dtype=np.int64)
         np.cumsum(lengths[:-1], out=offsets[1:])
         total = int(offsets[-1] + lengths[-1])
+        by_channel = [(cid, np.flatnonzero(c == cid)) for cid in _values(c)]
         seqs = np.empty(m, dtype=np.uint32)
-        for cid in np.unique(c):
-            sel = np.nonzero(c == cid)[0]
-            s0 = self._seq[int(cid)]
+        for cid, sel in by_channel:
+            s0 = self._seq[cid]
             seqs[sel] = np.arange(s0, s0 + sel.shape[0], dtype=np.uint64).astype(np.uint32)
-            self._seq[int(cid)] = s0 + sel.shape[0]
-        head = np.empty(m, dtype=_MSG_HEAD_DTYPE)
-        head['op'] = Opcode.MESSAGE
-        head['length'] = lengths - 9
-        head['channel'] = c
-        head['sequence'] = seqs
-        head['log_time'] = lts[idx]
-        head['publish_time'] = pts[idx]
-        # Each block's records are built as rows (one copy of heads, one of payloads) and
-        # put at their places in the chunk with one strided copy when they are evenly spaced
-        # (a topic alone, or topics at the same stamps interleaved), else one row scatter.
+            self._seq[cid] = s0 + sel.shape[0]
+        # Each block's records are written straight into the chunk through a strided view
+        # when they are evenly spaced (a topic alone, or topics at the same stamps
+        # interleaved): heads as the fields of a structured view, payloads as one 2-D copy.
+        # Unevenly spaced ones are built as rows and scattered.
         bsel = blk[idx]
         out = np.empty(total, dtype=np.uint8)
-        for b in np.unique(bsel).tolist():
-            sel = np.nonzero(bsel == b)[0]
-            pay = blocks[b][4][row[idx[sel]]]
+        for b in _values(bsel):
+            sel = np.flatnonzero(bsel == b)
+            rows = row[idx[sel]]
+            src = blocks[b][4]
+            pay = src[int(rows[0]):int(rows[-1]) + 1] \
+                if rows[-1] - rows[0] + 1 == rows.shape[0] else src[rows]
             k, width = sel.shape[0], MESSAGE_HEAD + pay.shape[1]
-            rec = np.empty((k, width), dtype=np.uint8)
-            rec[:, :MESSAGE_HEAD] = head[sel].view(np.uint8).reshape(-1, MESSAGE_HEAD)
-            rec[:, MESSAGE_HEAD:] = pay
             dest = offsets[sel]
             step = int(dest[1] - dest[0]) if k > 1 else width
-            if k == 1 or (step >= width and np.all(np.diff(dest) == step)):
-                np.lib.stride_tricks.as_strided(out[int(dest[0]):], shape=(k, width),
-                                                strides=(step, 1), writeable=True)[:] = rec
-            else:
+            even = k == 1 or (step >= width and np.all(np.diff(dest) == step))
+            rec = np.lib.stride_tricks.as_strided(
+                out[int(dest[0]):], shape=(k, width), strides=(step, 1), writeable=True) \
+                if even else np.empty((k, width), dtype=np.uint8)
+            head = rec.view(_head_view(width))[:, 0]
+            head['op'] = Opcode.MESSAGE
+            head['length'] = width - 9
+            head['channel'] = int(blocks[b][0])
+            head['sequence'] = seqs[sel]
+            head['log_time'] = lts[idx[sel]]
+            head['publish_time'] = pts[idx[sel]]
+            rec[:, MESSAGE_HEAD:] = pay
+            if not even:
                 out[dest[:, None] + np.arange(width)] = rec
         t0 = int(lts[idx].min())
         t1 = int(lts[idx].max())
         index, counts = {}, {}
-        for cid in np.unique(c).tolist():
-            sel = np.nonzero(c == cid)[0]
+        for cid, sel in by_channel:
             pairs = np.empty((sel.shape[0], 2), dtype='<u8')
             pairs[:, 0] = lts[idx[sel]]
             pairs[:, 1] = offsets[sel]
             index[cid] = pairs
             counts[cid] = int(sel.shape[0])
             self.channel_counts[cid] += counts[cid]
-        self._w.add_chunk(out.tobytes(), t0, t1, self._compression, index, counts)
+        self._w.add_chunk(memoryview(out), t0, t1, self._compression, index, counts)
         self.message_count += m
         self.start_time = t0 if self.start_time is None else min(self.start_time, t0)
         self.end_time = t1 if self.end_time is None else max(self.end_time, t1)
@@ -411,6 +415,27 @@ class MessageBlock:
         if np.any(ln != L):
             raise ValueError('payloads differ in length; gather them per length group')
         return self.buf[off[:, None] + np.arange(L)]
+
+
+def _values(a: np.ndarray) -> List[int]:
+    """The distinct values of an array of small non-negative ints (ids), ascending: one
+    bincount, where np.unique sorts or hashes."""
+    return np.flatnonzero(np.bincount(a)).tolist() if a.shape[0] else []
+
+
+_HEAD_VIEWS: Dict[int, np.dtype] = {}
+
+
+def _head_view(width: int) -> np.dtype:
+    """A Message record's head fields as a structured dtype of ``width`` bytes (the record),
+    so a (k, width) byte array of records views as k records."""
+    if width not in _HEAD_VIEWS:
+        _HEAD_VIEWS[width] = np.dtype({
+            'names': list(_MSG_HEAD_DTYPE.names),
+            'formats': [_MSG_HEAD_DTYPE.fields[n][0] for n in _MSG_HEAD_DTYPE.names],
+            'offsets': [_MSG_HEAD_DTYPE.fields[n][1] for n in _MSG_HEAD_DTYPE.names],
+            'itemsize': width})
+    return _HEAD_VIEWS[width]
 
 
 def messages_block(msgs: List[Message]) -> MessageBlock:
@@ -747,8 +772,9 @@ def _records_of(data: bytes) -> list:
 
 
 def _finish_block(blk: MessageBlock, channel_ids) -> MessageBlock:
-    order = np.lexsort((blk.offset, blk.log_time))
-    blk = blk.select(order)
+    lt = blk.log_time
+    if lt.shape[0] > 1 and np.any(lt[1:] < lt[:-1]):   # writers mostly log in time order
+        blk = blk.select(np.lexsort((blk.offset, lt)))
     if channel_ids is not None:
         blk = blk.select(np.isin(blk.channel, np.fromiter(channel_ids, dtype=np.int64)))
     return blk
@@ -771,16 +797,20 @@ def _indexed(raw: bytes, indexes: List[bytes]) -> Optional[Tuple[int, MessageBlo
         chans.append(np.full(pairs.shape[0], cid, dtype=np.int64))
     off = np.concatenate(offs)
     chan = np.concatenate(chans)
-    order = np.argsort(off, kind='stable')
-    off, chan = off[order], chan[order]
+    if off.shape[0] > 1 and np.any(off[1:] < off[:-1]):
+        order = np.argsort(off, kind='stable')
+        off, chan = off[order], chan[order]
     n = len(raw)
     if off.shape[0] == 0 or off[0] < 0 or off[-1] + MESSAGE_HEAD > n:
         return None
     if off.shape[0] > 1 and np.any(np.diff(off) < MESSAGE_HEAD):
         return None
     buf = np.frombuffer(raw, dtype=np.uint8)
-    head = np.ascontiguousarray(buf[off[:, None] + np.arange(MESSAGE_HEAD)])
-    head = head.view(_MSG_HEAD_DTYPE).reshape(-1)
+    # The heads, read through a view of a head at every byte offset: one gather of 31-byte
+    # items instead of an index array of 31 entries per message.
+    heads = np.ndarray(shape=(n - MESSAGE_HEAD + 1,), dtype=_MSG_HEAD_DTYPE, buffer=raw,
+                       strides=(1,))
+    head = heads[off]
     if np.any(head['op'] != Opcode.MESSAGE) or np.any(head['channel'] != chan) or \
             np.any(head['length'] < 22):
         return None

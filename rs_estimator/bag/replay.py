@@ -360,17 +360,25 @@ class ReplayResult:
 
 
 def _copy_block(writer: BagWriter, names, types, blk, topic_ids):
-    for cid in np.unique(blk.channel).tolist():
-        idx = np.nonzero(blk.channel == cid)[0]
+    for cid in np.flatnonzero(np.bincount(blk.channel)).tolist():
+        idx = np.flatnonzero(blk.channel == cid)
         topic = names[cid]
         if topic not in topic_ids:
             continue
         out_cid = topic_ids[topic]
         ln = blk.length[idx]
-        for L in np.unique(ln).tolist():
-            sel = idx[ln == L]
-            rows = blk.buf[blk.offset[sel][:, None] + np.arange(L)] if L else \
-                np.zeros((sel.shape[0], 0), np.uint8)
+        lengths = [int(ln[0])] if np.all(ln == ln[0]) else np.unique(ln).tolist()
+        for L in lengths:
+            sel = idx if len(lengths) == 1 else idx[ln == L]
+            off = blk.offset[sel]
+            step = int(off[1] - off[0]) if off.shape[0] > 1 else L
+            if L and step >= L and np.all(np.diff(off) == step):    # evenly spaced: a view
+                rows = np.lib.stride_tricks.as_strided(blk.buf[int(off[0]):],
+                                                       shape=(off.shape[0], L),
+                                                       strides=(step, 1), writeable=False)
+            else:
+                rows = blk.buf[off[:, None] + np.arange(L)] if L else \
+                    np.zeros((sel.shape[0], 0), np.uint8)
             writer.mcap.write_block(out_cid, blk.log_time[sel], rows,
                                     publish_time=blk.publish_time[sel])
 
