@@ -4,31 +4,38 @@ A sweep filters every run of a chunk of seeds at once. The Riccati recursion (2.
 only on the assumed model, θ, Q and the prior, so each (assumed model, θ) pair has one gain
 sequence (:func:`rs_estimator.fast.gain_sequence`) shared by all seeds and true models, and
 the state recursion (2.14) runs on (runs, N) arrays, one array operation per time step.
-Memory is bounded by chunking over seeds (``max_bytes``).
+The chunks (:data:`CHUNK_RUNS` seeds each, fewer to fit ``max_bytes``) run on an executor
+(:mod:`rs_estimator.executor`: in process by default, or Dask workers); memory per worker is
+one chunk, :func:`run_bytes` per run (about 48 KB per run for T = 1000, N = 1, so 50 MB for a
+chunk of 1024), kept between that worker's chunks.
 
 Simulation (:func:`simulate_runs`) draws each seed's noise with its own generator in the
 order :func:`rs_estimator.plant.simulate` uses (the prior draw, then v_k and w_k+1 per
-step), so the records equal ``simulate(model, T + 1, seed)``; they are bit for bit the same
-wherever the matrix-vector products round the same way batched as one at a time (always for
-N = 1; on this machine also for the N = 6 models tried, tested in test_montecarlo).
+step), once per chunk for all the true models (common random numbers). The scalar plant's
+records equal ``simulate(model, T + 1, seed)`` bit for bit; for N > 1 a step is one matrix
+product over the runs, which agrees with the serial simulator's matrix-vector products to
+rounding (``exact_simulation=True``: bit for bit, slower). Either way a run's numbers depend
+only on its seed, never on the chunk it is in or the worker it ran on (same numpy build).
 
 Split / merge: the statistics are sufficient and kept exactly -- per (assumed model, θ, true
 model) the count, the sums and the sums of squares of W^m and of the output error, as
 integers in units of 2^-1126 (every double is an integer multiple of that), and the count of
-runs where the RS filter beat the KF. Sweeps over disjoint seed ranges merge by adding
-them, so a sweep split into jobs by seed range gives exactly the result of the whole sweep.
+runs where the RS filter beat the KF. Chunks, and sweeps over disjoint seed ranges, merge by
+adding them, so a sweep split into chunks or jobs gives exactly the result of the whole.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from typing import Callable, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from rs_estimator.executor import ChunkError, Executor, InProcessExecutor, chunk_ranges
 from rs_estimator.fast import gain_sequence
 from rs_estimator.filters import ExistenceError
 from rs_estimator.model import LinearGaussianModel, ModelError, ModelSet, covariance_factor
@@ -60,60 +67,190 @@ def _to_float(num: int, den: int = 1) -> float:
 
 # -- simulation ---------------------------------------------------------------------------------
 
+# Runs per chunk by default: the per-step numpy calls are amortised over 1024 runs (2-3 ns a
+# run-step) while the reused buffers stay small (about 50 MB for T = 1000, N = 1): bigger
+# chunks pay more for fresh pages than they save in calls (bench_montecarlo).
+CHUNK_RUNS = 1024
+_BLOCK = 64          # seeds drawn seed-major into a cache-sized block, then copied time-major
+_WORKSPACE = threading.local()
+
+
+def _buffer(name: str, shape, reuse: bool) -> np.ndarray:
+    """An uninitialised array; with ``reuse``, this thread's buffer of that name, grown as
+    needed and kept between chunks. Fresh pages are the largest cost of a chunk here: the
+    first write to newly mapped memory costs ~30 ns per double on these machines against
+    ~1.5 for a rewrite (bench_montecarlo), more than the simulation's arithmetic."""
+    shape = tuple(int(n) for n in shape)
+    if not reuse:
+        return np.empty(shape)
+    size = int(np.prod(shape))
+    bufs = getattr(_WORKSPACE, 'bufs', None)
+    if bufs is None:
+        bufs = _WORKSPACE.bufs = {}
+    buf = bufs.get(name)
+    if buf is None or buf.size < size:
+        buf = bufs[name] = np.empty(max(size, 1))
+    return buf[:size].reshape(shape)
+
+
+def release_workspace():
+    """Free this thread's reused chunk buffers (run_sweep does it after an in-process sweep;
+    a Dask worker keeps them, at most one chunk's worth, for its next chunk)."""
+    _WORKSPACE.bufs = {}
+
+
+def draw_noise(seeds: Sequence[int], T: int, n_noise: int, N: int = 0, prior=None,
+               reuse: bool = False) -> Tuple[Optional[np.ndarray], np.ndarray]:
+    """Each seed's draws of :class:`rs_estimator.plant.PlantSimulator`: X0 (S, N) from the
+    prior (None without one) and T rows of ``n_noise`` = L + M normals, time-major (T, S, L+M).
+
+    The draws are those of ``np.random.default_rng(seed)`` in the simulator's order (the
+    prior sample, then v_k, w_k+1 per step), whatever the other seeds of the call. A block
+    of seeds is drawn seed-major (each generator fills a contiguous row) and copied to the
+    time-major array while it is in cache: the copy costs a few ns per draw where the
+    strided copy of the whole chunk cost as much as the draws (bench_montecarlo).
+    ``reuse``: the arrays are this thread's workspace, valid until the next such call.
+    """
+    seeds = [int(s) for s in seeds]
+    S = len(seeds)
+    noise = _buffer('noise', (T, S, n_noise), reuse)
+    X0 = None
+    if prior is not None:
+        mean = np.asarray(prior[0], dtype=float).reshape(N)
+        Fp = covariance_factor('prior covariance', prior[1])
+        X0 = np.empty((S, N))
+    blk = _buffer('block', (min(S, _BLOCK), T, n_noise), reuse)
+    for lo in range(0, S, _BLOCK):
+        hi = min(S, lo + _BLOCK)
+        for j in range(hi - lo):
+            rng = np.random.default_rng(seeds[lo + j])
+            if prior is not None:
+                X0[lo + j] = mean + Fp @ rng.standard_normal(N)
+            rng.standard_normal(out=blk[j])
+        noise[:, lo:hi] = blk[:hi - lo].transpose(1, 0, 2)
+    return X0, noise
+
+
 def simulate_runs(model: LinearGaussianModel, T: int, seeds: Sequence[int], x0=None,
-                  prior=None, U=None) -> Tuple[np.ndarray, np.ndarray]:
+                  prior=None, U=None, exact: bool = False, noise=None, reuse: bool = False
+                  ) -> Tuple[np.ndarray, np.ndarray]:
     """x_0..x_T-1 and y_0..y_T-1 of (2.1) for every seed, time-major: (T, S, N), (T, S, P).
 
     The noise of each seed comes from ``np.random.default_rng(seed)`` drawn as
-    :class:`rs_estimator.plant.PlantSimulator` draws it (the prior sample first, then
-    v_k, w_k+1 for k = 0, 1, ...), so run s equals ``simulate(model, T, seeds[s], x0, prior,
-    U)``. U (T, U), shared by all runs, drives G u_k.
+    :class:`rs_estimator.plant.PlantSimulator` draws it (:func:`draw_noise`; ``noise`` =
+    its (X0, noise) to reuse draws across true models of one noise shape). U (T, U), shared
+    by all runs, drives G u_k.
+
+    Run s equals ``simulate(model, T, seeds[s], x0, prior, U)``: bit for bit when every
+    matrix is 1 x 1 (N = 1, the scalar plant), and with ``exact=True`` for any N (one BLAS
+    matrix-vector product per run and step, as the serial simulator does: slow). Otherwise a
+    step is one matrix product over all the runs, which BLAS rounds differently from a
+    matrix-vector product (FMA order) -- the records then agree with the serial simulator to
+    rounding, ~1e-16 relative per step -- but the same for every run whatever the chunk: a
+    product over >= 2 rows rounds each row alike (a one-row product goes through the
+    matrix-vector kernel, so one run is simulated as two and the copy dropped).
+    ``reuse``: X and Y are this thread's workspace (see :func:`draw_noise`).
     """
     seeds = list(seeds)
     S, N = len(seeds), model.n_states
     L, M = model.D.shape[1], model.B.shape[1]
     if x0 is not None and prior is not None:
         raise ModelError('give x0 or prior, not both')
-    noise = np.empty((S, T, L + M))
-    X0 = np.zeros((S, N))
-    if prior is not None:
-        mean = np.asarray(prior[0], dtype=float).reshape(N)
-        Fp = covariance_factor('prior covariance', prior[1])
-    for i, seed in enumerate(seeds):
-        rng = np.random.default_rng(seed)
-        if prior is not None:
-            X0[i] = mean + Fp @ rng.standard_normal(N)
-        noise[i] = rng.standard_normal((T, L + M))
-    if x0 is not None:
-        X0[:] = np.asarray(x0, dtype=float).reshape(N)
-    noise = noise.transpose(1, 0, 2)                   # (T, S, L + M)
-    V, W = noise[:, :, :L], noise[:, :, L:]
-    X = np.empty((T, S, N))
+    scalar = all(m.shape == (1, 1) for m in (model.A, model.B, model.C, model.D))
+    if S == 1 and not (exact or scalar):
+        X, Y = simulate_runs(model, T, seeds * 2, x0, prior, U, noise=None if noise is None
+                             else (None if noise[0] is None else np.repeat(noise[0], 2, 0),
+                                   np.repeat(noise[1], 2, 1)))
+        return X[:, :1], Y[:, :1]
+    if noise is None:
+        noise = draw_noise(seeds, T, L + M, N, prior, reuse=reuse)
+    X0, eps = noise
+    if eps.shape != (T, S, L + M):
+        raise ModelError(f'noise has shape {eps.shape}, need {(T, S, L + M)}')
+    V, W = eps[:, :, :L], eps[:, :, L:]
+    X = _buffer('X', (T, S, N), reuse)
+    if X0 is not None:
+        X[0] = X0
+    elif x0 is not None:
+        X[0] = np.asarray(x0, dtype=float).reshape(N)
+    else:
+        X[0] = 0.0
     Gu = None
     if U is not None and model.G is not None:
         Gu = np.asarray(U, dtype=float).reshape(T, -1) @ model.G.T       # (T, N)
-    # Stacked matrix-vector products (S, N, N) @ (S, N, 1) round like PlantSimulator's A @ x
-    # one run at a time; a (S, N) @ (N, N) matrix product need not (BLAS sums differently).
-    A, B, C, D = (_matvec(M) for M in (model.A, model.B, model.C, model.D))
-    X[0] = X0
-    for k in range(T - 1):
-        x = A(X[k])
-        x += B(W[k])
-        if Gu is not None:
-            x += Gu[k]
-        X[k + 1] = x
-    Y = C(X)
-    Y += D(V)
+    mul = _matvec_exact if exact else _matvec
+    # B w_k+1 for every step at once: the serial A x_k + B w_k+1 adds the two products,
+    # so precomputing one of them rounds the same.
+    BW = mul(model.B, W[:T - 1], None if _is_one(model.B) else
+             _buffer('BW', (T - 1, S, N), reuse))
+    if N == 1 and not exact:
+        a = float(model.A[0, 0])
+        x = X[:, :, 0]
+        bw = BW[:, :, 0]
+        for k in range(T - 1):
+            if a != 1.0:                           # 1.0 * x is x: skip the multiply
+                np.multiply(x[k], a, out=x[k + 1])
+                x[k + 1] += bw[k]
+            else:
+                np.add(x[k], bw[k], out=x[k + 1])
+            if Gu is not None:
+                x[k + 1] += Gu[k, 0]
+    elif not exact:
+        At = np.ascontiguousarray(model.A.T)
+        for k in range(T - 1):
+            np.matmul(X[k], At, out=X[k + 1])
+            X[k + 1] += BW[k]
+            if Gu is not None:
+                X[k + 1] += Gu[k]
+    else:
+        for k in range(T - 1):
+            x = mul(model.A, X[k])
+            x += BW[k]
+            if Gu is not None:
+                x += Gu[k]
+            X[k + 1] = x
+    Y = mul(model.C, X, _buffer('Y', (T, S, model.n_outputs), reuse))
+    Y += mul(model.D, V, None if _is_one(model.D) else
+             _buffer('DV', (T, S, model.n_outputs), reuse))
     return X, Y
 
 
-def _matvec(M):
-    """v -> M v over the leading axes of v, rounding as ``M @ v`` does for one vector."""
+def _is_one(M: np.ndarray) -> bool:
+    return M.shape == (1, 1) and M[0, 0] == 1.0
+
+
+def _matvec(M: np.ndarray, v: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+    """M v over the leading axes of v into ``out``: one product over all the rows. Without
+    ``out``, v itself when M is the 1 x 1 identity (1.0 * v is v, bit for bit)."""
+    shape = v.shape[:-1] + (M.shape[0],)
+    if out is None:
+        if M.shape == (1, 1) and M[0, 0] == 1.0:
+            return v
+        out = np.empty(shape)
     if M.shape == (1, 1):
         m = float(M[0, 0])
-        return lambda v: v * m
-    Ms = M[None]
-    return lambda v: (Ms @ v[..., None])[..., 0]
+        if m == 1.0:
+            out[...] = v
+        else:
+            np.multiply(v, m, out=out)
+        return out
+    if v.size == 0:
+        return out
+    # one product per time step (a strided view of the noise is fine: BLAS takes its
+    # leading stride; a reshape would copy it into fresh pages)
+    np.matmul(v, M.T, out=out)
+    return out
+
+
+def _matvec_exact(M: np.ndarray, v: np.ndarray, out: Optional[np.ndarray] = None
+                  ) -> np.ndarray:
+    """M v over the leading axes of v, rounding as ``M @ v`` does for one vector: stacked
+    matrix-vector products (S, N, N) @ (S, N, 1), one BLAS call per vector."""
+    r = v * float(M[0, 0]) if M.shape == (1, 1) else (M[None] @ v[..., None])[..., 0]
+    if out is None:
+        return r
+    out[...] = r
+    return out
 
 
 # -- statistics ---------------------------------------------------------------------------------
@@ -269,7 +406,9 @@ class SweepResult:
             runs[name] = None if a is None or b is None else \
                 np.concatenate([a, b], axis=-1)[..., order]
         timing = {k: self.timing.get(k, 0) + other.timing.get(k, 0)
-                  for k in set(self.timing) | set(other.timing)}
+                  for k in set(self.timing) | set(other.timing)
+                  if isinstance(self.timing.get(k, 0), (int, float)) and
+                  isinstance(other.timing.get(k, 0), (int, float))}
         return replace(self, seeds=seeds[order], stats=self.stats + other.stats,
                        timing=timing, **runs)
 
@@ -328,12 +467,126 @@ def _as_model_set(true_models) -> ModelSet:
     return ModelSet(list(true_models))
 
 
+class SweepIncomplete(ChunkError):
+    """Chunks of a sweep raised; ``partial`` is the SweepResult of the finished seeds (None
+    if no chunk finished), ``failures`` the ((first seed, last seed), exception) pairs."""
+
+
+@dataclass(frozen=True)
+class _SweepSpec:
+    """What every chunk needs, sent once to each worker: the models, the θ grid, one gain
+    sequence per (assumed model, θ), the plant and filter priors, the seeds."""
+
+    assumed: Tuple[LinearGaussianModel, ...]
+    true: Tuple[LinearGaussianModel, ...]
+    thetas: np.ndarray
+    admissible: np.ndarray
+    seqs: dict
+    seeds: np.ndarray
+    T: int
+    x0: Optional[np.ndarray]
+    prior: Optional[tuple]
+    fx0: np.ndarray
+    keep_runs: bool
+    output_error: bool
+    exact: bool
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    stats: SweepStats
+    wm: Optional[np.ndarray]
+    oe: Optional[np.ndarray]
+    wm_kf: Optional[np.ndarray]
+    timing: dict
+
+
+def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, int]) -> _Chunk:
+    """Seeds[lo:hi] of every true model through every assumed model and θ (one chunk).
+
+    A run's numbers depend only on its seed: the noise comes from its own generator and
+    every product is elementwise or per run over >= 2 runs (a lone run is computed as two
+    copies, since a one-row product takes BLAS's matrix-vector path, which rounds
+    differently), and the sums are exact. So chunks can be cut and run anywhere.
+    """
+    lo, hi = bounds
+    seeds = spec.seeds[lo:hi].tolist()
+    R = hi - lo
+    A_, TH, M_ = len(spec.assumed), len(spec.thetas), len(spec.true)
+    T = spec.T
+    m0 = spec.true[0]
+    if R == 1 and (m0.n_states > 1 or m0.n_outputs > 1):
+        seeds = seeds * 2
+    stats = SweepStats.zeros(A_, TH, M_)
+    wm = np.full((A_, TH, M_, R), np.nan) if spec.keep_runs else None
+    oe = np.full((A_, TH, M_, R), np.nan) if spec.keep_runs else None
+    wm_kf = np.full((A_, M_, R), np.nan) if spec.keep_runs else None
+    t_sim = t_filt = 0.0
+    run_steps = 0
+    noises = {}
+    for m, true_model in enumerate(spec.true):
+        t0 = time.perf_counter()
+        L, Mw = true_model.D.shape[1], true_model.B.shape[1]
+        if (L, Mw) not in noises:       # common random numbers: one draw per seed and shape
+            noises = {(L, Mw): draw_noise(seeds, T + 1, L + Mw, true_model.n_states,
+                                          spec.prior, reuse=True)}
+        X, Y = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
+                             exact=spec.exact, noise=noises[L, Mw], reuse=True)
+        t1 = time.perf_counter()
+        for a, model in enumerate(spec.assumed):
+            kf_cost, kf_out = _costs(model, Y, spec.seqs[a, None], spec.fx0, X,
+                                     spec.output_error)
+            kf_cost = kf_cost[:R]
+            stats.kf_n[a, m] += R
+            stats.kf_wm1[a, m] += exact_sum(kf_cost)
+            stats.kf_wm2[a, m] += exact_sum(kf_cost * kf_cost)
+            if wm_kf is not None:
+                wm_kf[a, m] = kf_cost
+            run_steps += R * (T + 1)
+            for t in range(TH):
+                if not spec.admissible[a, t]:
+                    continue
+                if spec.thetas[t] == 0.0:
+                    cost, out = kf_cost, kf_out
+                else:
+                    cost, out = _costs(model, Y, spec.seqs[a, t], spec.fx0, X,
+                                       spec.output_error)
+                    run_steps += R * (T + 1)
+                cost = cost[:R]
+                out = None if out is None else out[:R]
+                stats.n[a, t, m] += R
+                stats.wm1[a, t, m] += exact_sum(cost)
+                stats.wm2[a, t, m] += exact_sum(cost * cost)
+                if out is not None:
+                    stats.oe1[a, t, m] += exact_sum(out)
+                    stats.oe2[a, t, m] += exact_sum(out * out)
+                stats.better[a, t, m] += int(np.count_nonzero(cost < kf_cost))
+                if wm is not None:
+                    wm[a, t, m] = cost
+                    if out is not None:
+                        oe[a, t, m] = out
+        t_sim += t1 - t0
+        t_filt += time.perf_counter() - t1
+    return _Chunk(stats, wm, oe, wm_kf, {'simulate_s': t_sim, 'filter_s': t_filt,
+                                         'filter_run_steps': run_steps,
+                                         'simulate_run_steps': M_ * R * (T + 1)})
+
+
+def run_bytes(model: LinearGaussianModel, T: int) -> int:
+    """Bytes one run of a chunk holds while it is simulated and filtered (T + 1 samples):
+    its noise (L + M per step), x and B w (N each), y (P) and one cost vector per filter."""
+    L, M = model.D.shape[1], model.B.shape[1]
+    N, P = model.n_states, model.n_outputs
+    return 8 * (T + 1) * (L + M + 2 * N + P) + 64
+
+
 def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]],
               true_models: Union[ModelSet, LinearGaussianModel], thetas=(0.0,),
               seeds: Sequence[int] = range(100), T: int = 1000, prior=None, x0=None,
               Q=None, filter_x0=None, filter_P0=None, assumed_names=None,
               keep_runs: bool = True, output_error: bool = True,
-              max_bytes: int = 256 << 20,
+              max_bytes: int = 256 << 20, chunk_runs: Optional[int] = None,
+              executor: Optional[Executor] = None, exact_simulation: bool = False,
               progress: Optional[Callable[[int, int], None]] = None) -> SweepResult:
     """W^m (2.7), W(φ) (2.5) and the output error of the filters over a Monte Carlo sweep.
 
@@ -343,9 +596,20 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     filter's prior, default 0 and I) and the costs average over k = 1..T, as
     :func:`rs_estimator.metrics.expected_cost` does serially. The KF is always run too, for
     ``kf_expected_cost`` and ``rs_better_fraction``. ``output_error=False`` skips the output
-    error (its statistics stay 0, per-run values NaN). ``progress(done, total)`` is called
-    per chunk.
+    error (its statistics stay 0, per-run values NaN).
+
+    The seeds are cut into chunks of ``chunk_runs`` (default :data:`CHUNK_RUNS`, fewer if
+    they do not fit ``max_bytes`` at :func:`run_bytes` each; on an executor of several
+    workers, also at most a quarter of the seeds per worker, so every worker gets several)
+    and the chunks run on ``executor`` (default in process, :mod:`rs_estimator.executor`).
+    The result does not depend on the chunks or where they ran, bit for bit.
+    ``progress(done, total)`` is called per completed chunk. A chunk that raises fails the
+    sweep with :class:`SweepIncomplete`, which carries the result of the chunks that
+    finished (save it, run the failed seeds, merge).
+    ``exact_simulation``: records bit-equal to :func:`rs_estimator.plant.simulate` for N > 1
+    too (see :func:`simulate_runs`; about 5x slower simulation).
     """
+    t_wall = time.perf_counter()
     assumed_list = [assumed] if isinstance(assumed, LinearGaussianModel) else list(assumed)
     names = tuple(assumed_names) if assumed_names is not None else tuple(
         f'assumed{i}' for i in range(len(assumed_list)))
@@ -360,7 +624,9 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
         if (a.n_states, a.n_outputs) != (N, P):
             raise ModelError(f'assumed model has N={a.n_states}, P={a.n_outputs}; the true '
                              f'models have N={N}, P={P}')
-    A_, TH, M_, S = len(assumed_list), len(thetas), len(mset), len(seeds)
+    if chunk_runs is not None and int(chunk_runs) < 1:
+        raise ValueError(f'chunk_runs must be >= 1, got {chunk_runs}')
+    A_, TH, S = len(assumed_list), len(thetas), len(seeds)
     fx0 = np.zeros(N) if filter_x0 is None else np.asarray(filter_x0, dtype=float).reshape(N)
 
     # One gain sequence per (assumed, θ): shared by every seed and true model.
@@ -374,62 +640,71 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
                 admissible[a, t] = False
             seqs[a, t] = seq
 
-    stats = SweepStats.zeros(A_, TH, M_)
-    wm = np.full((A_, TH, M_, S), np.nan) if keep_runs else None
-    oe = np.full((A_, TH, M_, S), np.nan) if keep_runs else None
-    wm_kf = np.full((A_, M_, S), np.nan) if keep_runs else None
+    executor = InProcessExecutor() if executor is None else executor
+    per_run = max(run_bytes(m, T) for m in mset.models)
+    if chunk_runs is None:
+        chunk_runs = max(1, min(S, CHUNK_RUNS, max_bytes // per_run))
+        if executor.workers > 1:
+            chunk_runs = max(1, min(chunk_runs, -(-S // (4 * executor.workers))))
+    chunk_runs = int(min(max(S, 1), chunk_runs))
+    ranges = chunk_ranges(S, chunk_runs)
+    spec = _SweepSpec(assumed=tuple(assumed_list), true=tuple(mset.models), thetas=thetas,
+                      admissible=admissible, seqs=seqs, seeds=seeds, T=T,
+                      x0=None if x0 is None else np.asarray(x0, dtype=float),
+                      prior=prior, fx0=fx0, keep_runs=keep_runs, output_error=output_error,
+                      exact=bool(exact_simulation))
+    parts, failures = {}, []
+    for done, (i, chunk, exc) in enumerate(executor.map_unordered(_run_chunk, ranges,
+                                                                  shared=spec), 1):
+        if exc is None:
+            parts[i] = chunk
+        else:
+            lo, hi = ranges[i]
+            failures.append(((int(seeds[lo]), int(seeds[hi - 1])), exc))
+        if progress is not None:
+            progress(done, len(ranges))
+    if isinstance(executor, InProcessExecutor):
+        release_workspace()
+    result = None
+    if parts:
+        result = _assemble(spec, names, mset, ranges, parts, chunk_runs, per_run, executor,
+                           time.perf_counter() - t_wall)
+    if failures:
+        failures.sort(key=lambda f: f[0])
+        raise SweepIncomplete([(f'seeds {a}..{b}', exc) for (a, b), exc in failures],
+                              len(ranges), partial=result)
+    if result is None:          # no seeds: an empty sweep
+        result = _assemble(spec, names, mset, ranges, {}, chunk_runs, per_run, executor,
+                           time.perf_counter() - t_wall)
+    return result
 
-    per_run = 8 * (T + 1) * (2 * N + 2 * P + 2)
-    chunk = int(max(1, min(S, max_bytes // per_run)))
-    t_sim = t_filt = 0.0
-    run_steps = 0
-    total = M_ * -(-S // chunk)
-    done = 0
-    for m, (_, true_model, _) in enumerate(mset):
-        for lo in range(0, S, chunk):
-            sl = slice(lo, min(S, lo + chunk))
-            t0 = time.perf_counter()
-            X, Y = simulate_runs(true_model, T + 1, seeds[sl], x0=x0, prior=prior)
-            t1 = time.perf_counter()
-            R = X.shape[1]
-            for a, model in enumerate(assumed_list):
-                kf_cost, kf_out = _costs(model, Y, seqs[a, None], fx0, X, output_error)
-                stats.kf_n[a, m] += R
-                stats.kf_wm1[a, m] += exact_sum(kf_cost)
-                stats.kf_wm2[a, m] += exact_sum(kf_cost * kf_cost)
-                if wm_kf is not None:
-                    wm_kf[a, m, sl] = kf_cost
-                run_steps += R * (T + 1)
-                for t in range(TH):
-                    if not admissible[a, t]:
-                        continue
-                    if thetas[t] == 0.0:
-                        cost, out = kf_cost, kf_out
-                    else:
-                        cost, out = _costs(model, Y, seqs[a, t], fx0, X, output_error)
-                        run_steps += R * (T + 1)
-                    stats.n[a, t, m] += R
-                    stats.wm1[a, t, m] += exact_sum(cost)
-                    stats.wm2[a, t, m] += exact_sum(cost * cost)
-                    if out is not None:
-                        stats.oe1[a, t, m] += exact_sum(out)
-                        stats.oe2[a, t, m] += exact_sum(out * out)
-                    stats.better[a, t, m] += int(np.count_nonzero(cost < kf_cost))
-                    if wm is not None:
-                        wm[a, t, m, sl] = cost
-                        if out is not None:
-                            oe[a, t, m, sl] = out
-            t_sim += t1 - t0
-            t_filt += time.perf_counter() - t1
-            done += 1
-            if progress is not None:
-                progress(done, total)
-    timing = {'simulate_s': t_sim, 'filter_s': t_filt, 'filter_run_steps': run_steps,
-              'simulate_run_steps': M_ * S * (T + 1), 'chunk_runs': chunk}
+
+def _assemble(spec, names, mset, ranges, parts, chunk_runs, per_run, executor, wall):
+    """The SweepResult of the finished chunks, seeds in the order given (exact sums)."""
+    A_, TH, M_ = len(spec.assumed), len(spec.thetas), len(spec.true)
+    stats = SweepStats.zeros(A_, TH, M_)
+    timing = {'simulate_s': 0.0, 'filter_s': 0.0, 'filter_run_steps': 0,
+              'simulate_run_steps': 0}
+    order = sorted(parts)
+    for i in order:
+        stats = stats + parts[i].stats
+        for k in timing:
+            timing[k] += parts[i].timing[k]
+    idx = np.concatenate([np.arange(*ranges[i]) for i in order]) if order else \
+        np.zeros(0, dtype=np.int64)
+    runs = {}
+    for name in ('wm', 'oe', 'wm_kf'):
+        runs[name] = np.concatenate([getattr(parts[i], name) for i in order], axis=-1) \
+            if spec.keep_runs and order else (
+                np.full((A_, TH, M_, 0) if name != 'wm_kf' else (A_, M_, 0), np.nan)
+                if spec.keep_runs else None)
+    timing.update({'chunk_runs': chunk_runs, 'chunks': len(ranges),
+                   'chunk_bytes': chunk_runs * per_run, 'executor': executor.name,
+                   'workers': executor.workers, 'wall_s': wall})
     return SweepResult(assumed_names=names, model_names=tuple(mset.names),
                        probabilities=np.asarray(mset.probabilities, dtype=float),
-                       thetas=thetas, seeds=seeds, T=T, stats=stats, admissible=admissible,
-                       wm=wm, oe=oe, wm_kf=wm_kf, timing=timing)
+                       thetas=spec.thetas, seeds=spec.seeds[idx], T=spec.T, stats=stats,
+                       admissible=spec.admissible, timing=timing, **runs)
 
 
 def _costs(model, Y, seq, x0, Xt, output_error=True):
@@ -481,5 +756,6 @@ def _costs(model, Y, seq, x0, Xt, output_error=True):
     return cost, (acc_o[:, 0] if P == 1 else acc_o.sum(axis=1)) / T
 
 
-__all__ = ['ExistenceError', 'SweepResult', 'SweepStats', 'exact_sum', 'merge_all',
+__all__ = ['CHUNK_RUNS', 'ExistenceError', 'SweepIncomplete', 'SweepResult', 'SweepStats',
+           'draw_noise', 'exact_sum', 'merge_all', 'release_workspace', 'run_bytes',
            'run_sweep', 'simulate_runs', 'split_seeds']

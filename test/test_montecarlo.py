@@ -24,15 +24,44 @@ def model6(seed=0, P=2):
                                rng.standard_normal((P, 6)), 0.5 * np.eye(P))
 
 
-@pytest.mark.parametrize('model,prior', [(BASE, None), (model6(), None),
-                                         (model6(1), (np.ones(6), 2 * np.eye(6)))])
-def test_simulation_equals_plant_simulate_bit_for_bit(model, prior):
+SIM_CASES = [(BASE, None), (LinearGaussianModel(0.8, 1.3, 0.7, 1.1), (0.5, 2.0)),
+             (model6(), None), (model6(1), (np.ones(6), 2 * np.eye(6)))]
+
+
+@pytest.mark.parametrize('model,prior', SIM_CASES)
+def test_exact_simulation_equals_plant_simulate_bit_for_bit(model, prior):
     seeds = [0, 5, 17, 2 ** 40]
-    X, Y = simulate_runs(model, 120, seeds, prior=prior)
+    X, Y = simulate_runs(model, 120, seeds, prior=prior, exact=True)
     for i, seed in enumerate(seeds):
         sim = simulate(model, 120, seed=seed, prior=prior)
         np.testing.assert_array_equal(X[:, i], sim.x)
         np.testing.assert_array_equal(Y[:, i], sim.y)
+
+
+@pytest.mark.parametrize('model,prior', SIM_CASES)
+def test_fast_simulation_equals_plant_simulate(model, prior):
+    """The default (one product over all runs per step): bit for bit for the scalar plant,
+    to rounding for N = 6 (BLAS rounds a matrix product and a matrix-vector product apart)."""
+    seeds = [0, 5, 17, 2 ** 40]
+    X, Y = simulate_runs(model, 120, seeds, prior=prior)
+    for i, seed in enumerate(seeds):
+        sim = simulate(model, 120, seed=seed, prior=prior)
+        if model.n_states == 1:
+            np.testing.assert_array_equal(X[:, i], sim.x)
+            np.testing.assert_array_equal(Y[:, i], sim.y)
+        else:
+            np.testing.assert_allclose(X[:, i], sim.x, rtol=0, atol=1e-13 * abs(sim.x).max())
+            np.testing.assert_allclose(Y[:, i], sim.y, rtol=0, atol=1e-13 * abs(sim.y).max())
+
+
+@pytest.mark.parametrize('model,prior', SIM_CASES[2:])
+def test_fast_simulation_of_a_run_does_not_depend_on_its_chunk(model, prior):
+    seeds = list(range(11))
+    X, Y = simulate_runs(model, 60, seeds, prior=prior)
+    for part in ([3], [0, 1], [4, 5, 6], list(range(7, 11))):
+        Xp, Yp = simulate_runs(model, 60, part, prior=prior)
+        np.testing.assert_array_equal(Xp, X[:, part])
+        np.testing.assert_array_equal(Yp, Y[:, part])
 
 
 def test_per_run_costs_equal_serial_filters():
