@@ -14,9 +14,9 @@ are exact integer sums), so the answer is the same whatever runs the chunks.
   ``DASK_SCHEDULER_ADDRESS`` environment variable) connects to an existing cluster -- one
   started by ``dask-jobqueue`` on SLURM/PBS, or ``dask scheduler`` / ``dask worker`` by hand.
   The workers must be able to import rs_estimator (same version) and, for bags, read the
-  paths. The data every chunk needs (models, gain sequences) is scattered once to all
-  workers; a chunk's arguments are a few integers. A worker that dies mid-chunk is replaced
-  and its chunks re-run by Dask (the scheduler gives up on a chunk after
+  paths. The data every chunk needs (models, gain sequences) is one task whose result the
+  workers share; a chunk's own arguments are a few integers. A worker that dies mid-chunk
+  is replaced and its chunks re-run by Dask (the scheduler gives up on a chunk after
   ``distributed.scheduler.allowed-failures`` deaths, reported here as that chunk's failure).
 
 Dask is the optional extra ``rs_estimator[dask]``; importing this module does not import it.
@@ -72,8 +72,20 @@ class Executor:
         return False
 
 
+def _identity(x):
+    return x
+
+
 def _call(fn, shared, item):
     return fn(item) if shared is _NOTHING else fn(shared, item)
+
+
+def _call_shared(fn, shared, item):
+    return fn(shared, item)
+
+
+def _call_one(fn, item):
+    return fn(item)
 
 
 class InProcessExecutor(Executor):
@@ -117,10 +129,11 @@ class DaskExecutor(Executor):
             import logging
             # One thread per worker process: the chunks are numpy loops holding the GIL
             # between small calls, so threads would only contend; Dask's nanny already
-            # pins OPENBLAS/OMP/MKL to one thread in each worker.
+            # pins OPENBLAS/OMP/MKL to one thread in each worker. A failed chunk is
+            # reported once by the job, not by the workers' loggers as well.
             self._cluster = distributed.LocalCluster(
                 n_workers=int(workers), threads_per_worker=1, processes=True,
-                dashboard_address=None, silence_logs=logging.ERROR)
+                dashboard_address=None, silence_logs=logging.CRITICAL)
             self.client = distributed.Client(self._cluster, timeout=timeout)
             self.client.wait_for_workers(int(workers), timeout=timeout)
         self.workers = max(1, self._n_workers())
@@ -137,10 +150,15 @@ class DaskExecutor(Executor):
     def map_unordered(self, fn, items, shared=_NOTHING):
         from distributed import as_completed
         items = list(items)
-        if shared is not _NOTHING:
-            shared = self.client.scatter(shared, broadcast=True, hash=False)
         # pure=False: a chunk re-submitted by another sweep is computed again, not shared
-        futures = [self.client.submit(_call, fn, shared, item, pure=False) for item in items]
+        if shared is _NOTHING:
+            futures = [self.client.submit(_call_one, fn, item, pure=False) for item in items]
+        else:
+            # a task, not scattered data: if every worker holding it dies, the scheduler
+            # computes it again from the task instead of failing the chunks that need it
+            data = self.client.submit(_identity, shared, pure=False)
+            futures = [self.client.submit(_call_shared, fn, data, item, pure=False)
+                       for item in items]
         index = {f.key: i for i, f in enumerate(futures)}
         try:
             for fut in as_completed(futures):

@@ -599,10 +599,11 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     error (its statistics stay 0, per-run values NaN).
 
     The seeds are cut into chunks of ``chunk_runs`` (default :data:`CHUNK_RUNS`, fewer if
-    they do not fit ``max_bytes`` at :func:`run_bytes` each; on an executor of several
-    workers, also at most a quarter of the seeds per worker, so every worker gets several)
-    and the chunks run on ``executor`` (default in process, :mod:`rs_estimator.executor`).
-    The result does not depend on the chunks or where they ran, bit for bit.
+    they do not fit ``max_bytes`` at :func:`run_bytes` each) and the chunks run on
+    ``executor`` (default in process, :mod:`rs_estimator.executor`). The result does not
+    depend on where the chunks ran, bit for bit; nor on the chunk size, except for the last
+    bits of the output error when N > 1 and P = 1 (``_costs``' one-column product goes
+    through BLAS's matrix-vector kernel, whose rounding depends on the row's place).
     ``progress(done, total)`` is called per completed chunk. A chunk that raises fails the
     sweep with :class:`SweepIncomplete`, which carries the result of the chunks that
     finished (save it, run the failed seeds, merge).
@@ -641,11 +642,15 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
             seqs[a, t] = seq
 
     executor = InProcessExecutor() if executor is None else executor
+    if not isinstance(executor, InProcessExecutor):
+        # what a worker needs of a gain sequence (2.14): F and K; the covariances stay here
+        none = np.zeros((0, 0, 0))
+        seqs = {k: replace(q, Sigma=none, P_pred=none, P_prop=none, S=none)
+                for k, q in seqs.items()}
     per_run = max(run_bytes(m, T) for m in mset.models)
     if chunk_runs is None:
+        # never from the executor: the same chunks in process and on any cluster
         chunk_runs = max(1, min(S, CHUNK_RUNS, max_bytes // per_run))
-        if executor.workers > 1:
-            chunk_runs = max(1, min(chunk_runs, -(-S // (4 * executor.workers))))
     chunk_runs = int(min(max(S, 1), chunk_runs))
     ranges = chunk_ranges(S, chunk_runs)
     spec = _SweepSpec(assumed=tuple(assumed_list), true=tuple(mset.models), thetas=thetas,

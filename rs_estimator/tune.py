@@ -6,7 +6,10 @@ grid from 0 (the Kalman filter) up to just below :func:`rs_estimator.filters.exi
 of the assumed model; estimates W(φ) = E_𝒜[W̄(φ)] (2.5) for each θ by Monte Carlo with the
 batched engine (:mod:`rs_estimator.montecarlo`, common random numbers across θ) and reports
 the minimiser with its confidence interval beside the KF's cost. Writes a PNG of W against θ
-and a ``ros__parameters`` YAML for the estimator node with the chosen θ.
+and a ``ros__parameters`` YAML for the estimator node with the chosen θ. The sweep's chunks
+run in process, or on Dask with ``--workers N`` / ``--scheduler ADDRESS`` (same result bit for
+bit); a chunk that fails is named by its seed range, what finished is saved (``--save-sweep``
+or rs_tune_partial.npz) and the exit status is 1.
 
 Input YAML (see config/tune_example1.yaml)::
 
@@ -39,9 +42,10 @@ from typing import Optional, Sequence
 import numpy as np
 import yaml
 
+from rs_estimator import executor as executors
 from rs_estimator.filters import existence_bound
 from rs_estimator.model import LinearGaussianModel, ModelError, ModelSet
-from rs_estimator.montecarlo import SweepResult, merge_all, run_sweep
+from rs_estimator.montecarlo import SweepIncomplete, SweepResult, merge_all, run_sweep
 
 
 class TuneError(ValueError):
@@ -224,13 +228,16 @@ class TuneResult:
 
 
 def tune(problem: TuneProblem, thetas: Optional[np.ndarray] = None, seeds=None,
-         progress=None) -> TuneResult:
+         progress=None, executor=None, chunk_runs=None) -> TuneResult:
+    """Sweep the θ grid on ``executor`` (default in process; see :mod:`rs_estimator.executor`)
+    and pick the minimiser; the result is the same on any executor and any chunking."""
     thetas = theta_grid(problem) if thetas is None else np.asarray(thetas, dtype=float)
     seeds = range(*problem.seeds) if seeds is None else seeds
     sweep = run_sweep(problem.assumed, problem.models, thetas, seeds, problem.T,
                       prior=problem.plant_prior, x0=problem.plant_x0, Q=problem.Q,
                       filter_x0=problem.filter_x0, filter_P0=problem.filter_P0,
-                      keep_runs=False, progress=progress)
+                      keep_runs=False, progress=progress, executor=executor,
+                      chunk_runs=chunk_runs)
     return result_from_sweep(sweep)
 
 
@@ -320,6 +327,23 @@ def report(result: TuneResult, out=None):
           f'T = {result.sweep.T})', file=out)
 
 
+PARTIAL_SWEEP = 'rs_tune_partial.npz'
+
+
+def _incomplete(exc: SweepIncomplete, path: str) -> int:
+    """Chunks raised: name their seed ranges, save what finished, say how to resume."""
+    print(f'rs-tune: {exc}', file=sys.stderr)
+    if exc.partial is not None:
+        exc.partial.save(path)
+        print(f'rs-tune: the {exc.partial.n_seeds} seeds that finished are saved in {path}',
+              file=sys.stderr)
+    for label, _ in exc.failures:
+        a, b = label.split()[-1].split('..')
+        print(f'rs-tune: resume with --seeds {a}:{int(b) + 1} --save-sweep PART.npz, then '
+              f'--merge {path} PART.npz ...', file=sys.stderr)
+    return 1
+
+
 def _seed_range(text: str):
     try:
         a, b = text.split(':')
@@ -341,7 +365,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--save-sweep', help='also save the sweep (.npz) to merge with others')
     parser.add_argument('--merge', nargs='+', metavar='NPZ',
                         help='no sweep: merge saved sweeps (disjoint seed ranges) and report')
+    parser.add_argument('--chunk-runs', type=int, metavar='N',
+                        help='seeds per chunk (default: montecarlo.CHUNK_RUNS, fewer with '
+                             'several workers); the result does not depend on it')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
+    executors.add_arguments(parser)
     args = parser.parse_args(argv)
     try:
         problem = load_problem(args.config)
@@ -354,11 +382,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             changes['points'] = args.points
         if changes:
             problem = TuneProblem(**{**problem.__dict__, **changes})
+        if args.chunk_runs is not None and args.chunk_runs < 1:
+            raise TuneError(f'--chunk-runs must be >= 1, got {args.chunk_runs}')
         if args.merge:
             result = result_from_sweep(merge_all([SweepResult.load(p) for p in args.merge]))
         else:
-            result = tune(problem, progress=None if args.quiet else _Progress())
-    except (TuneError, OSError, yaml.YAMLError) as exc:
+            with executors.make_executor(args.workers, args.scheduler) as ex:
+                result = tune(problem, progress=None if args.quiet else _Progress(),
+                              executor=ex, chunk_runs=args.chunk_runs)
+    except SweepIncomplete as exc:
+        return _incomplete(exc, args.save_sweep or PARTIAL_SWEEP)
+    except (TuneError, executors.ExecutorError, OSError, yaml.YAMLError) as exc:
         print(f'rs-tune: {exc}', file=sys.stderr)
         return 2
     report(result)

@@ -1,13 +1,23 @@
-"""Batched Monte Carlo engine against serial filter runs, and exact split/merge."""
+"""Batched Monte Carlo engine against serial filter runs, exact split/merge, and the chunks
+on every executor: in process, Dask with one and two workers, a failing chunk, a killed
+worker."""
 
+import math
+import os
+import signal
+
+import dask
 import numpy as np
 import pytest
 
+from rs_estimator import montecarlo
+from rs_estimator.executor import (DaskExecutor, InProcessExecutor, SCHEDULER_ENV,
+                                   make_executor)
 from rs_estimator.filters import KalmanFilter, RiskSensitiveFilter
 from rs_estimator.metrics import expected_cost, measured_cost, output_error
 from rs_estimator.model import LinearGaussianModel, ModelSet
-from rs_estimator.montecarlo import (SweepResult, exact_sum, merge_all, run_sweep,
-                                     simulate_runs, split_seeds)
+from rs_estimator.montecarlo import (SweepIncomplete, SweepResult, exact_sum, merge_all,
+                                     run_sweep, simulate_runs, split_seeds)
 from rs_estimator.plant import simulate
 
 BASE = LinearGaussianModel(1.0, 1.0, 1.0, 1.0)
@@ -170,3 +180,117 @@ def test_output_error_can_be_skipped_without_changing_wm():
     b = run_sweep(ASSUMED, EXAMPLE1, [0.5], range(5), 80, output_error=False)
     np.testing.assert_array_equal(a.wm, b.wm)
     assert np.all(np.isnan(b.oe)) and not np.any(np.isnan(a.oe))
+
+
+# -- chunks, executors, faults ---------------------------------------------------------------
+
+def assert_same_sweep(a, b):
+    """Bit-identical: exact statistics, per-run costs, W, its CI and the seeds."""
+    assert a.stats.equals(b.stats)
+    np.testing.assert_array_equal(a.seeds, b.seeds)
+    for name in ('wm', 'oe', 'wm_kf'):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    for x, y in zip(a.expected_cost() + a.confidence_interval(),
+                    b.expected_cost() + b.confidence_interval()):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_six_state_sweep_does_not_depend_on_the_chunks():
+    """Chunks of 1, 2, 3 and all runs: a lone run is padded (one-row products round apart)."""
+    model = model6(4, P=2)
+    true = ModelSet([model, model.replace(A=0.97 * model.A)])
+    args = (model, true, [0.0, 0.01], range(7), 40)
+    whole = run_sweep(*args, Q=np.eye(6))
+    assert whole.timing['chunks'] == 1
+    for c in (1, 2, 3):
+        part = run_sweep(*args, Q=np.eye(6), chunk_runs=c)
+        assert part.timing['chunks'] == -(-7 // c)
+        assert_same_sweep(part, whole)
+
+
+def test_a_failing_chunk_names_its_seeds_and_keeps_the_finished(monkeypatch):
+    seeds = list(range(20, 44))
+    whole = run_sweep(ASSUMED, EXAMPLE1, [0.0, 0.5], seeds, 80, chunk_runs=5)
+    real = montecarlo._run_chunk
+
+    def flaky(spec, bounds):
+        if bounds == (10, 15):
+            raise FloatingPointError('injected')
+        return real(spec, bounds)
+    monkeypatch.setattr(montecarlo, '_run_chunk', flaky)
+    seen = []
+    with pytest.raises(SweepIncomplete, match=r'1 of 5 chunks failed: seeds 30\.\.34: '
+                                              r'FloatingPointError: injected') as info:
+        run_sweep(ASSUMED, EXAMPLE1, [0.0, 0.5], seeds, 80, chunk_runs=5,
+                  progress=lambda d, t: seen.append((d, t)))
+    assert seen == [(d, 5) for d in range(1, 6)]             # every chunk was tried
+    partial = info.value.partial
+    assert partial.seeds.tolist() == seeds[:10] + seeds[15:]
+    monkeypatch.setattr(montecarlo, '_run_chunk', real)
+    rest = run_sweep(ASSUMED, EXAMPLE1, [0.0, 0.5], seeds[10:15], 80)
+    assert_same_sweep(partial.merge(rest), whole)
+
+
+def test_in_process_executor_reports_each_failure():
+    got = sorted(InProcessExecutor().map_unordered(math.sqrt, [4.0, -1.0, 9.0]),
+                 key=lambda r: r[0])
+    assert [g[1] for g in got] == [2.0, None, 3.0]
+    assert isinstance(got[1][2], ValueError)
+
+
+@pytest.fixture(scope='module')
+def dask_client():
+    """One 2-worker LocalCluster for this module (the CI machine has 2 cores)."""
+    ex = DaskExecutor(workers=2, timeout=120)
+    yield ex.client
+    ex.close()
+
+
+def _wait_two(client):
+    client.wait_for_workers(2, timeout=120)
+
+
+def test_dask_one_and_two_workers_give_the_in_process_sweep(dask_client, monkeypatch):
+    _wait_two(dask_client)
+    seeds = range(3, 40)
+    local = run_sweep(ASSUMED, EXAMPLE1, [0.0, 0.3, 0.6], seeds, 150, chunk_runs=37)
+    two = run_sweep(ASSUMED, EXAMPLE1, [0.0, 0.3, 0.6], seeds, 150, chunk_runs=5,
+                    executor=DaskExecutor(client=dask_client))
+    assert two.timing['chunks'] == 8 and two.timing['workers'] == 2
+    assert_same_sweep(two, local)
+    # the scheduler named by DASK_SCHEDULER_ADDRESS, with the work pinned to one worker
+    monkeypatch.setenv(SCHEDULER_ENV, dask_client.scheduler.address)
+    with make_executor() as ex:
+        assert isinstance(ex, DaskExecutor)
+        one_worker = sorted(dask_client.scheduler_info()['workers'])[:1]
+        with dask.annotate(workers=one_worker, allow_other_workers=False):
+            one = run_sweep(ASSUMED, EXAMPLE1, [0.0, 0.3, 0.6], seeds, 150, chunk_runs=4,
+                            executor=ex)
+    assert_same_sweep(one, local)
+    model = model6(5, P=1)                        # and N = 6 through the workers
+    local6 = run_sweep(model, model, [0.0, 0.01], range(9), 50, Q=np.eye(6), chunk_runs=2)
+    dask6 = run_sweep(model, model, [0.0, 0.01], range(9), 50, Q=np.eye(6), chunk_runs=2,
+                      executor=DaskExecutor(client=dask_client))
+    assert_same_sweep(dask6, local6)
+    got = sorted(DaskExecutor(client=dask_client).map_unordered(math.sqrt, [4.0, -1.0]),
+                 key=lambda r: r[0])
+    assert got[0][1] == 2.0 and isinstance(got[1][2], ValueError)
+
+
+def test_a_worker_killed_mid_sweep_changes_nothing(dask_client):
+    _wait_two(dask_client)
+    args = (ASSUMED, EXAMPLE1, [0.0, 0.5], range(48), 1500)
+    local = run_sweep(*args)
+    pids = dask_client.run(os.getpid)
+    victim = pids[sorted(pids)[0]]
+    killed = []
+
+    def progress(done, total):
+        if not killed:                      # the other worker is busy with its next chunk
+            os.kill(victim, signal.SIGKILL)
+            killed.append(done < total)
+    r = run_sweep(*args, chunk_runs=3, executor=DaskExecutor(client=dask_client),
+                  progress=progress)
+    assert killed == [True]
+    assert victim not in dask_client.run(os.getpid).values()
+    assert_same_sweep(r, local)

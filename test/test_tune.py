@@ -1,4 +1,8 @@
-"""rs-tune: the θ it picks equals a brute-force serial computation of W(φ) (2.5)."""
+"""rs-tune: the θ it picks equals a brute-force serial computation of W(φ) (2.5), on any
+executor; a failing chunk is named and what finished is saved for --merge."""
+
+import os
+import re
 
 import numpy as np
 import pytest
@@ -6,7 +10,9 @@ import yaml
 
 from rs_estimator.filters import RiskSensitiveFilter, existence_bound
 from rs_estimator.metrics import expected_cost
+from rs_estimator import montecarlo
 from rs_estimator.model import LinearGaussianModel
+from rs_estimator.montecarlo import SweepResult
 from rs_estimator.tune import TuneError, load_problem, main, theta_grid, tune
 
 SMALL = {
@@ -99,3 +105,72 @@ def test_split_sweeps_merge_to_the_same_choice(tmp_path, capsys):
     merged = yaml.safe_load((tmp_path / 'm.yaml').read_text())
     whole = tune(load_problem(SMALL))
     assert merged['rs_estimator']['ros__parameters']['filter.theta'] == whole.theta
+
+
+EXAMPLE1_SET = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                            'config', 'tune_example1.yaml')
+
+
+def _report_numbers(text):
+    """θ*, W and its CI, and W(KF) as rs-tune prints them."""
+    best = re.search(r'best theta = (\S+): W = (\S+) \(95% CI (\S+) \.\. (\S+)\)', text)
+    kf = re.search(r'Kalman filter: W = (\S+)', text)
+    return best.groups() + kf.groups()
+
+
+def test_example1_set_on_two_dask_workers_gives_the_in_process_choice(tmp_path, capsys):
+    """Same θ*, W and CI with --workers 2 (a LocalCluster) as in process, and the same
+    node YAML; small chunks so both workers get several."""
+    common = [EXAMPLE1_SET, '--seeds', '0:64', '--T', '300', '--points', '7', '--plot', '',
+              '--chunk-runs', '8', '--quiet']
+    assert main(common + ['-o', str(tmp_path / 'local.yaml')]) == 0
+    local = capsys.readouterr().out
+    assert main(common + ['-o', str(tmp_path / 'dask.yaml'), '--workers', '2']) == 0
+    dask = capsys.readouterr().out
+    assert _report_numbers(dask) == _report_numbers(local)
+    assert dask.splitlines()[:8] == local.splitlines()[:8]          # the whole θ table
+    assert (tmp_path / 'dask.yaml').read_text() == (tmp_path / 'local.yaml').read_text()
+
+
+def test_a_failing_chunk_exits_1_names_its_seeds_and_saves_the_rest(tmp_path, capsys,
+                                                                    monkeypatch):
+    cfg = tmp_path / 'tune.yaml'
+    cfg.write_text(yaml.safe_dump(SMALL))
+    real = montecarlo._run_chunk
+
+    def flaky(spec, bounds):
+        if bounds[0] == 4:
+            raise MemoryError('injected')
+        return real(spec, bounds)
+    monkeypatch.setattr(montecarlo, '_run_chunk', flaky)
+    part = tmp_path / 'part.npz'
+    rc = main([str(cfg), '--chunk-runs', '4', '--save-sweep', str(part), '--quiet',
+               '--plot', '', '-o', ''])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert '1 of 3 chunks failed: seeds 4..7: MemoryError: injected' in err
+    assert 'resume with --seeds 4:8' in err and 'Traceback' not in err
+    assert SweepResult.load(str(part)).seeds.tolist() == [0, 1, 2, 3, 8, 9, 10, 11]
+    monkeypatch.setattr(montecarlo, '_run_chunk', real)
+    rest = tmp_path / 'rest.npz'
+    assert main([str(cfg), '--seeds', '4:8', '--save-sweep', str(rest), '--quiet',
+                 '--plot', '', '-o', '']) == 0
+    assert main([str(cfg), '--merge', str(part), str(rest), '--plot', '',
+                 '-o', str(tmp_path / 'm.yaml')]) == 0
+    merged = yaml.safe_load((tmp_path / 'm.yaml').read_text())
+    whole = tune(load_problem(SMALL))
+    assert merged['rs_estimator']['ros__parameters']['filter.theta'] == whole.theta
+
+
+def test_bad_executor_options_are_one_line_errors(tmp_path, capsys):
+    cfg = tmp_path / 'tune.yaml'
+    cfg.write_text(yaml.safe_dump(SMALL))
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(cfg), '--workers', '0'])
+    assert exit_info.value.code == 2
+    assert '--workers must be an integer >= 1' in capsys.readouterr().err
+    assert main([str(cfg), '--quiet', '--plot', '', '-o', '', '--workers', '2',
+                 '--scheduler', 'tcp://127.0.0.1:9']) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('rs-tune: give --workers or a scheduler, not both')
+    assert len(err.splitlines()) == 1

@@ -27,6 +27,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
+from rs_estimator import executor as executors
 from rs_estimator.filters import batch_filter
 from rs_estimator.model import LinearGaussianModel, ModelSet
 from rs_estimator.montecarlo import run_sweep
@@ -62,6 +63,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--plot', metavar='PNG',
                         help='write a Figure-1-like plot (truth, KF and RS, first seed, '
                              'assumed Â = 0.9, D̂ = 1.2) to this PNG file')
+    executors.add_arguments(parser)
 
 
 def _positive_int(text: str) -> int:
@@ -94,18 +96,19 @@ def simulate_scalar(a_true: float, seeds: Sequence[int], T: int):
 
 
 def measured_costs(a_assumed: Sequence[float], a_true: Sequence[float], thetas: Sequence[float],
-                   seeds: Sequence[int], T: int, progress=None) -> np.ndarray:
+                   seeds: Sequence[int], T: int, progress=None, executor=None) -> np.ndarray:
     """W^m (2.7) for every (θ, assumed Â, true A, seed): shape (len θ, len Â, len A, S).
 
     Runs on the batched Monte Carlo engine (:func:`rs_estimator.montecarlo.run_sweep`): one
     gain sequence (2.15) per (θ, Â), shared by every seed and true model, the estimates of
-    all records advanced at once, chunked over runs.
+    all records advanced at once, chunked over runs; the chunks run on ``executor``
+    (default in process), with the same result on any.
     """
     assumed = [LinearGaussianModel(a, 1.0, 1.0, D_ASSUMED) for a in a_assumed]
     true = ModelSet([LinearGaussianModel(a, 1.0, 1.0, 1.0) for a in a_true])
     sweep = run_sweep(assumed, true, thetas, list(seeds), T, x0=np.full(1, X0),
                       Q=np.full((1, 1), Q), filter_x0=[X0], filter_P0=np.full((1, 1), P0),
-                      output_error=False, progress=progress)
+                      output_error=False, progress=progress, executor=executor)
     return sweep.wm.transpose(1, 0, 2, 3)
 
 
@@ -126,9 +129,11 @@ def _model(a: float, d: float) -> Dict:
     return {'A': a, 'B': 1.0, 'C': 1.0, 'D': d}
 
 
-def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None) -> Dict:
+def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None,
+            executor=None) -> Dict:
     """Tables 1 and 2 and the expected cost W, as the JSON object ``--json`` prints."""
-    costs = measured_costs(A_VALUES, A_VALUES, (0.0, theta), seeds, T, progress=progress)
+    costs = measured_costs(A_VALUES, A_VALUES, (0.0, theta), seeds, T, progress=progress,
+                           executor=executor)
     kf, rs = costs[0], costs[1]
     i_true1 = A_VALUES.index(A_TRUE_TABLE1)
     i_hat2 = A_VALUES.index(A_ASSUMED_TABLE2)
@@ -279,7 +284,7 @@ class _Progress:
         if not (self.tty or final or self.last is None or now - self.last >= self.every):
             return
         self.last = now
-        text = f'example1: {done}/{total} seeds, {elapsed:.1f} s'
+        text = f'example1: {done}/{total} chunks, {elapsed:.1f} s'
         if self.tty:
             self.stream.write('\r' + text + ('\n' if final else ''))
         else:
@@ -293,7 +298,17 @@ def run(args: argparse.Namespace, out=None) -> int:
         sys.stderr.write(f'example1: --theta must be finite and >= 0, got {args.theta}\n')
         return 2
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
-    result = compute(seeds, args.steps, theta=args.theta, progress=_Progress())
+    try:
+        with executors.make_executor(getattr(args, 'workers', None),
+                                     getattr(args, 'scheduler', None)) as ex:
+            result = compute(seeds, args.steps, theta=args.theta, progress=_Progress(),
+                             executor=ex)
+    except executors.ChunkError as exc:     # incl. a Monte Carlo chunk: named by its seeds
+        sys.stderr.write(f'example1: {exc}\n')
+        return 1
+    except executors.ExecutorError as exc:
+        sys.stderr.write(f'example1: {exc}\n')
+        return 2
     if args.plot:
         try:
             plot_figure1(args.plot, seeds[0], args.steps, theta=args.theta)
