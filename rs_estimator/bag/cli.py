@@ -5,6 +5,7 @@
     rs-bag record live OUT --topics /a /b [--duration S | --count N]
     rs-bag replay BAG --config FILE [--compare kf,rs | --theta 0,0.1,0.5] [--output OUT]
                   [--plot DIR] [--engine auto|step|batch]
+    rs-bag replay BAG BAG ... | DIR --config FILE [...] [--workers N | --scheduler ADDR]
     rs-bag play BAG [--rate F] [--loop] [--start-offset S] [--wait-for-subscribers S]
 
 Exit status: 0 on success, 1 when the bag is damaged (after processing everything before
@@ -94,6 +95,10 @@ def _floats(text: str) -> List[float]:
 
 
 def cmd_replay(args) -> int:
+    from rs_estimator.bag import fleet
+    if fleet.is_fleet(args.bag):           # many bags: rs_estimator/bag/fleet.py
+        return fleet.cmd_replay_many(args)
+    args.bag = args.bag[0]
     from rs_estimator.bag.replay import format_report, replay, variants
     vs = variants(args.config, compare=args.compare.split(',') if args.compare else None,
                   thetas=_floats(args.theta) if args.theta else None, node_name=args.node_name)
@@ -158,7 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_record)
 
     s = sub.add_parser('replay', help='run the estimator over a bag as fast as possible')
-    s.add_argument('bag')
+    s.add_argument('bag', nargs='+', help='a bag; several bags or a directory of bags: one '
+                   'summary row per bag and filter plus a total (rs_estimator.bag.fleet)')
     s.add_argument('--config', required=True, help='estimator ros__parameters YAML')
     s.add_argument('--node-name', default='rs_estimator',
                    help='section of the YAML, and the namespace of the output topics')
@@ -172,6 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
                    '/ground_truth or the one topic ending in ground_truth')
     s.add_argument('--quiet', action='store_true', help='no progress bar')
     s.add_argument('--overwrite', action='store_true')
+    from rs_estimator import executor
+    executor.add_arguments(s)                # many bags: the bags as chunks on Dask
     s.set_defaults(func=cmd_replay)
 
     s = sub.add_parser('play', help='publish a bag into the graph with /clock')
