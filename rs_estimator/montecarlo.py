@@ -99,10 +99,87 @@ def release_workspace():
     _WORKSPACE.bufs = {}
 
 
+# numpy's SeedSequence (bit_generator.pyx) and PCG64 seeding (pcg64.h), vectorised over seeds
+_INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43b0d7e5, 0x931e8875, 0x8b51f9dd, 0x58f38ded
+_MIX_L, _MIX_R, _M32 = 0xca01f9dd, 0x4973f715, 0xFFFFFFFF
+_PCG_MULT = 0x2360ED051FC65DA44385DF649FCCF645
+_M128 = (1 << 128) - 1
+
+
+def pcg64_states(seeds: Sequence[int]):
+    """(state, inc) of ``np.random.default_rng(seed)``'s PCG64 for every seed >= 0.
+
+    ``default_rng(seed)`` costs ~7 µs a seed, as much as drawing 600 normals: the
+    SeedSequence hash of the seed's 32-bit words runs here over all the seeds at once (its
+    multipliers do not depend on the data, only on the number of words), then PCG64's
+    ``srandom`` in Python ints. test_montecarlo checks the draws against default_rng.
+    """
+    seeds = [int(s) for s in seeds]
+    if any(s < 0 for s in seeds):
+        raise ValueError(f'seeds must be >= 0, got {min(seeds)}')
+    nwords = [max(1, -(-s.bit_length() // 32)) for s in seeds]
+    out = [None] * len(seeds)
+    for n in sorted(set(nwords)):
+        idx = [i for i, w in enumerate(nwords) if w == n]
+        if n == 1:
+            E = np.array([seeds[i] for i in idx], dtype=np.uint64).reshape(-1, 1)
+        else:
+            E = np.array([[(seeds[i] >> (32 * q)) & _M32 for q in range(n)] for i in idx],
+                         dtype=np.uint64)
+        hc = [_INIT_A]
+
+        def hashmix(v):
+            v = v ^ np.uint64(hc[0])
+            hc[0] = (hc[0] * _MULT_A) & _M32
+            v = (v * np.uint64(hc[0])) & np.uint64(_M32)
+            return v ^ (v >> np.uint64(16))
+
+        def mix(x, y):
+            r = (np.uint64(_MIX_L) * x - np.uint64(_MIX_R) * y) & np.uint64(_M32)
+            return r ^ (r >> np.uint64(16))
+        zero = np.zeros(len(idx), dtype=np.uint64)
+        pool = [hashmix(E[:, i] if i < n else zero) for i in range(4)]
+        for i_src in range(4):
+            for i_dst in range(4):
+                if i_src != i_dst:
+                    pool[i_dst] = mix(pool[i_dst], hashmix(pool[i_src]))
+        for i_src in range(4, n):
+            for i_dst in range(4):
+                pool[i_dst] = mix(pool[i_dst], hashmix(E[:, i_src]))
+        hb = _INIT_B
+        w32 = []
+        for i in range(8):                          # generate_state(4, np.uint64)
+            v = pool[i % 4] ^ np.uint64(hb)
+            hb = (hb * _MULT_B) & _M32
+            v = (v * np.uint64(hb)) & np.uint64(_M32)
+            w32.append((v ^ (v >> np.uint64(16))).tolist())
+        # the 128-bit seed and stream: words 0-1 are the high 64 bits, 2-3 the low
+        w = [np.array(x, dtype=object) for x in w32]
+        initstate = ((w[0] | (w[1] << 32)) << 64) | w[2] | (w[3] << 32)
+        inc = ((((w[4] | (w[5] << 32)) << 64) | w[6] | (w[7] << 32)) << 1 | 1) & _M128
+        state = ((inc + initstate) * _PCG_MULT + inc) & _M128    # srandom: step, add, step
+        for j, i in enumerate(idx):
+            out[i] = (state[j], inc[j])
+    return out
+
+
+def _generators(seeds: Sequence[int]):
+    """One Generator per seed, drawing as ``np.random.default_rng(seed)``; the same object
+    re-seeded each time (use it before taking the next)."""
+    bg = np.random.PCG64(0)
+    g = np.random.Generator(bg)
+    for state, inc in pcg64_states(seeds):
+        bg.state = {'bit_generator': 'PCG64', 'state': {'state': state, 'inc': inc},
+                    'has_uint32': 0, 'uinteger': 0}
+        yield g
+
+
 def draw_noise(seeds: Sequence[int], T: int, n_noise: int, N: int = 0, prior=None,
-               reuse: bool = False) -> Tuple[Optional[np.ndarray], np.ndarray]:
+               reuse: bool = False, runs_last: bool = False
+               ) -> Tuple[Optional[np.ndarray], np.ndarray]:
     """Each seed's draws of :class:`rs_estimator.plant.PlantSimulator`: X0 (S, N) from the
-    prior (None without one) and T rows of ``n_noise`` = L + M normals, time-major (T, S, L+M).
+    prior (None without one) and T rows of ``n_noise`` = L + M normals, time-major (T, S, L+M)
+    (``runs_last``: (T, L+M, S), the layout of the N > 1 simulation).
 
     The draws are those of ``np.random.default_rng(seed)`` in the simulator's order (the
     prior sample, then v_k, w_k+1 per step), whatever the other seeds of the call. A block
@@ -113,21 +190,25 @@ def draw_noise(seeds: Sequence[int], T: int, n_noise: int, N: int = 0, prior=Non
     """
     seeds = [int(s) for s in seeds]
     S = len(seeds)
-    noise = _buffer('noise', (T, S, n_noise), reuse)
+    noise = _buffer('noise', (T, n_noise, S) if runs_last else (T, S, n_noise), reuse)
     X0 = None
     if prior is not None:
         mean = np.asarray(prior[0], dtype=float).reshape(N)
         Fp = covariance_factor('prior covariance', prior[1])
         X0 = np.empty((S, N))
     blk = _buffer('block', (min(S, _BLOCK), T, n_noise), reuse)
+    gens = _generators(seeds)
     for lo in range(0, S, _BLOCK):
         hi = min(S, lo + _BLOCK)
         for j in range(hi - lo):
-            rng = np.random.default_rng(seeds[lo + j])
+            rng = next(gens)
             if prior is not None:
                 X0[lo + j] = mean + Fp @ rng.standard_normal(N)
             rng.standard_normal(out=blk[j])
-        noise[:, lo:hi] = blk[:hi - lo].transpose(1, 0, 2)
+        if runs_last:
+            noise[:, :, lo:hi] = blk[:hi - lo].transpose(1, 2, 0)
+        else:
+            noise[:, lo:hi] = blk[:hi - lo].transpose(1, 0, 2)
     return X0, noise
 
 
@@ -147,8 +228,9 @@ def simulate_runs(model: LinearGaussianModel, T: int, seeds: Sequence[int], x0=N
     step is one matrix product over all the runs, which BLAS rounds differently from a
     matrix-vector product (FMA order) -- the records then agree with the serial simulator to
     rounding, ~1e-16 relative per step -- but the same for every run whatever the chunk: a
-    product over >= 2 rows rounds each row alike (a one-row product goes through the
+    product over >= 2 runs rounds each run alike (a one-run product goes through the
     matrix-vector kernel, so one run is simulated as two and the copy dropped).
+    ``noise`` for N > 1 is in the runs-last layout (``draw_noise(..., runs_last=True)``).
     ``reuse``: X and Y are this thread's workspace (see :func:`draw_noise`).
     """
     seeds = list(seeds)
@@ -157,27 +239,33 @@ def simulate_runs(model: LinearGaussianModel, T: int, seeds: Sequence[int], x0=N
     if x0 is not None and prior is not None:
         raise ModelError('give x0 or prior, not both')
     scalar = all(m.shape == (1, 1) for m in (model.A, model.B, model.C, model.D))
+    runs_last = N > 1 and not exact
     if S == 1 and not (exact or scalar):
         X, Y = simulate_runs(model, T, seeds * 2, x0, prior, U, noise=None if noise is None
                              else (None if noise[0] is None else np.repeat(noise[0], 2, 0),
-                                   np.repeat(noise[1], 2, 1)))
+                                   np.repeat(noise[1], 2, 2 if runs_last else 1)))
         return X[:, :1], Y[:, :1]
     if noise is None:
-        noise = draw_noise(seeds, T, L + M, N, prior, reuse=reuse)
+        noise = draw_noise(seeds, T, L + M, N, prior, reuse=reuse, runs_last=runs_last)
     X0, eps = noise
-    if eps.shape != (T, S, L + M):
-        raise ModelError(f'noise has shape {eps.shape}, need {(T, S, L + M)}')
+    want = (T, L + M, S) if runs_last else (T, S, L + M)
+    if eps.shape != want:
+        raise ModelError(f'noise has shape {eps.shape}, need {want}')
+    if x0 is not None:
+        x0 = np.asarray(x0, dtype=float).reshape(N)
+    Gu = None
+    if U is not None and model.G is not None:
+        Gu = np.asarray(U, dtype=float).reshape(T, -1) @ model.G.T       # (T, N)
+    if runs_last:
+        return _simulate_runs_last(model, eps, X0, x0, Gu, reuse)
     V, W = eps[:, :, :L], eps[:, :, L:]
     X = _buffer('X', (T, S, N), reuse)
     if X0 is not None:
         X[0] = X0
     elif x0 is not None:
-        X[0] = np.asarray(x0, dtype=float).reshape(N)
+        X[0] = x0
     else:
         X[0] = 0.0
-    Gu = None
-    if U is not None and model.G is not None:
-        Gu = np.asarray(U, dtype=float).reshape(T, -1) @ model.G.T       # (T, N)
     mul = _matvec_exact if exact else _matvec
     # B w_k+1 for every step at once: the serial A x_k + B w_k+1 adds the two products,
     # so precomputing one of them rounds the same.
@@ -195,13 +283,6 @@ def simulate_runs(model: LinearGaussianModel, T: int, seeds: Sequence[int], x0=N
                 np.add(x[k], bw[k], out=x[k + 1])
             if Gu is not None:
                 x[k + 1] += Gu[k, 0]
-    elif not exact:
-        At = np.ascontiguousarray(model.A.T)
-        for k in range(T - 1):
-            np.matmul(X[k], At, out=X[k + 1])
-            X[k + 1] += BW[k]
-            if Gu is not None:
-                X[k + 1] += Gu[k]
     else:
         for k in range(T - 1):
             x = mul(model.A, X[k])
@@ -209,9 +290,49 @@ def simulate_runs(model: LinearGaussianModel, T: int, seeds: Sequence[int], x0=N
             if Gu is not None:
                 x += Gu[k]
             X[k + 1] = x
-    Y = mul(model.C, X, _buffer('Y', (T, S, model.n_outputs), reuse))
-    Y += mul(model.D, V, None if _is_one(model.D) else
+    Y = _buffer('Y', (T, S, model.n_outputs), reuse)
+    DV = mul(model.D, V, None if _is_one(model.D) else
              _buffer('DV', (T, S, model.n_outputs), reuse))
+    if _is_one(model.C) and not exact:
+        np.add(X, DV, out=Y)                   # C x + D v in one pass when C x is x
+    else:
+        mul(model.C, X, Y)
+        Y += DV
+    return X, Y
+
+
+def _simulate_runs_last(model, eps, X0, x0, Gu, reuse):
+    """The N > 1 recursion with the runs along the last axis: a step is A (N, N) times the
+    (N, S) states, one BLAS product whose long dimension is the runs (4x faster here than
+    (S, N) @ (N, N), bench_montecarlo), then B w the same way; X and Y are copied to the
+    time-major (T, S, .) layout of the filter at the end."""
+    T, _, S = eps.shape
+    N, L, P = model.n_states, model.D.shape[1], model.n_outputs
+    VT, WT = eps[:, :L], eps[:, L:]
+    XT = _buffer('XT', (T, N, S), reuse)
+    if X0 is not None:
+        XT[0] = X0.T
+    elif x0 is not None:
+        XT[0] = x0[:, None]
+    else:
+        XT[0] = 0.0
+    tmp = _buffer('BWk', (N, S), reuse)
+    A, B = model.A, model.B
+    for k in range(T - 1):
+        np.matmul(A, XT[k], out=XT[k + 1])
+        np.matmul(B, WT[k], out=tmp)          # A x_k + B w_k+1, the serial order
+        XT[k + 1] += tmp
+        if Gu is not None:
+            XT[k + 1] += Gu[k][:, None]
+    YT = _buffer('YT', (T, P, S), reuse)
+    np.matmul(model.C, XT, out=YT)
+    DV = _buffer('DVT', (T, P, S), reuse)
+    np.matmul(model.D, VT, out=DV)
+    YT += DV
+    X = _buffer('X', (T, S, N), reuse)
+    X[...] = XT.transpose(0, 2, 1)
+    Y = _buffer('Y', (T, S, P), reuse)
+    Y[...] = YT.transpose(0, 2, 1)
     return X, Y
 
 
@@ -521,18 +642,20 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, int]) -> _Chunk:
     wm = np.full((A_, TH, M_, R), np.nan) if spec.keep_runs else None
     oe = np.full((A_, TH, M_, R), np.nan) if spec.keep_runs else None
     wm_kf = np.full((A_, M_, R), np.nan) if spec.keep_runs else None
-    t_sim = t_filt = 0.0
+    t_sim = t_filt = c_sim = c_filt = 0.0
     run_steps = 0
     noises = {}
     for m, true_model in enumerate(spec.true):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         L, Mw = true_model.D.shape[1], true_model.B.shape[1]
         if (L, Mw) not in noises:       # common random numbers: one draw per seed and shape
             noises = {(L, Mw): draw_noise(seeds, T + 1, L + Mw, true_model.n_states,
-                                          spec.prior, reuse=True)}
+                                          spec.prior, reuse=True,
+                                          runs_last=true_model.n_states > 1 and
+                                          not spec.exact)}
         X, Y = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
                              exact=spec.exact, noise=noises[L, Mw], reuse=True)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.thread_time()
         for a, model in enumerate(spec.assumed):
             kf_cost, kf_out = _costs(model, Y, spec.seqs[a, None], spec.fx0, X,
                                      spec.output_error)
@@ -567,7 +690,11 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, int]) -> _Chunk:
                         oe[a, t, m] = out
         t_sim += t1 - t0
         t_filt += time.perf_counter() - t1
+        c_sim += c1 - c0
+        c_filt += time.thread_time() - c1
+    # wall and CPU seconds: on a shared machine the CPU time is the cost of the work itself
     return _Chunk(stats, wm, oe, wm_kf, {'simulate_s': t_sim, 'filter_s': t_filt,
+                                         'simulate_cpu_s': c_sim, 'filter_cpu_s': c_filt,
                                          'filter_run_steps': run_steps,
                                          'simulate_run_steps': M_ * R * (T + 1)})
 
@@ -688,8 +815,8 @@ def _assemble(spec, names, mset, ranges, parts, chunk_runs, per_run, executor, w
     """The SweepResult of the finished chunks, seeds in the order given (exact sums)."""
     A_, TH, M_ = len(spec.assumed), len(spec.thetas), len(spec.true)
     stats = SweepStats.zeros(A_, TH, M_)
-    timing = {'simulate_s': 0.0, 'filter_s': 0.0, 'filter_run_steps': 0,
-              'simulate_run_steps': 0}
+    timing = {'simulate_s': 0.0, 'filter_s': 0.0, 'simulate_cpu_s': 0.0, 'filter_cpu_s': 0.0,
+              'filter_run_steps': 0, 'simulate_run_steps': 0}
     order = sorted(parts)
     for i in order:
         stats = stats + parts[i].stats
@@ -762,5 +889,6 @@ def _costs(model, Y, seq, x0, Xt, output_error=True):
 
 
 __all__ = ['CHUNK_RUNS', 'ExistenceError', 'SweepIncomplete', 'SweepResult', 'SweepStats',
-           'draw_noise', 'exact_sum', 'merge_all', 'release_workspace', 'run_bytes',
+           'draw_noise', 'exact_sum', 'merge_all', 'pcg64_states', 'release_workspace',
+           'run_bytes',
            'run_sweep', 'simulate_runs', 'split_seeds']

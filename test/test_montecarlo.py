@@ -38,6 +38,18 @@ SIM_CASES = [(BASE, None), (LinearGaussianModel(0.8, 1.3, 0.7, 1.1), (0.5, 2.0))
              (model6(), None), (model6(1), (np.ones(6), 2 * np.eye(6)))]
 
 
+def test_vectorised_seeding_draws_as_default_rng():
+    """SeedSequence + PCG64 seeding re-done over many seeds at once: same streams, for
+    seeds of one to four 32-bit words and the word boundaries."""
+    seeds = [0, 1, 7, 2 ** 31, 2 ** 32 - 1, 2 ** 32, 2 ** 40 + 3, 2 ** 63 - 1, 2 ** 64,
+             2 ** 96 + 11, 2 ** 127] + list(range(1000, 1040))
+    for seed, g in zip(seeds, montecarlo._generators(seeds)):
+        np.testing.assert_array_equal(g.standard_normal(9),
+                                      np.random.default_rng(seed).standard_normal(9))
+    with pytest.raises(ValueError, match='>= 0'):
+        montecarlo.pcg64_states([3, -1])
+
+
 @pytest.mark.parametrize('model,prior', SIM_CASES)
 def test_exact_simulation_equals_plant_simulate_bit_for_bit(model, prior):
     seeds = [0, 5, 17, 2 ** 40]
