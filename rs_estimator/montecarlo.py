@@ -622,15 +622,17 @@ class _Chunk:
     timing: dict
 
 
-def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, int]) -> _Chunk:
-    """Seeds[lo:hi] of every true model through every assumed model and θ (one chunk).
+def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
+    """Seeds[lo:hi] of the true models [m_lo, m_hi) (default all) through every assumed
+    model and θ (one chunk); the other models' entries stay 0 / NaN.
 
     A run's numbers depend only on its seed: the noise comes from its own generator and
     every product is elementwise or per run over >= 2 runs (a lone run is computed as two
     copies, since a one-row product takes BLAS's matrix-vector path, which rounds
     differently), and the sums are exact. So chunks can be cut and run anywhere.
     """
-    lo, hi = bounds
+    lo, hi = bounds[:2]
+    m_lo, m_hi = bounds[2:] if len(bounds) == 4 else (0, len(spec.true))
     seeds = spec.seeds[lo:hi].tolist()
     R = hi - lo
     A_, TH, M_ = len(spec.assumed), len(spec.thetas), len(spec.true)
@@ -645,7 +647,8 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, int]) -> _Chunk:
     t_sim = t_filt = c_sim = c_filt = 0.0
     run_steps = 0
     noises = {}
-    for m, true_model in enumerate(spec.true):
+    for m in range(m_lo, m_hi):
+        true_model = spec.true[m]
         t0, c0 = time.perf_counter(), time.thread_time()
         L, Mw = true_model.D.shape[1], true_model.B.shape[1]
         if (L, Mw) not in noises:       # common random numbers: one draw per seed and shape
@@ -696,7 +699,7 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, int]) -> _Chunk:
     return _Chunk(stats, wm, oe, wm_kf, {'simulate_s': t_sim, 'filter_s': t_filt,
                                          'simulate_cpu_s': c_sim, 'filter_cpu_s': c_filt,
                                          'filter_run_steps': run_steps,
-                                         'simulate_run_steps': M_ * R * (T + 1)})
+                                         'simulate_run_steps': (m_hi - m_lo) * R * (T + 1)})
 
 
 def run_bytes(model: LinearGaussianModel, T: int) -> int:
@@ -713,6 +716,7 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
               Q=None, filter_x0=None, filter_P0=None, assumed_names=None,
               keep_runs: bool = True, output_error: bool = True,
               max_bytes: int = 256 << 20, chunk_runs: Optional[int] = None,
+              models_per_chunk: Optional[int] = None,
               executor: Optional[Executor] = None, exact_simulation: bool = False,
               progress: Optional[Callable[[int, int], None]] = None) -> SweepResult:
     """W^m (2.7), W(φ) (2.5) and the output error of the filters over a Monte Carlo sweep.
@@ -731,6 +735,9 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     depend on where the chunks ran, bit for bit; nor on the chunk size, except for the last
     bits of the output error when N > 1 and P = 1 (``_costs``' one-column product goes
     through BLAS's matrix-vector kernel, whose rounding depends on the row's place).
+    ``models_per_chunk`` also cuts the true models into groups (default: every chunk runs
+    all of them, drawing each seed's noise once), so that a large ModelSet gives enough
+    chunks for many workers without making the chunks small in runs.
     ``progress(done, total)`` is called per completed chunk. A chunk that raises fails the
     sweep with :class:`SweepIncomplete`, which carries the result of the chunks that
     finished (save it, run the failed seeds, merge).
@@ -779,7 +786,11 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
         # never from the executor: the same chunks in process and on any cluster
         chunk_runs = max(1, min(S, CHUNK_RUNS, max_bytes // per_run))
     chunk_runs = int(min(max(S, 1), chunk_runs))
-    ranges = chunk_ranges(S, chunk_runs)
+    if models_per_chunk is not None and int(models_per_chunk) < 1:
+        raise ValueError(f'models_per_chunk must be >= 1, got {models_per_chunk}')
+    groups = chunk_ranges(len(mset), models_per_chunk or len(mset))
+    seed_ranges = chunk_ranges(S, chunk_runs)
+    ranges = [(lo, hi, m_lo, m_hi) for lo, hi in seed_ranges for m_lo, m_hi in groups]
     spec = _SweepSpec(assumed=tuple(assumed_list), true=tuple(mset.models), thetas=thetas,
                       admissible=admissible, seqs=seqs, seeds=seeds, T=T,
                       x0=None if x0 is None else np.asarray(x0, dtype=float),
@@ -791,46 +802,58 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
         if exc is None:
             parts[i] = chunk
         else:
-            lo, hi = ranges[i]
-            failures.append(((int(seeds[lo]), int(seeds[hi - 1])), exc))
+            lo, hi, m_lo, m_hi = ranges[i]
+            what = '' if len(groups) == 1 else f' (true models {m_lo}..{m_hi - 1})'
+            failures.append(((int(seeds[lo]), int(seeds[hi - 1])), what, exc))
         if progress is not None:
             progress(done, len(ranges))
     if isinstance(executor, InProcessExecutor):
         release_workspace()
     result = None
-    if parts:
-        result = _assemble(spec, names, mset, ranges, parts, chunk_runs, per_run, executor,
-                           time.perf_counter() - t_wall)
+    # a seed range counts only when all its model groups finished (else a rerun of the
+    # range, merged, would count the finished groups twice)
+    done_ranges = [j for j in range(len(seed_ranges))
+                   if all(j * len(groups) + g in parts for g in range(len(groups)))]
+    if done_ranges or not failures:
+        result = _assemble(spec, names, mset, seed_ranges, groups, done_ranges, parts,
+                           chunk_runs, per_run, executor, time.perf_counter() - t_wall)
     if failures:
         failures.sort(key=lambda f: f[0])
-        raise SweepIncomplete([(f'seeds {a}..{b}', exc) for (a, b), exc in failures],
-                              len(ranges), partial=result)
-    if result is None:          # no seeds: an empty sweep
-        result = _assemble(spec, names, mset, ranges, {}, chunk_runs, per_run, executor,
-                           time.perf_counter() - t_wall)
+        raise SweepIncomplete([(f'seeds {a}..{b}{what}', exc) for (a, b), what, exc
+                               in failures], len(ranges), partial=result)
     return result
 
 
-def _assemble(spec, names, mset, ranges, parts, chunk_runs, per_run, executor, wall):
-    """The SweepResult of the finished chunks, seeds in the order given (exact sums)."""
+def _assemble(spec, names, mset, seed_ranges, groups, done, parts, chunk_runs, per_run,
+              executor, wall):
+    """The SweepResult of the finished seed ranges, seeds in the order given (exact sums)."""
     A_, TH, M_ = len(spec.assumed), len(spec.thetas), len(spec.true)
+    G = len(groups)
     stats = SweepStats.zeros(A_, TH, M_)
     timing = {'simulate_s': 0.0, 'filter_s': 0.0, 'simulate_cpu_s': 0.0, 'filter_cpu_s': 0.0,
               'filter_run_steps': 0, 'simulate_run_steps': 0}
-    order = sorted(parts)
-    for i in order:
-        stats = stats + parts[i].stats
-        for k in timing:
-            timing[k] += parts[i].timing[k]
-    idx = np.concatenate([np.arange(*ranges[i]) for i in order]) if order else \
+    for j in done:
+        for g in range(G):
+            part = parts[j * G + g]
+            stats = stats + part.stats
+            for k in timing:
+                timing[k] += part.timing[k]
+    idx = np.concatenate([np.arange(*seed_ranges[j]) for j in done]) if done else \
         np.zeros(0, dtype=np.int64)
-    runs = {}
-    for name in ('wm', 'oe', 'wm_kf'):
-        runs[name] = np.concatenate([getattr(parts[i], name) for i in order], axis=-1) \
-            if spec.keep_runs and order else (
-                np.full((A_, TH, M_, 0) if name != 'wm_kf' else (A_, M_, 0), np.nan)
-                if spec.keep_runs else None)
-    timing.update({'chunk_runs': chunk_runs, 'chunks': len(ranges),
+    runs = {'wm': None, 'oe': None, 'wm_kf': None}
+    if spec.keep_runs:
+        for name in runs:
+            shape = (A_, M_) if name == 'wm_kf' else (A_, TH, M_)
+            out = np.full(shape + (len(idx),), np.nan)
+            at = 0
+            for j in done:
+                n = seed_ranges[j][1] - seed_ranges[j][0]
+                for g, (m_lo, m_hi) in enumerate(groups):
+                    src = getattr(parts[j * G + g], name)
+                    out[..., m_lo:m_hi, at:at + n] = src[..., m_lo:m_hi, :]
+                at += n
+            runs[name] = out
+    timing.update({'chunk_runs': chunk_runs, 'chunks': len(seed_ranges) * G,
                    'chunk_bytes': chunk_runs * per_run, 'executor': executor.name,
                    'workers': executor.workers, 'wall_s': wall})
     return SweepResult(assumed_names=names, model_names=tuple(mset.names),

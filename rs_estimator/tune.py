@@ -228,7 +228,8 @@ class TuneResult:
 
 
 def tune(problem: TuneProblem, thetas: Optional[np.ndarray] = None, seeds=None,
-         progress=None, executor=None, chunk_runs=None) -> TuneResult:
+         progress=None, executor=None, chunk_runs=None, models_per_chunk=None
+         ) -> TuneResult:
     """Sweep the θ grid on ``executor`` (default in process; see :mod:`rs_estimator.executor`)
     and pick the minimiser; the result is the same on any executor and any chunking."""
     thetas = theta_grid(problem) if thetas is None else np.asarray(thetas, dtype=float)
@@ -237,7 +238,7 @@ def tune(problem: TuneProblem, thetas: Optional[np.ndarray] = None, seeds=None,
                       prior=problem.plant_prior, x0=problem.plant_x0, Q=problem.Q,
                       filter_x0=problem.filter_x0, filter_P0=problem.filter_P0,
                       keep_runs=False, progress=progress, executor=executor,
-                      chunk_runs=chunk_runs)
+                      chunk_runs=chunk_runs, models_per_chunk=models_per_chunk)
     return result_from_sweep(sweep)
 
 
@@ -368,6 +369,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--chunk-runs', type=int, metavar='N',
                         help='seeds per chunk (default: montecarlo.CHUNK_RUNS, fewer with '
                              'several workers); the result does not depend on it')
+    parser.add_argument('--models-per-chunk', type=int, metavar='M',
+                        help='also cut the ModelSet into groups of M models per chunk (more '
+                             'chunks for many workers); the result does not depend on it')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     executors.add_arguments(parser)
     args = parser.parse_args(argv)
@@ -382,14 +386,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             changes['points'] = args.points
         if changes:
             problem = TuneProblem(**{**problem.__dict__, **changes})
-        if args.chunk_runs is not None and args.chunk_runs < 1:
-            raise TuneError(f'--chunk-runs must be >= 1, got {args.chunk_runs}')
+        for opt in ('chunk_runs', 'models_per_chunk'):
+            if getattr(args, opt) is not None and getattr(args, opt) < 1:
+                raise TuneError(f'--{opt.replace("_", "-")} must be >= 1, got '
+                                f'{getattr(args, opt)}')
         if args.merge:
             result = result_from_sweep(merge_all([SweepResult.load(p) for p in args.merge]))
         else:
             with executors.make_executor(args.workers, args.scheduler) as ex:
                 result = tune(problem, progress=None if args.quiet else _Progress(),
-                              executor=ex, chunk_runs=args.chunk_runs)
+                              executor=ex, chunk_runs=args.chunk_runs,
+                              models_per_chunk=args.models_per_chunk)
     except SweepIncomplete as exc:
         return _incomplete(exc, args.save_sweep or PARTIAL_SWEEP)
     except (TuneError, executors.ExecutorError, OSError, yaml.YAMLError) as exc:

@@ -226,7 +226,7 @@ def test_a_failing_chunk_names_its_seeds_and_keeps_the_finished(monkeypatch):
     real = montecarlo._run_chunk
 
     def flaky(spec, bounds):
-        if bounds == (10, 15):
+        if bounds[:2] == (10, 15):
             raise FloatingPointError('injected')
         return real(spec, bounds)
     monkeypatch.setattr(montecarlo, '_run_chunk', flaky)
@@ -241,6 +241,27 @@ def test_a_failing_chunk_names_its_seeds_and_keeps_the_finished(monkeypatch):
     monkeypatch.setattr(montecarlo, '_run_chunk', real)
     rest = run_sweep(ASSUMED, EXAMPLE1, [0.0, 0.5], seeds[10:15], 80)
     assert_same_sweep(partial.merge(rest), whole)
+
+
+def test_chunks_of_true_models_give_the_same_sweep(monkeypatch):
+    """models_per_chunk cuts the ModelSet too; a failed group drops its whole seed range."""
+    args = (ASSUMED, EXAMPLE1, [0.0, 0.5], range(12), 60)
+    whole = run_sweep(*args)
+    for g in (1, 2):
+        part = run_sweep(*args, chunk_runs=4, models_per_chunk=g)
+        assert part.timing['chunks'] == 3 * -(-3 // g)
+        assert_same_sweep(part, whole)
+    real = montecarlo._run_chunk
+
+    def flaky(spec, bounds):
+        if bounds == (4, 8, 2, 3):
+            raise ArithmeticError('injected')
+        return real(spec, bounds)
+    monkeypatch.setattr(montecarlo, '_run_chunk', flaky)
+    with pytest.raises(SweepIncomplete, match=r'seeds 4\.\.7 \(true models 2\.\.2\)') as info:
+        run_sweep(*args, chunk_runs=4, models_per_chunk=1)
+    assert info.value.partial.seeds.tolist() == [0, 1, 2, 3, 8, 9, 10, 11]
+    assert info.value.partial.stats.n[0, 0].tolist() == [8, 8, 8]
 
 
 def test_in_process_executor_reports_each_failure():

@@ -125,7 +125,8 @@ def test_example1_set_on_two_dask_workers_gives_the_in_process_choice(tmp_path, 
               '--chunk-runs', '8', '--quiet']
     assert main(common + ['-o', str(tmp_path / 'local.yaml')]) == 0
     local = capsys.readouterr().out
-    assert main(common + ['-o', str(tmp_path / 'dask.yaml'), '--workers', '2']) == 0
+    assert main(common + ['-o', str(tmp_path / 'dask.yaml'), '--workers', '2',
+                          '--models-per-chunk', '2']) == 0
     dask = capsys.readouterr().out
     assert _report_numbers(dask) == _report_numbers(local)
     assert dask.splitlines()[:8] == local.splitlines()[:8]          # the whole θ table
