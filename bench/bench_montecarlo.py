@@ -1,10 +1,15 @@
-"""Monte Carlo throughput: the batched engine per run-step against a serial C loop (gcc -O2).
+"""Monte Carlo throughput: the batched engine per run-step against a serial C loop (gcc -O2),
+the sweep on 1 and 2 Dask workers, and the per-task overhead.
 
 The engine (rs_estimator.montecarlo.run_sweep) filters every run of a chunk at once with one
 shared Riccati per (assumed model, θ), W^m accumulated in the same pass; the C loop filters
 the same records one run after the other (the full Kalman step with its Riccati each step,
-and the steady-gain loop), both accumulating W^m (2.7). Simulation time is reported
-separately. ``--json PATH`` for bench/run_all.py. Not a test: no timing asserts.
+and the steady-gain loop), both accumulating W^m (2.7). Simulation is timed apart, and the
+sum simulation + filtering per run-step is set against issue 18's targets (25 ns for N = 1,
+150 for N = 6); wall and thread-CPU times are both kept (the machine is shared: CPU time is
+the work's own cost). The worker rows run the same Example 1 sweep in process, on a
+LocalCluster of 1 and of 2 workers (results checked bit-identical), and time a no-op task.
+``--json PATH`` for bench/run_all.py. Not a test: no timing asserts.
 """
 
 from __future__ import annotations
@@ -30,7 +35,7 @@ from bench_filters import bench_model, c64, c_library, timed  # noqa: E402
 from rs_estimator.fast import gain_sequence  # noqa: E402
 from rs_estimator.filters import existence_bound  # noqa: E402
 from rs_estimator.model import LinearGaussianModel, ModelSet  # noqa: E402
-from rs_estimator.montecarlo import run_sweep, simulate_runs  # noqa: E402
+from rs_estimator.montecarlo import run_bytes, run_sweep, simulate_runs  # noqa: E402
 
 
 def example1():
@@ -66,17 +71,88 @@ def c_per_run_step(model, true_model, T, runs):
     return full / (runs * T) * 1e9, fixed / (runs * T) * 1e9, scalar
 
 
-def sweep_numbers(assumed, true, theta, runs, T, output_error=False):
+def sweep_numbers(assumed, true, theta, runs, T, output_error=False, **kw):
     t0 = time.perf_counter()
     r = run_sweep(assumed, true, [theta], range(runs), T, keep_runs=False,
-                  output_error=output_error)
+                  output_error=output_error, **kw)
     wall = time.perf_counter() - t0
     tm = r.timing
+    f, s = tm['filter_run_steps'], tm['simulate_run_steps']
     return {'runs': runs, 'T': T, 'models': len(r.model_names), 'wall_s': wall,
-            'filter_ns_per_run_step': tm['filter_s'] / tm['filter_run_steps'] * 1e9,
-            'simulate_ns_per_run_step': tm['simulate_s'] / tm['simulate_run_steps'] * 1e9,
-            'chunk_runs': tm['chunk_runs'],
+            'filter_ns_per_run_step': tm['filter_s'] / f * 1e9,
+            'simulate_ns_per_run_step': tm['simulate_s'] / s * 1e9,
+            'filter_cpu_ns_per_run_step': tm['filter_cpu_s'] / f * 1e9,
+            'simulate_cpu_ns_per_run_step': tm['simulate_cpu_s'] / s * 1e9,
+            'chunk_runs': tm['chunk_runs'], 'chunks': tm['chunks'],
+            'chunk_bytes': tm['chunk_bytes'],
             'W_rs': float(r.expected_cost()[0][0, 0]), 'W_kf': float(r.kf_expected_cost()[0][0])}
+
+
+def _noop(x):
+    return x
+
+
+def workers_numbers(quick):
+    """The Example 1 sweep in process and on 1 and 2 LocalCluster workers; a no-op task."""
+    from rs_estimator.executor import DaskExecutor, InProcessExecutor
+    a, t, th = example1()
+    runs, T, chunk = (2048, 1000, 512) if quick else (8192, 1000, 1024)
+    rows = []
+    ref = None
+    for label, make in (('in process', InProcessExecutor), ('1 worker', lambda: DaskExecutor(1)),
+                        ('2 workers', lambda: DaskExecutor(2))):
+        with make() as ex:
+            run_sweep(a, t, [th], range(4 * chunk), T, keep_runs=False, chunk_runs=chunk,
+                      executor=ex)             # warm the workers (imports, chunk buffers)
+            t0 = time.perf_counter()
+            r = run_sweep(a, t, [th], range(runs), T, keep_runs=False, chunk_runs=chunk,
+                          executor=ex)
+            wall = time.perf_counter() - t0
+            same = ref is None or r.stats.equals(ref.stats)
+            ref = ref or r
+            n = 200
+            t0 = time.perf_counter()
+            for _ in ex.map_unordered(_noop, range(n)):
+                pass
+            task_us = (time.perf_counter() - t0) / n * 1e6
+        steps = r.timing['simulate_run_steps']
+        rows.append({'executor': label, 'runs': runs, 'models': len(t), 'T': T,
+                     'chunk_runs': chunk, 'chunks': r.timing['chunks'], 'wall_s': wall,
+                     'wall_ns_per_run_step': wall / steps * 1e9,
+                     'cpu_ns_per_run_step': (r.timing['simulate_cpu_s'] +
+                                             r.timing['filter_cpu_s']) / steps * 1e9,
+                     'task_overhead_us': task_us, 'same_result': same})
+        print(f'sweep {label}: {runs} runs x {len(t)} models x T={T}, {r.timing["chunks"]} '
+              f'chunks: {wall:.2f} s wall ({rows[-1]["wall_ns_per_run_step"]:.1f} ns per '
+              f'simulated run-step), no-op task {task_us:.0f} µs, same result: {same}',
+              flush=True)
+    return rows
+
+
+def hundred_nodes(case6, overhead_us, cores_per_node=32, nodes=100):
+    """What a large θ tuning job takes on 100 nodes, by the CPU costs measured here (N = 6):
+    200 sampled models x 21 θ x 10^5 seeds x T = 1000, one model per chunk of 1024 seeds.
+    With one model per chunk a seed's noise is drawn per model (here it is shared by 2), so
+    the simulation cost is counted twice; the scheduler is taken to hand out one task per
+    measured no-op task time."""
+    job = {'N': 6, 'true_models': 200, 'thetas': 21, 'seeds': 100_000, 'T': 1000,
+           'chunk_runs': 1024, 'models_per_chunk': 1}
+    sim_steps = job['true_models'] * job['seeds'] * (job['T'] + 1)
+    filt_steps = sim_steps * job['thetas']              # the KF (θ = 0) + 20 RS filters
+    cpu_s = (2 * case6['simulate_cpu_ns_per_run_step'] * sim_steps +
+             case6['filter_cpu_ns_per_run_step'] * filt_steps) * 1e-9
+    chunks = -(-job['seeds'] // job['chunk_runs']) * job['true_models']
+    workers = nodes * cores_per_node
+    waves = -(-chunks // workers)
+    wall_s = waves * cpu_s / chunks + chunks * overhead_us * 1e-6
+    return {**job, 'nodes': nodes, 'cores_per_node': cores_per_node, 'chunks': chunks,
+            'chunk_cpu_s': cpu_s / chunks, 'cpu_hours': cpu_s / 3600,
+            'wall_minutes_100_nodes': wall_s / 60,
+            'chunk_mb': run_bytes(case6_model(), job['T']) * job['chunk_runs'] / 2 ** 20}
+
+
+def case6_model():
+    return six_state()[0]
 
 
 def run(quick=False):
@@ -91,6 +167,8 @@ def run(quick=False):
             ('N=6, P=1', six_state(), 500 if quick else 4000, 500, 200 if quick else 1000)):
         s = sweep_numbers(assumed, true, theta, runs, T)
         s_oe = sweep_numbers(assumed, true, theta, runs, T, output_error=True)
+        exact = sweep_numbers(assumed, true, theta, min(runs, 1000), T,
+                              exact_simulation=True)
         fo = s_oe['filter_ns_per_run_step']
         c_full, c_fixed, c_scalar = c_per_run_step(assumed, true.models[0], T, c_runs)
         if c_scalar is not None:        # the best serial C loop is the floor
@@ -99,14 +177,23 @@ def run(quick=False):
                'with_output_error_ns_per_run_step': fo, 'c_full_ns_per_run_step': c_full,
                'c_fixed_ns_per_run_step': c_fixed,
                'ratio_vs_c_full': c_full / s['filter_ns_per_run_step'],
-               'ratio_vs_c_fixed': c_fixed / s['filter_ns_per_run_step']}
+               'ratio_vs_c_fixed': c_fixed / s['filter_ns_per_run_step'],
+               'sim_plus_filter_ns': s['simulate_ns_per_run_step'] +
+               s['filter_ns_per_run_step'],
+               'sim_plus_filter_cpu_ns': s['simulate_cpu_ns_per_run_step'] +
+               s['filter_cpu_ns_per_run_step'],
+               'exact_simulate_ns_per_run_step': exact['simulate_ns_per_run_step'],
+               'target_ns': 25.0 if assumed.n_states == 1 else 150.0}
         out['cases'].append(row)
         print(f'{name}: {runs} runs x {len(true)} models x T={T}, KF + RS(θ={theta:.3g}): '
               f'filter+W^m {row["filter_ns_per_run_step"]:.2f} ns/run-step (with output '
               f'error {fo:.2f}), simulation {row["simulate_ns_per_run_step"]:.1f} ns/run-step; '
               f'C serial full KF {c_full:.1f} ns, C steady gain {c_fixed:.1f} ns '
               f'-> {row["ratio_vs_c_full"]:.1f}x the C full loop, '
-              f'{row["ratio_vs_c_fixed"]:.2f}x the C steady loop; wall {s["wall_s"]:.1f} s',
+              f'{row["ratio_vs_c_fixed"]:.2f}x the C steady loop; wall {s["wall_s"]:.1f} s; '
+              f'simulation + filtering {row["sim_plus_filter_ns"]:.1f} ns/run-step '
+              f'(CPU {row["sim_plus_filter_cpu_ns"]:.1f}; target {row["target_ns"]:.0f}); '
+              f'serial-exact simulation {row["exact_simulate_ns_per_run_step"]:.1f} ns',
               flush=True)
     assumed, true, theta = example1()
     for runs in ((100, 1000) if quick else (100, 1000, 10000)):
@@ -119,6 +206,14 @@ def run(quick=False):
         s = sweep_numbers(m, m, th, 500 if quick else 2000, 500)
         out['scaling'].append({'N': N, **s})
         print(f'scaling N={N} runs={s["runs"]}: {s["filter_ns_per_run_step"]:.2f} ns/run-step')
+    out['workers'] = workers_numbers(quick)
+    six = next(c for c in out['cases'] if c['N'] == 6)
+    out['hundred_nodes'] = hundred_nodes(six, out['workers'][-1]['task_overhead_us'])
+    h = out['hundred_nodes']
+    print(f'100 nodes x {h["cores_per_node"]} cores, N = 6, {h["true_models"]} models x '
+          f'{h["thetas"]} θ x {h["seeds"]} seeds x T = {h["T"]}: {h["cpu_hours"]:.0f} CPU h, '
+          f'{h["chunks"]} chunks of {h["chunk_cpu_s"]:.1f} s and {h["chunk_mb"]:.0f} MB, '
+          f'about {h["wall_minutes_100_nodes"]:.1f} min on 100 nodes')
     return out
 
 

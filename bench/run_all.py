@@ -141,6 +141,33 @@ def montecarlo_section(d):
           c['c_fixed_ns_per_run_step'], c['ratio_vs_c_full'], c['ratio_vs_c_fixed'],
           c['simulate_ns_per_run_step'], met(c['ratio_vs_c_full'], 1.0)]
          for c in d['cases']]))
+    out += ['', 'Simulation + filtering per run-step (issue 18: at most 25 ns for N = 1 and '
+            '150 for N = 6), wall and thread CPU time (the machine is shared), and the '
+            'simulation bit-equal to `plant.simulate` (`exact_simulation`) for comparison:',
+            '', table(['case', 'simulation', 'filter', 'sum (wall)', 'sum (CPU)', 'target',
+                       'exact simulation'],
+                      [[c['case'], c['simulate_ns_per_run_step'], c['filter_ns_per_run_step'],
+                        c.get('sim_plus_filter_ns'), c.get('sim_plus_filter_cpu_ns'),
+                        c.get('target_ns'), c.get('exact_simulate_ns_per_run_step')]
+                       for c in d['cases']])]
+    wk = d.get('workers', [])
+    if wk:
+        out += ['', 'The Example 1 sweep on an executor (`--workers N` is a LocalCluster of N '
+                'worker processes; this machine has 2 cores shared with other jobs) and a '
+                'no-op task through it:', '',
+                table(['executor', 'runs × models × T', 'chunks', 'wall s',
+                       'wall ns/run-step', 'CPU ns/run-step', 'no-op task µs', 'same result'],
+                      [[w['executor'], f'{w["runs"]} × {w["models"]} × {w["T"]}', w['chunks'],
+                        w['wall_s'], w['wall_ns_per_run_step'], w['cpu_ns_per_run_step'],
+                        w['task_overhead_us'], w['same_result']] for w in wk])]
+    h = d.get('hundred_nodes')
+    if h:
+        out += ['', f'By these CPU costs, N = 6 with {h["true_models"]} true models × '
+                f'{h["thetas"]} θ × {h["seeds"]} seeds × T = {h["T"]} is '
+                f'{h["cpu_hours"]:.1f} CPU hours: {h["chunks"]} chunks (1024 seeds × 1 model, '
+                f'{h["chunk_cpu_s"]:.1f} s and at most {h["chunk_mb"]:.0f} MB each), about '
+                f'{h["wall_minutes_100_nodes"]:.1f} min on {h["nodes"]} nodes × '
+                f'{h["cores_per_node"]} cores (README: Monte Carlo on a cluster).']
     sc = d.get('scaling', [])
     if sc:
         out += ['', 'Engine cost against the number of runs and N (T as shown, one θ + the KF):',
@@ -175,8 +202,9 @@ SCALING_TEXT = '''## Scaling: what grows with what, and what runs where
   term; a cached gain (warm) removes it.
 - **Monte Carlo** costs O(runs × T × N²) in the recursion and is memory-bound: one array
   operation per time step over all the runs of a chunk, so the per-run-step cost falls as the
-  number of runs grows until the chunk (``max_bytes``, 256 MB by default) is full. Simulation
-  (one generator per seed, to stay bit-equal to `plant.simulate`) costs more than filtering.
+  number of runs grows, to a chunk of `montecarlo.CHUNK_RUNS` = 1024 (bigger chunks pay more
+  for fresh pages than they save in calls). Simulation is bounded by numpy's normal draws
+  (one generator per seed, drawn once per chunk for every true model).
 - **More than one machine.** The ROS graph spreads across machines over DDS as it is: the
   simulator, the estimator node(s) and the consumers are separate processes that find each
   other by discovery (same ROS_DOMAIN_ID, multicast or a discovery server), so one
@@ -185,7 +213,9 @@ SCALING_TEXT = '''## Scaling: what grows with what, and what runs where
   A:B --save-sweep part.npz` on each machine); their sufficient statistics (counts, exact
   sums and sums of squares per assumed model, θ and true model) merge exactly
   (`SweepResult.merge`, `rs-tune --merge part*.npz`): the merged result equals the
-  single-machine sweep bit for bit (test/test_montecarlo.py).
+  single-machine sweep bit for bit (test/test_montecarlo.py). The same chunks run on a Dask
+  cluster with `--workers N` or `--scheduler ADDRESS` (rs_estimator.executor; README,
+  Monte Carlo on a cluster).
 '''
 
 

@@ -6,8 +6,9 @@ sequence (:func:`rs_estimator.fast.gain_sequence`) shared by all seeds and true 
 the state recursion (2.14) runs on (runs, N) arrays, one array operation per time step.
 The chunks (:data:`CHUNK_RUNS` seeds each, fewer to fit ``max_bytes``) run on an executor
 (:mod:`rs_estimator.executor`: in process by default, or Dask workers); memory per worker is
-one chunk, :func:`run_bytes` per run (about 48 KB per run for T = 1000, N = 1, so 50 MB for a
-chunk of 1024), kept between that worker's chunks.
+one chunk, at most :func:`run_bytes` per run (56 KB per run for T = 1000, N = 1: 57 MB for a
+chunk of 1024; 160 KB, 160 MB for N = 6 with 6 noise inputs), kept between that worker's
+chunks.
 
 Simulation (:func:`simulate_runs`) draws each seed's noise with its own generator in the
 order :func:`rs_estimator.plant.simulate` uses (the prior draw, then v_k and w_k+1 per
@@ -68,7 +69,7 @@ def _to_float(num: int, den: int = 1) -> float:
 # -- simulation ---------------------------------------------------------------------------------
 
 # Runs per chunk by default: the per-step numpy calls are amortised over 1024 runs (2-3 ns a
-# run-step) while the reused buffers stay small (about 50 MB for T = 1000, N = 1): bigger
+# run-step) while the reused buffers stay small (57 MB for T = 1000, N = 1): bigger
 # chunks pay more for fresh pages than they save in calls (bench_montecarlo).
 CHUNK_RUNS = 1024
 _BLOCK = 64          # seeds drawn seed-major into a cache-sized block, then copied time-major
@@ -703,11 +704,14 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
 
 
 def run_bytes(model: LinearGaussianModel, T: int) -> int:
-    """Bytes one run of a chunk holds while it is simulated and filtered (T + 1 samples):
-    its noise (L + M per step), x and B w (N each), y (P) and one cost vector per filter."""
+    """An upper bound of the bytes one run of a chunk holds while it is simulated and
+    filtered (T + 1 samples): its noise (L + M per step), x twice (N > 1: the runs-last
+    recursion and the filter's layout), y three times (C x, D v, their sum) and a cost
+    per filter. A worker holds one chunk: ``chunk_runs * run_bytes`` plus a block of 64
+    seeds' noise and the gain sequences."""
     L, M = model.D.shape[1], model.B.shape[1]
     N, P = model.n_states, model.n_outputs
-    return 8 * (T + 1) * (L + M + 2 * N + P) + 64
+    return 8 * (T + 1) * (L + M + 2 * N + 3 * P) + 64
 
 
 def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]],
