@@ -310,20 +310,30 @@ def test_dask_one_and_two_workers_give_the_in_process_sweep(dask_client, monkeyp
     assert got[0][1] == 2.0 and isinstance(got[1][2], ValueError)
 
 
+def _dead(pid):
+    """The process is gone or a zombie (SIGKILLed, not yet reaped by its nanny)."""
+    try:
+        with open(f'/proc/{pid}/stat') as fh:
+            return fh.read().rsplit(')', 1)[1].split()[0] == 'Z'
+    except FileNotFoundError:
+        return True
+
+
 def test_a_worker_killed_mid_sweep_changes_nothing(dask_client):
     _wait_two(dask_client)
     args = (ASSUMED, EXAMPLE1, [0.0, 0.5], range(48), 1500)
     local = run_sweep(*args)
     pids = dask_client.run(os.getpid)
-    victim = pids[sorted(pids)[0]]
     killed = []
 
     def progress(done, total):
-        if not killed:                      # the other worker is busy with its next chunk
+        if not killed:              # a worker that holds a chunk now: it must be re-run
+            busy = [w for w, keys in dask_client.processing().items() if keys and w in pids]
+            victim = pids[(busy or sorted(pids))[0]]
             os.kill(victim, signal.SIGKILL)
-            killed.append(done < total)
+            killed.append((victim, done < total))
     r = run_sweep(*args, chunk_runs=3, executor=DaskExecutor(client=dask_client),
                   progress=progress)
-    assert killed == [True]
-    assert victim not in dask_client.run(os.getpid).values()
+    assert len(killed) == 1 and killed[0][1]
+    assert _dead(killed[0][0])
     assert_same_sweep(r, local)
