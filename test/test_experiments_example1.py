@@ -143,3 +143,13 @@ def test_dispatcher_runs_example1(capsys):
     assert main(['example1', '--seeds', '2', '--steps', '20', '--json']) == 0
     result = json.loads(capsys.readouterr().out)
     assert len(result['table1']) == 3
+
+
+def test_two_dask_workers_print_the_in_process_json(capsys):
+    """rs-experiment example1 --workers 2: the same JSON (chunks of 1024 seeds: here one)."""
+    from rs_estimator.experiments import main
+    args = ['example1', '--seeds', '30', '--steps', '200', '--json']
+    assert main(args) == 0
+    local = json.loads(capsys.readouterr().out)
+    assert main(args + ['--workers', '2']) == 0
+    assert json.loads(capsys.readouterr().out) == local
