@@ -4,11 +4,11 @@ A sweep filters every run of a chunk of seeds at once. The Riccati recursion (2.
 only on the assumed model, θ, Q and the prior, so each (assumed model, θ) pair has one gain
 sequence (:func:`rs_estimator.fast.gain_sequence`) shared by all seeds and true models, and
 the state recursion (2.14) runs on (runs, N) arrays, one array operation per time step.
-The chunks (:data:`CHUNK_RUNS` seeds each, fewer to fit ``max_bytes``) run on an executor
-(:mod:`rs_estimator.executor`: in process by default, or Dask workers); memory per worker is
-one chunk, at most :func:`run_bytes` per run (56 KB per run for T = 1000, N = 1: 57 MB for a
-chunk of 1024; 160 KB, 160 MB for N = 6 with 6 noise inputs), kept between that worker's
-chunks.
+The chunks (S / 8 seeds each, between :data:`MIN_CHUNK_RUNS` and :data:`CHUNK_RUNS`) run on
+an executor (:mod:`rs_estimator.executor`: in process by default, or Dask workers); memory
+per worker is one chunk, at most :func:`run_bytes` per run (56 KB per run for T = 1000,
+N = 1: 57 MB for a chunk of 1024; 176 KB, 172 MB for N = 6 with 6 noise inputs), kept
+between that worker's chunks.
 
 Simulation (:func:`simulate_runs`) draws each seed's noise with its own generator in the
 order :func:`rs_estimator.plant.simulate` uses (the prior draw, then v_k and w_k+1 per
@@ -72,6 +72,7 @@ def _to_float(num: int, den: int = 1) -> float:
 # run-step) while the reused buffers stay small (57 MB for T = 1000, N = 1): bigger
 # chunks pay more for fresh pages than they save in calls (bench_montecarlo).
 CHUNK_RUNS = 1024
+MIN_CHUNK_RUNS = 128
 _BLOCK = 64          # seeds drawn seed-major into a cache-sized block, then copied time-major
 _WORKSPACE = threading.local()
 
@@ -733,8 +734,9 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     ``kf_expected_cost`` and ``rs_better_fraction``. ``output_error=False`` skips the output
     error (its statistics stay 0, per-run values NaN).
 
-    The seeds are cut into chunks of ``chunk_runs`` (default :data:`CHUNK_RUNS`, fewer if
-    they do not fit ``max_bytes`` at :func:`run_bytes` each) and the chunks run on
+    The seeds are cut into chunks of ``chunk_runs`` (default: S / 8 between
+    :data:`MIN_CHUNK_RUNS` and :data:`CHUNK_RUNS`, fewer if they do not fit ``max_bytes`` at
+    :func:`run_bytes` each) and the chunks run on
     ``executor`` (default in process, :mod:`rs_estimator.executor`). The result does not
     depend on where the chunks ran, bit for bit; nor on the chunk size, except for the last
     bits of the output error when N > 1 and P = 1 (``_costs``' one-column product goes
@@ -787,8 +789,10 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
                 for k, q in seqs.items()}
     per_run = max(run_bytes(m, T) for m in mset.models)
     if chunk_runs is None:
-        # never from the executor: the same chunks in process and on any cluster
-        chunk_runs = max(1, min(S, CHUNK_RUNS, max_bytes // per_run))
+        # never from the executor: the same chunks in process and on any cluster; at least
+        # 8 chunks once there are 8 x 128 seeds, so that a few workers all get some
+        chunk_runs = max(1, min(S, CHUNK_RUNS, max(MIN_CHUNK_RUNS, -(-S // 8)),
+                                max_bytes // per_run))
     chunk_runs = int(min(max(S, 1), chunk_runs))
     if models_per_chunk is not None and int(models_per_chunk) < 1:
         raise ValueError(f'models_per_chunk must be >= 1, got {models_per_chunk}')
@@ -915,7 +919,8 @@ def _costs(model, Y, seq, x0, Xt, output_error=True):
     return cost, (acc_o[:, 0] if P == 1 else acc_o.sum(axis=1)) / T
 
 
-__all__ = ['CHUNK_RUNS', 'ExistenceError', 'SweepIncomplete', 'SweepResult', 'SweepStats',
+__all__ = ['CHUNK_RUNS', 'MIN_CHUNK_RUNS', 'ExistenceError', 'SweepIncomplete', 'SweepResult',
+           'SweepStats',
            'draw_noise', 'exact_sum', 'merge_all', 'pcg64_states', 'release_workspace',
            'run_bytes',
            'run_sweep', 'simulate_runs', 'split_seeds']

@@ -367,8 +367,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--merge', nargs='+', metavar='NPZ',
                         help='no sweep: merge saved sweeps (disjoint seed ranges) and report')
     parser.add_argument('--chunk-runs', type=int, metavar='N',
-                        help='seeds per chunk (default: montecarlo.CHUNK_RUNS, fewer with '
-                             'several workers); the result does not depend on it')
+                        help='seeds per chunk (default: seeds / 8, from 128 to 1024); the '
+                             'result does not depend on it')
     parser.add_argument('--models-per-chunk', type=int, metavar='M',
                         help='also cut the ModelSet into groups of M models per chunk (more '
                              'chunks for many workers); the result does not depend on it')
