@@ -920,7 +920,5 @@ def _costs(model, Y, seq, x0, Xt, output_error=True):
 
 
 __all__ = ['CHUNK_RUNS', 'MIN_CHUNK_RUNS', 'ExistenceError', 'SweepIncomplete', 'SweepResult',
-           'SweepStats',
-           'draw_noise', 'exact_sum', 'merge_all', 'pcg64_states', 'release_workspace',
-           'run_bytes',
-           'run_sweep', 'simulate_runs', 'split_seeds']
+           'SweepStats', 'draw_noise', 'exact_sum', 'merge_all', 'pcg64_states',
+           'release_workspace', 'run_bytes', 'run_sweep', 'simulate_runs', 'split_seeds']
