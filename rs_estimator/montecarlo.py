@@ -748,7 +748,7 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     sweep with :class:`SweepIncomplete`, which carries the result of the chunks that
     finished (save it, run the failed seeds, merge).
     ``exact_simulation``: records bit-equal to :func:`rs_estimator.plant.simulate` for N > 1
-    too (see :func:`simulate_runs`; about 5x slower simulation).
+    too (see :func:`simulate_runs`; a 3-4x slower simulation for N = 6).
     """
     t_wall = time.perf_counter()
     assumed_list = [assumed] if isinstance(assumed, LinearGaussianModel) else list(assumed)
