@@ -4,31 +4,39 @@ A sweep filters every run of a chunk of seeds at once. The Riccati recursion (2.
 only on the assumed model, θ, Q and the prior, so each (assumed model, θ) pair has one gain
 sequence (:func:`rs_estimator.fast.gain_sequence`) shared by all seeds and true models, and
 the state recursion (2.14) runs on (runs, N) arrays, one array operation per time step.
-Memory is bounded by chunking over seeds (``max_bytes``).
+The chunks (S / 8 seeds each, between :data:`MIN_CHUNK_RUNS` and :data:`CHUNK_RUNS`) run on
+an executor (:mod:`rs_estimator.executor`: in process by default, or Dask workers); memory
+per worker is one chunk, at most :func:`run_bytes` per run (56 KB per run for T = 1000,
+N = 1: 57 MB for a chunk of 1024; 176 KB, 172 MB for N = 6 with 6 noise inputs), kept
+between that worker's chunks.
 
 Simulation (:func:`simulate_runs`) draws each seed's noise with its own generator in the
 order :func:`rs_estimator.plant.simulate` uses (the prior draw, then v_k and w_k+1 per
-step), so the records equal ``simulate(model, T + 1, seed)``; they are bit for bit the same
-wherever the matrix-vector products round the same way batched as one at a time (always for
-N = 1; on this machine also for the N = 6 models tried, tested in test_montecarlo).
+step), once per chunk for all the true models (common random numbers). The scalar plant's
+records equal ``simulate(model, T + 1, seed)`` bit for bit; for N > 1 a step is one matrix
+product over the runs, which agrees with the serial simulator's matrix-vector products to
+rounding (``exact_simulation=True``: bit for bit, slower). Either way a run's numbers depend
+only on its seed, never on the chunk it is in or the worker it ran on (same numpy build).
 
 Split / merge: the statistics are sufficient and kept exactly -- per (assumed model, θ, true
 model) the count, the sums and the sums of squares of W^m and of the output error, as
 integers in units of 2^-1126 (every double is an integer multiple of that), and the count of
-runs where the RS filter beat the KF. Sweeps over disjoint seed ranges merge by adding
-them, so a sweep split into jobs by seed range gives exactly the result of the whole sweep.
+runs where the RS filter beat the KF. Chunks, and sweeps over disjoint seed ranges, merge by
+adding them, so a sweep split into chunks or jobs gives exactly the result of the whole.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from typing import Callable, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from rs_estimator.executor import ChunkError, Executor, InProcessExecutor, chunk_ranges
 from rs_estimator.fast import gain_sequence
 from rs_estimator.filters import ExistenceError
 from rs_estimator.model import LinearGaussianModel, ModelError, ModelSet, covariance_factor
@@ -60,60 +68,312 @@ def _to_float(num: int, den: int = 1) -> float:
 
 # -- simulation ---------------------------------------------------------------------------------
 
+# Runs per chunk by default: the per-step numpy calls are amortised over 1024 runs (2-3 ns a
+# run-step) while the reused buffers stay small (57 MB for T = 1000, N = 1): bigger
+# chunks pay more for fresh pages than they save in calls (bench_montecarlo).
+CHUNK_RUNS = 1024
+MIN_CHUNK_RUNS = 128
+_BLOCK = 64          # seeds drawn seed-major into a cache-sized block, then copied time-major
+_WORKSPACE = threading.local()
+
+
+def _buffer(name: str, shape, reuse: bool) -> np.ndarray:
+    """An uninitialised array; with ``reuse``, this thread's buffer of that name, grown as
+    needed and kept between chunks. Fresh pages are the largest cost of a chunk here: the
+    first write to newly mapped memory costs ~30 ns per double on these machines against
+    ~1.5 for a rewrite (bench_montecarlo), more than the simulation's arithmetic."""
+    shape = tuple(int(n) for n in shape)
+    if not reuse:
+        return np.empty(shape)
+    size = int(np.prod(shape))
+    bufs = getattr(_WORKSPACE, 'bufs', None)
+    if bufs is None:
+        bufs = _WORKSPACE.bufs = {}
+    buf = bufs.get(name)
+    if buf is None or buf.size < size:
+        buf = bufs[name] = np.empty(max(size, 1))
+    return buf[:size].reshape(shape)
+
+
+def release_workspace():
+    """Free this thread's reused chunk buffers (run_sweep does it after an in-process sweep;
+    a Dask worker keeps them, at most one chunk's worth, for its next chunk)."""
+    _WORKSPACE.bufs = {}
+
+
+# numpy's SeedSequence (bit_generator.pyx) and PCG64 seeding (pcg64.h), vectorised over seeds
+_INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43b0d7e5, 0x931e8875, 0x8b51f9dd, 0x58f38ded
+_MIX_L, _MIX_R, _M32 = 0xca01f9dd, 0x4973f715, 0xFFFFFFFF
+_PCG_MULT = 0x2360ED051FC65DA44385DF649FCCF645
+_M128 = (1 << 128) - 1
+
+
+def pcg64_states(seeds: Sequence[int]):
+    """(state, inc) of ``np.random.default_rng(seed)``'s PCG64 for every seed >= 0.
+
+    ``default_rng(seed)`` costs ~7 µs a seed, as much as drawing 600 normals: the
+    SeedSequence hash of the seed's 32-bit words runs here over all the seeds at once (its
+    multipliers do not depend on the data, only on the number of words), then PCG64's
+    ``srandom`` in Python ints. test_montecarlo checks the draws against default_rng.
+    """
+    seeds = [int(s) for s in seeds]
+    if any(s < 0 for s in seeds):
+        raise ValueError(f'seeds must be >= 0, got {min(seeds)}')
+    nwords = [max(1, -(-s.bit_length() // 32)) for s in seeds]
+    out = [None] * len(seeds)
+    for n in sorted(set(nwords)):
+        idx = [i for i, w in enumerate(nwords) if w == n]
+        if n == 1:
+            E = np.array([seeds[i] for i in idx], dtype=np.uint64).reshape(-1, 1)
+        else:
+            E = np.array([[(seeds[i] >> (32 * q)) & _M32 for q in range(n)] for i in idx],
+                         dtype=np.uint64)
+        hc = [_INIT_A]
+
+        def hashmix(v):
+            v = v ^ np.uint64(hc[0])
+            hc[0] = (hc[0] * _MULT_A) & _M32
+            v = (v * np.uint64(hc[0])) & np.uint64(_M32)
+            return v ^ (v >> np.uint64(16))
+
+        def mix(x, y):
+            r = (np.uint64(_MIX_L) * x - np.uint64(_MIX_R) * y) & np.uint64(_M32)
+            return r ^ (r >> np.uint64(16))
+        zero = np.zeros(len(idx), dtype=np.uint64)
+        pool = [hashmix(E[:, i] if i < n else zero) for i in range(4)]
+        for i_src in range(4):
+            for i_dst in range(4):
+                if i_src != i_dst:
+                    pool[i_dst] = mix(pool[i_dst], hashmix(pool[i_src]))
+        for i_src in range(4, n):
+            for i_dst in range(4):
+                pool[i_dst] = mix(pool[i_dst], hashmix(E[:, i_src]))
+        hb = _INIT_B
+        w32 = []
+        for i in range(8):                          # generate_state(4, np.uint64)
+            v = pool[i % 4] ^ np.uint64(hb)
+            hb = (hb * _MULT_B) & _M32
+            v = (v * np.uint64(hb)) & np.uint64(_M32)
+            w32.append((v ^ (v >> np.uint64(16))).tolist())
+        # the 128-bit seed and stream: words 0-1 are the high 64 bits, 2-3 the low
+        w = [np.array(x, dtype=object) for x in w32]
+        initstate = ((w[0] | (w[1] << 32)) << 64) | w[2] | (w[3] << 32)
+        inc = ((((w[4] | (w[5] << 32)) << 64) | w[6] | (w[7] << 32)) << 1 | 1) & _M128
+        state = ((inc + initstate) * _PCG_MULT + inc) & _M128    # srandom: step, add, step
+        for j, i in enumerate(idx):
+            out[i] = (state[j], inc[j])
+    return out
+
+
+def _generators(seeds: Sequence[int]):
+    """One Generator per seed, drawing as ``np.random.default_rng(seed)``; the same object
+    re-seeded each time (use it before taking the next)."""
+    bg = np.random.PCG64(0)
+    g = np.random.Generator(bg)
+    for state, inc in pcg64_states(seeds):
+        bg.state = {'bit_generator': 'PCG64', 'state': {'state': state, 'inc': inc},
+                    'has_uint32': 0, 'uinteger': 0}
+        yield g
+
+
+def draw_noise(seeds: Sequence[int], T: int, n_noise: int, N: int = 0, prior=None,
+               reuse: bool = False, runs_last: bool = False
+               ) -> Tuple[Optional[np.ndarray], np.ndarray]:
+    """Each seed's draws of :class:`rs_estimator.plant.PlantSimulator`: X0 (S, N) from the
+    prior (None without one) and T rows of ``n_noise`` = L + M normals, time-major (T, S, L+M)
+    (``runs_last``: (T, L+M, S), the layout of the N > 1 simulation).
+
+    The draws are those of ``np.random.default_rng(seed)`` in the simulator's order (the
+    prior sample, then v_k, w_k+1 per step), whatever the other seeds of the call. A block
+    of seeds is drawn seed-major (each generator fills a contiguous row) and copied to the
+    time-major array while it is in cache: the copy costs a few ns per draw where the
+    strided copy of the whole chunk cost as much as the draws (bench_montecarlo).
+    ``reuse``: the arrays are this thread's workspace, valid until the next such call.
+    """
+    seeds = [int(s) for s in seeds]
+    S = len(seeds)
+    noise = _buffer('noise', (T, n_noise, S) if runs_last else (T, S, n_noise), reuse)
+    X0 = None
+    if prior is not None:
+        mean = np.asarray(prior[0], dtype=float).reshape(N)
+        Fp = covariance_factor('prior covariance', prior[1])
+        X0 = np.empty((S, N))
+    blk = _buffer('block', (min(S, _BLOCK), T, n_noise), reuse)
+    gens = _generators(seeds)
+    for lo in range(0, S, _BLOCK):
+        hi = min(S, lo + _BLOCK)
+        for j in range(hi - lo):
+            rng = next(gens)
+            if prior is not None:
+                X0[lo + j] = mean + Fp @ rng.standard_normal(N)
+            rng.standard_normal(out=blk[j])
+        if runs_last:
+            noise[:, :, lo:hi] = blk[:hi - lo].transpose(1, 2, 0)
+        else:
+            noise[:, lo:hi] = blk[:hi - lo].transpose(1, 0, 2)
+    return X0, noise
+
+
 def simulate_runs(model: LinearGaussianModel, T: int, seeds: Sequence[int], x0=None,
-                  prior=None, U=None) -> Tuple[np.ndarray, np.ndarray]:
+                  prior=None, U=None, exact: bool = False, noise=None, reuse: bool = False
+                  ) -> Tuple[np.ndarray, np.ndarray]:
     """x_0..x_T-1 and y_0..y_T-1 of (2.1) for every seed, time-major: (T, S, N), (T, S, P).
 
     The noise of each seed comes from ``np.random.default_rng(seed)`` drawn as
-    :class:`rs_estimator.plant.PlantSimulator` draws it (the prior sample first, then
-    v_k, w_k+1 for k = 0, 1, ...), so run s equals ``simulate(model, T, seeds[s], x0, prior,
-    U)``. U (T, U), shared by all runs, drives G u_k.
+    :class:`rs_estimator.plant.PlantSimulator` draws it (:func:`draw_noise`; ``noise`` =
+    its (X0, noise) to reuse draws across true models of one noise shape). U (T, U), shared
+    by all runs, drives G u_k.
+
+    Run s equals ``simulate(model, T, seeds[s], x0, prior, U)``: bit for bit when every
+    matrix is 1 x 1 (N = 1, the scalar plant), and with ``exact=True`` for any N (one BLAS
+    matrix-vector product per run and step, as the serial simulator does: slow). Otherwise a
+    step is one matrix product over all the runs, which BLAS rounds differently from a
+    matrix-vector product (FMA order) -- the records then agree with the serial simulator to
+    rounding, ~1e-16 relative per step -- but the same for every run whatever the chunk: a
+    product over >= 2 runs rounds each run alike (a one-run product goes through the
+    matrix-vector kernel, so one run is simulated as two and the copy dropped).
+    ``noise`` for N > 1 is in the runs-last layout (``draw_noise(..., runs_last=True)``).
+    ``reuse``: X and Y are this thread's workspace (see :func:`draw_noise`).
     """
     seeds = list(seeds)
     S, N = len(seeds), model.n_states
     L, M = model.D.shape[1], model.B.shape[1]
     if x0 is not None and prior is not None:
         raise ModelError('give x0 or prior, not both')
-    noise = np.empty((S, T, L + M))
-    X0 = np.zeros((S, N))
-    if prior is not None:
-        mean = np.asarray(prior[0], dtype=float).reshape(N)
-        Fp = covariance_factor('prior covariance', prior[1])
-    for i, seed in enumerate(seeds):
-        rng = np.random.default_rng(seed)
-        if prior is not None:
-            X0[i] = mean + Fp @ rng.standard_normal(N)
-        noise[i] = rng.standard_normal((T, L + M))
+    scalar = all(m.shape == (1, 1) for m in (model.A, model.B, model.C, model.D))
+    runs_last = N > 1 and not exact
+    if S == 1 and not (exact or scalar):
+        X, Y = simulate_runs(model, T, seeds * 2, x0, prior, U, noise=None if noise is None
+                             else (None if noise[0] is None else np.repeat(noise[0], 2, 0),
+                                   np.repeat(noise[1], 2, 2 if runs_last else 1)))
+        return X[:, :1], Y[:, :1]
+    if noise is None:
+        noise = draw_noise(seeds, T, L + M, N, prior, reuse=reuse, runs_last=runs_last)
+    X0, eps = noise
+    want = (T, L + M, S) if runs_last else (T, S, L + M)
+    if eps.shape != want:
+        raise ModelError(f'noise has shape {eps.shape}, need {want}')
     if x0 is not None:
-        X0[:] = np.asarray(x0, dtype=float).reshape(N)
-    noise = noise.transpose(1, 0, 2)                   # (T, S, L + M)
-    V, W = noise[:, :, :L], noise[:, :, L:]
-    X = np.empty((T, S, N))
+        x0 = np.asarray(x0, dtype=float).reshape(N)
     Gu = None
     if U is not None and model.G is not None:
         Gu = np.asarray(U, dtype=float).reshape(T, -1) @ model.G.T       # (T, N)
-    # Stacked matrix-vector products (S, N, N) @ (S, N, 1) round like PlantSimulator's A @ x
-    # one run at a time; a (S, N) @ (N, N) matrix product need not (BLAS sums differently).
-    A, B, C, D = (_matvec(M) for M in (model.A, model.B, model.C, model.D))
-    X[0] = X0
-    for k in range(T - 1):
-        x = A(X[k])
-        x += B(W[k])
-        if Gu is not None:
-            x += Gu[k]
-        X[k + 1] = x
-    Y = C(X)
-    Y += D(V)
+    if runs_last:
+        return _simulate_runs_last(model, eps, X0, x0, Gu, reuse)
+    V, W = eps[:, :, :L], eps[:, :, L:]
+    X = _buffer('X', (T, S, N), reuse)
+    if X0 is not None:
+        X[0] = X0
+    elif x0 is not None:
+        X[0] = x0
+    else:
+        X[0] = 0.0
+    mul = _matvec_exact if exact else _matvec
+    # B w_k+1 for every step at once: the serial A x_k + B w_k+1 adds the two products,
+    # so precomputing one of them rounds the same.
+    BW = mul(model.B, W[:T - 1], None if _is_one(model.B) else
+             _buffer('BW', (T - 1, S, N), reuse))
+    if N == 1 and not exact:
+        a = float(model.A[0, 0])
+        x = X[:, :, 0]
+        bw = BW[:, :, 0]
+        for k in range(T - 1):
+            if a != 1.0:                           # 1.0 * x is x: skip the multiply
+                np.multiply(x[k], a, out=x[k + 1])
+                x[k + 1] += bw[k]
+            else:
+                np.add(x[k], bw[k], out=x[k + 1])
+            if Gu is not None:
+                x[k + 1] += Gu[k, 0]
+    else:
+        for k in range(T - 1):
+            x = mul(model.A, X[k])
+            x += BW[k]
+            if Gu is not None:
+                x += Gu[k]
+            X[k + 1] = x
+    Y = _buffer('Y', (T, S, model.n_outputs), reuse)
+    DV = mul(model.D, V, None if _is_one(model.D) else
+             _buffer('DV', (T, S, model.n_outputs), reuse))
+    if _is_one(model.C) and not exact:
+        np.add(X, DV, out=Y)                   # C x + D v in one pass when C x is x
+    else:
+        mul(model.C, X, Y)
+        Y += DV
     return X, Y
 
 
-def _matvec(M):
-    """v -> M v over the leading axes of v, rounding as ``M @ v`` does for one vector."""
+def _simulate_runs_last(model, eps, X0, x0, Gu, reuse):
+    """The N > 1 recursion with the runs along the last axis: a step is A (N, N) times the
+    (N, S) states, one BLAS product whose long dimension is the runs (4x faster here than
+    (S, N) @ (N, N), bench_montecarlo), then B w the same way; X and Y are copied to the
+    time-major (T, S, .) layout of the filter at the end."""
+    T, _, S = eps.shape
+    N, L, P = model.n_states, model.D.shape[1], model.n_outputs
+    VT, WT = eps[:, :L], eps[:, L:]
+    XT = _buffer('XT', (T, N, S), reuse)
+    if X0 is not None:
+        XT[0] = X0.T
+    elif x0 is not None:
+        XT[0] = x0[:, None]
+    else:
+        XT[0] = 0.0
+    tmp = _buffer('BWk', (N, S), reuse)
+    A, B = model.A, model.B
+    for k in range(T - 1):
+        np.matmul(A, XT[k], out=XT[k + 1])
+        np.matmul(B, WT[k], out=tmp)          # A x_k + B w_k+1, the serial order
+        XT[k + 1] += tmp
+        if Gu is not None:
+            XT[k + 1] += Gu[k][:, None]
+    YT = _buffer('YT', (T, P, S), reuse)
+    np.matmul(model.C, XT, out=YT)
+    DV = _buffer('DVT', (T, P, S), reuse)
+    np.matmul(model.D, VT, out=DV)
+    YT += DV
+    X = _buffer('X', (T, S, N), reuse)
+    X[...] = XT.transpose(0, 2, 1)
+    Y = _buffer('Y', (T, S, P), reuse)
+    Y[...] = YT.transpose(0, 2, 1)
+    return X, Y
+
+
+def _is_one(M: np.ndarray) -> bool:
+    return M.shape == (1, 1) and M[0, 0] == 1.0
+
+
+def _matvec(M: np.ndarray, v: np.ndarray, out: Optional[np.ndarray] = None) -> np.ndarray:
+    """M v over the leading axes of v into ``out``: one product over all the rows. Without
+    ``out``, v itself when M is the 1 x 1 identity (1.0 * v is v, bit for bit)."""
+    shape = v.shape[:-1] + (M.shape[0],)
+    if out is None:
+        if M.shape == (1, 1) and M[0, 0] == 1.0:
+            return v
+        out = np.empty(shape)
     if M.shape == (1, 1):
         m = float(M[0, 0])
-        return lambda v: v * m
-    Ms = M[None]
-    return lambda v: (Ms @ v[..., None])[..., 0]
+        if m == 1.0:
+            out[...] = v
+        else:
+            np.multiply(v, m, out=out)
+        return out
+    if v.size == 0:
+        return out
+    # one product per time step (a strided view of the noise is fine: BLAS takes its
+    # leading stride; a reshape would copy it into fresh pages)
+    np.matmul(v, M.T, out=out)
+    return out
+
+
+def _matvec_exact(M: np.ndarray, v: np.ndarray, out: Optional[np.ndarray] = None
+                  ) -> np.ndarray:
+    """M v over the leading axes of v, rounding as ``M @ v`` does for one vector: stacked
+    matrix-vector products (S, N, N) @ (S, N, 1), one BLAS call per vector."""
+    r = v * float(M[0, 0]) if M.shape == (1, 1) else (M[None] @ v[..., None])[..., 0]
+    if out is None:
+        return r
+    out[...] = r
+    return out
 
 
 # -- statistics ---------------------------------------------------------------------------------
@@ -269,7 +529,9 @@ class SweepResult:
             runs[name] = None if a is None or b is None else \
                 np.concatenate([a, b], axis=-1)[..., order]
         timing = {k: self.timing.get(k, 0) + other.timing.get(k, 0)
-                  for k in set(self.timing) | set(other.timing)}
+                  for k in set(self.timing) | set(other.timing)
+                  if isinstance(self.timing.get(k, 0), (int, float)) and
+                  isinstance(other.timing.get(k, 0), (int, float))}
         return replace(self, seeds=seeds[order], stats=self.stats + other.stats,
                        timing=timing, **runs)
 
@@ -328,12 +590,139 @@ def _as_model_set(true_models) -> ModelSet:
     return ModelSet(list(true_models))
 
 
+class SweepIncomplete(ChunkError):
+    """Chunks of a sweep raised; ``partial`` is the SweepResult of the finished seeds (None
+    if no chunk finished), ``failures`` the ((first seed, last seed), exception) pairs."""
+
+
+@dataclass(frozen=True)
+class _SweepSpec:
+    """What every chunk needs, sent once to each worker: the models, the θ grid, one gain
+    sequence per (assumed model, θ), the plant and filter priors, the seeds."""
+
+    assumed: Tuple[LinearGaussianModel, ...]
+    true: Tuple[LinearGaussianModel, ...]
+    thetas: np.ndarray
+    admissible: np.ndarray
+    seqs: dict
+    seeds: np.ndarray
+    T: int
+    x0: Optional[np.ndarray]
+    prior: Optional[tuple]
+    fx0: np.ndarray
+    keep_runs: bool
+    output_error: bool
+    exact: bool
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    stats: SweepStats
+    wm: Optional[np.ndarray]
+    oe: Optional[np.ndarray]
+    wm_kf: Optional[np.ndarray]
+    timing: dict
+
+
+def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
+    """Seeds[lo:hi] of the true models [m_lo, m_hi) (default all) through every assumed
+    model and θ (one chunk); the other models' entries stay 0 / NaN.
+
+    A run's numbers depend only on its seed: the noise comes from its own generator and
+    every product is elementwise or per run over >= 2 runs (a lone run is computed as two
+    copies, since a one-row product takes BLAS's matrix-vector path, which rounds
+    differently), and the sums are exact. So chunks can be cut and run anywhere.
+    """
+    lo, hi = bounds[:2]
+    m_lo, m_hi = bounds[2:] if len(bounds) == 4 else (0, len(spec.true))
+    seeds = spec.seeds[lo:hi].tolist()
+    R = hi - lo
+    A_, TH, M_ = len(spec.assumed), len(spec.thetas), len(spec.true)
+    T = spec.T
+    m0 = spec.true[0]
+    if R == 1 and (m0.n_states > 1 or m0.n_outputs > 1):
+        seeds = seeds * 2
+    stats = SweepStats.zeros(A_, TH, M_)
+    wm = np.full((A_, TH, M_, R), np.nan) if spec.keep_runs else None
+    oe = np.full((A_, TH, M_, R), np.nan) if spec.keep_runs else None
+    wm_kf = np.full((A_, M_, R), np.nan) if spec.keep_runs else None
+    t_sim = t_filt = c_sim = c_filt = 0.0
+    run_steps = 0
+    noises = {}
+    for m in range(m_lo, m_hi):
+        true_model = spec.true[m]
+        t0, c0 = time.perf_counter(), time.thread_time()
+        L, Mw = true_model.D.shape[1], true_model.B.shape[1]
+        if (L, Mw) not in noises:       # common random numbers: one draw per seed and shape
+            noises = {(L, Mw): draw_noise(seeds, T + 1, L + Mw, true_model.n_states,
+                                          spec.prior, reuse=True,
+                                          runs_last=true_model.n_states > 1 and
+                                          not spec.exact)}
+        X, Y = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
+                             exact=spec.exact, noise=noises[L, Mw], reuse=True)
+        t1, c1 = time.perf_counter(), time.thread_time()
+        for a, model in enumerate(spec.assumed):
+            kf_cost, kf_out = _costs(model, Y, spec.seqs[a, None], spec.fx0, X,
+                                     spec.output_error)
+            kf_cost = kf_cost[:R]
+            stats.kf_n[a, m] += R
+            stats.kf_wm1[a, m] += exact_sum(kf_cost)
+            stats.kf_wm2[a, m] += exact_sum(kf_cost * kf_cost)
+            if wm_kf is not None:
+                wm_kf[a, m] = kf_cost
+            run_steps += R * (T + 1)
+            for t in range(TH):
+                if not spec.admissible[a, t]:
+                    continue
+                if spec.thetas[t] == 0.0:
+                    cost, out = kf_cost, kf_out
+                else:
+                    cost, out = _costs(model, Y, spec.seqs[a, t], spec.fx0, X,
+                                       spec.output_error)
+                    run_steps += R * (T + 1)
+                cost = cost[:R]
+                out = None if out is None else out[:R]
+                stats.n[a, t, m] += R
+                stats.wm1[a, t, m] += exact_sum(cost)
+                stats.wm2[a, t, m] += exact_sum(cost * cost)
+                if out is not None:
+                    stats.oe1[a, t, m] += exact_sum(out)
+                    stats.oe2[a, t, m] += exact_sum(out * out)
+                stats.better[a, t, m] += int(np.count_nonzero(cost < kf_cost))
+                if wm is not None:
+                    wm[a, t, m] = cost
+                    if out is not None:
+                        oe[a, t, m] = out
+        t_sim += t1 - t0
+        t_filt += time.perf_counter() - t1
+        c_sim += c1 - c0
+        c_filt += time.thread_time() - c1
+    # wall and CPU seconds: on a shared machine the CPU time is the cost of the work itself
+    return _Chunk(stats, wm, oe, wm_kf, {'simulate_s': t_sim, 'filter_s': t_filt,
+                                         'simulate_cpu_s': c_sim, 'filter_cpu_s': c_filt,
+                                         'filter_run_steps': run_steps,
+                                         'simulate_run_steps': (m_hi - m_lo) * R * (T + 1)})
+
+
+def run_bytes(model: LinearGaussianModel, T: int) -> int:
+    """An upper bound of the bytes one run of a chunk holds while it is simulated and
+    filtered (T + 1 samples): its noise (L + M per step), x twice (N > 1: the runs-last
+    recursion and the filter's layout), y three times (C x, D v, their sum) and a cost
+    per filter. A worker holds one chunk: ``chunk_runs * run_bytes`` plus a block of 64
+    seeds' noise and the gain sequences."""
+    L, M = model.D.shape[1], model.B.shape[1]
+    N, P = model.n_states, model.n_outputs
+    return 8 * (T + 1) * (L + M + 2 * N + 3 * P) + 64
+
+
 def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]],
               true_models: Union[ModelSet, LinearGaussianModel], thetas=(0.0,),
               seeds: Sequence[int] = range(100), T: int = 1000, prior=None, x0=None,
               Q=None, filter_x0=None, filter_P0=None, assumed_names=None,
               keep_runs: bool = True, output_error: bool = True,
-              max_bytes: int = 256 << 20,
+              max_bytes: int = 256 << 20, chunk_runs: Optional[int] = None,
+              models_per_chunk: Optional[int] = None,
+              executor: Optional[Executor] = None, exact_simulation: bool = False,
               progress: Optional[Callable[[int, int], None]] = None) -> SweepResult:
     """W^m (2.7), W(φ) (2.5) and the output error of the filters over a Monte Carlo sweep.
 
@@ -343,9 +732,25 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     filter's prior, default 0 and I) and the costs average over k = 1..T, as
     :func:`rs_estimator.metrics.expected_cost` does serially. The KF is always run too, for
     ``kf_expected_cost`` and ``rs_better_fraction``. ``output_error=False`` skips the output
-    error (its statistics stay 0, per-run values NaN). ``progress(done, total)`` is called
-    per chunk.
+    error (its statistics stay 0, per-run values NaN).
+
+    The seeds are cut into chunks of ``chunk_runs`` (default: S / 8 between
+    :data:`MIN_CHUNK_RUNS` and :data:`CHUNK_RUNS`, fewer if they do not fit ``max_bytes`` at
+    :func:`run_bytes` each) and the chunks run on
+    ``executor`` (default in process, :mod:`rs_estimator.executor`). The result does not
+    depend on where the chunks ran, bit for bit; nor on the chunk size, except for the last
+    bits of the output error when N > 1 and P = 1 (``_costs``' one-column product goes
+    through BLAS's matrix-vector kernel, whose rounding depends on the row's place).
+    ``models_per_chunk`` also cuts the true models into groups (default: every chunk runs
+    all of them, drawing each seed's noise once), so that a large ModelSet gives enough
+    chunks for many workers without making the chunks small in runs.
+    ``progress(done, total)`` is called per completed chunk. A chunk that raises fails the
+    sweep with :class:`SweepIncomplete`, which carries the result of the chunks that
+    finished (save it, run the failed seeds, merge).
+    ``exact_simulation``: records bit-equal to :func:`rs_estimator.plant.simulate` for N > 1
+    too (see :func:`simulate_runs`; a 3-4x slower simulation for N = 6).
     """
+    t_wall = time.perf_counter()
     assumed_list = [assumed] if isinstance(assumed, LinearGaussianModel) else list(assumed)
     names = tuple(assumed_names) if assumed_names is not None else tuple(
         f'assumed{i}' for i in range(len(assumed_list)))
@@ -360,7 +765,9 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
         if (a.n_states, a.n_outputs) != (N, P):
             raise ModelError(f'assumed model has N={a.n_states}, P={a.n_outputs}; the true '
                              f'models have N={N}, P={P}')
-    A_, TH, M_, S = len(assumed_list), len(thetas), len(mset), len(seeds)
+    if chunk_runs is not None and int(chunk_runs) < 1:
+        raise ValueError(f'chunk_runs must be >= 1, got {chunk_runs}')
+    A_, TH, S = len(assumed_list), len(thetas), len(seeds)
     fx0 = np.zeros(N) if filter_x0 is None else np.asarray(filter_x0, dtype=float).reshape(N)
 
     # One gain sequence per (assumed, θ): shared by every seed and true model.
@@ -374,62 +781,93 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
                 admissible[a, t] = False
             seqs[a, t] = seq
 
-    stats = SweepStats.zeros(A_, TH, M_)
-    wm = np.full((A_, TH, M_, S), np.nan) if keep_runs else None
-    oe = np.full((A_, TH, M_, S), np.nan) if keep_runs else None
-    wm_kf = np.full((A_, M_, S), np.nan) if keep_runs else None
+    executor = InProcessExecutor() if executor is None else executor
+    if not isinstance(executor, InProcessExecutor):
+        # what a worker needs of a gain sequence (2.14): F and K; the covariances stay here
+        none = np.zeros((0, 0, 0))
+        seqs = {k: replace(q, Sigma=none, P_pred=none, P_prop=none, S=none)
+                for k, q in seqs.items()}
+    per_run = max(run_bytes(m, T) for m in mset.models)
+    if chunk_runs is None:
+        # never from the executor: the same chunks in process and on any cluster; at least
+        # 8 chunks once there are 8 x 128 seeds, so that a few workers all get some
+        chunk_runs = max(1, min(S, CHUNK_RUNS, max(MIN_CHUNK_RUNS, -(-S // 8)),
+                                max_bytes // per_run))
+    chunk_runs = int(min(max(S, 1), chunk_runs))
+    if models_per_chunk is not None and int(models_per_chunk) < 1:
+        raise ValueError(f'models_per_chunk must be >= 1, got {models_per_chunk}')
+    groups = chunk_ranges(len(mset), models_per_chunk or len(mset))
+    seed_ranges = chunk_ranges(S, chunk_runs)
+    ranges = [(lo, hi, m_lo, m_hi) for lo, hi in seed_ranges for m_lo, m_hi in groups]
+    spec = _SweepSpec(assumed=tuple(assumed_list), true=tuple(mset.models), thetas=thetas,
+                      admissible=admissible, seqs=seqs, seeds=seeds, T=T,
+                      x0=None if x0 is None else np.asarray(x0, dtype=float),
+                      prior=prior, fx0=fx0, keep_runs=keep_runs, output_error=output_error,
+                      exact=bool(exact_simulation))
+    parts, failures = {}, []
+    for done, (i, chunk, exc) in enumerate(executor.map_unordered(_run_chunk, ranges,
+                                                                  shared=spec), 1):
+        if exc is None:
+            parts[i] = chunk
+        else:
+            lo, hi, m_lo, m_hi = ranges[i]
+            what = '' if len(groups) == 1 else f' (true models {m_lo}..{m_hi - 1})'
+            failures.append(((int(seeds[lo]), int(seeds[hi - 1])), what, exc))
+        if progress is not None:
+            progress(done, len(ranges))
+    if isinstance(executor, InProcessExecutor):
+        release_workspace()
+    result = None
+    # a seed range counts only when all its model groups finished (else a rerun of the
+    # range, merged, would count the finished groups twice)
+    done_ranges = [j for j in range(len(seed_ranges))
+                   if all(j * len(groups) + g in parts for g in range(len(groups)))]
+    if done_ranges or not failures:
+        result = _assemble(spec, names, mset, seed_ranges, groups, done_ranges, parts,
+                           chunk_runs, per_run, executor, time.perf_counter() - t_wall)
+    if failures:
+        failures.sort(key=lambda f: f[0])
+        raise SweepIncomplete([(f'seeds {a}..{b}{what}', exc) for (a, b), what, exc
+                               in failures], len(ranges), partial=result)
+    return result
 
-    per_run = 8 * (T + 1) * (2 * N + 2 * P + 2)
-    chunk = int(max(1, min(S, max_bytes // per_run)))
-    t_sim = t_filt = 0.0
-    run_steps = 0
-    total = M_ * -(-S // chunk)
-    done = 0
-    for m, (_, true_model, _) in enumerate(mset):
-        for lo in range(0, S, chunk):
-            sl = slice(lo, min(S, lo + chunk))
-            t0 = time.perf_counter()
-            X, Y = simulate_runs(true_model, T + 1, seeds[sl], x0=x0, prior=prior)
-            t1 = time.perf_counter()
-            R = X.shape[1]
-            for a, model in enumerate(assumed_list):
-                kf_cost, kf_out = _costs(model, Y, seqs[a, None], fx0, X, output_error)
-                stats.kf_n[a, m] += R
-                stats.kf_wm1[a, m] += exact_sum(kf_cost)
-                stats.kf_wm2[a, m] += exact_sum(kf_cost * kf_cost)
-                if wm_kf is not None:
-                    wm_kf[a, m, sl] = kf_cost
-                run_steps += R * (T + 1)
-                for t in range(TH):
-                    if not admissible[a, t]:
-                        continue
-                    if thetas[t] == 0.0:
-                        cost, out = kf_cost, kf_out
-                    else:
-                        cost, out = _costs(model, Y, seqs[a, t], fx0, X, output_error)
-                        run_steps += R * (T + 1)
-                    stats.n[a, t, m] += R
-                    stats.wm1[a, t, m] += exact_sum(cost)
-                    stats.wm2[a, t, m] += exact_sum(cost * cost)
-                    if out is not None:
-                        stats.oe1[a, t, m] += exact_sum(out)
-                        stats.oe2[a, t, m] += exact_sum(out * out)
-                    stats.better[a, t, m] += int(np.count_nonzero(cost < kf_cost))
-                    if wm is not None:
-                        wm[a, t, m, sl] = cost
-                        if out is not None:
-                            oe[a, t, m, sl] = out
-            t_sim += t1 - t0
-            t_filt += time.perf_counter() - t1
-            done += 1
-            if progress is not None:
-                progress(done, total)
-    timing = {'simulate_s': t_sim, 'filter_s': t_filt, 'filter_run_steps': run_steps,
-              'simulate_run_steps': M_ * S * (T + 1), 'chunk_runs': chunk}
+
+def _assemble(spec, names, mset, seed_ranges, groups, done, parts, chunk_runs, per_run,
+              executor, wall):
+    """The SweepResult of the finished seed ranges, seeds in the order given (exact sums)."""
+    A_, TH, M_ = len(spec.assumed), len(spec.thetas), len(spec.true)
+    G = len(groups)
+    stats = SweepStats.zeros(A_, TH, M_)
+    timing = {'simulate_s': 0.0, 'filter_s': 0.0, 'simulate_cpu_s': 0.0, 'filter_cpu_s': 0.0,
+              'filter_run_steps': 0, 'simulate_run_steps': 0}
+    for j in done:
+        for g in range(G):
+            part = parts[j * G + g]
+            stats = stats + part.stats
+            for k in timing:
+                timing[k] += part.timing[k]
+    idx = np.concatenate([np.arange(*seed_ranges[j]) for j in done]) if done else \
+        np.zeros(0, dtype=np.int64)
+    runs = {'wm': None, 'oe': None, 'wm_kf': None}
+    if spec.keep_runs:
+        for name in runs:
+            shape = (A_, M_) if name == 'wm_kf' else (A_, TH, M_)
+            out = np.full(shape + (len(idx),), np.nan)
+            at = 0
+            for j in done:
+                n = seed_ranges[j][1] - seed_ranges[j][0]
+                for g, (m_lo, m_hi) in enumerate(groups):
+                    src = getattr(parts[j * G + g], name)
+                    out[..., m_lo:m_hi, at:at + n] = src[..., m_lo:m_hi, :]
+                at += n
+            runs[name] = out
+    timing.update({'chunk_runs': chunk_runs, 'chunks': len(seed_ranges) * G,
+                   'chunk_bytes': chunk_runs * per_run, 'executor': executor.name,
+                   'workers': executor.workers, 'wall_s': wall})
     return SweepResult(assumed_names=names, model_names=tuple(mset.names),
                        probabilities=np.asarray(mset.probabilities, dtype=float),
-                       thetas=thetas, seeds=seeds, T=T, stats=stats, admissible=admissible,
-                       wm=wm, oe=oe, wm_kf=wm_kf, timing=timing)
+                       thetas=spec.thetas, seeds=spec.seeds[idx], T=spec.T, stats=stats,
+                       admissible=spec.admissible, timing=timing, **runs)
 
 
 def _costs(model, Y, seq, x0, Xt, output_error=True):
@@ -481,5 +919,6 @@ def _costs(model, Y, seq, x0, Xt, output_error=True):
     return cost, (acc_o[:, 0] if P == 1 else acc_o.sum(axis=1)) / T
 
 
-__all__ = ['ExistenceError', 'SweepResult', 'SweepStats', 'exact_sum', 'merge_all',
-           'run_sweep', 'simulate_runs', 'split_seeds']
+__all__ = ['CHUNK_RUNS', 'MIN_CHUNK_RUNS', 'ExistenceError', 'SweepIncomplete', 'SweepResult',
+           'SweepStats', 'draw_noise', 'exact_sum', 'merge_all', 'pcg64_states',
+           'release_workspace', 'run_bytes', 'run_sweep', 'simulate_runs', 'split_seeds']
