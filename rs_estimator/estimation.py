@@ -75,7 +75,7 @@ import numpy as np
 from rs_estimator.filters import (
     ExistenceError, FilterState, KalmanFilter, RiskSensitiveFilter, _sym, _T, batch_filter,
     posterior, risk_sensitive_cov)
-from rs_estimator.model import LinearGaussianModel, ModelError
+from rs_estimator.model import LinearGaussianModel, ModelError, as_record, as_records
 
 STATISTICS = ('plugin', 'covariance')
 PARAMETERS = ('A', 'C', 'both')
@@ -783,9 +783,7 @@ class AdaptiveFilter:
 
     def run(self, Y, U=None) -> AdaptiveRun:
         """Reset, then :meth:`step` over Y (T, P); U[k] = u_k (applied before y_k+1)."""
-        Y = np.asarray(Y, dtype=float)
-        if Y.ndim == 1:
-            Y = Y.reshape(-1, 1)
+        Y = as_record(Y, self.filter.model.n_outputs)
         T = Y.shape[0]
         n, p = self.filter.model.n_states, self.filter.model.n_outputs
         self.reset()
@@ -839,11 +837,7 @@ def batch_adaptive_filter(model: LinearGaussianModel, Y, theta: float = 0.0, Q=N
     C=C0), ...), AdaptiveEstimator(...))`` record by record, to round-off (tested). No input
     (G u) and no missing measurements, so rule 1 does not arise here.
     """
-    Y = np.asarray(Y, dtype=float)
-    if Y.ndim != 3:
-        raise ValueError(f'Y must be (S, T, P), got shape {Y.shape}')
-    if not np.all(np.isfinite(Y)):
-        raise ValueError('batch_adaptive_filter: Y has non-finite entries')
+    Y = as_records(Y, 'batch_adaptive_filter')
     theta = float(theta)
     est0 = AdaptiveEstimator(model, estimate=estimate, statistics=statistics,
                              forgetting=forgetting, warmup=warmup,
@@ -1013,11 +1007,7 @@ def multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
     Raises :class:`ExistenceError` (with the pass in the message) if θ is inadmissible for a
     pass's model. A singular Σ x̂_k-1 x̂_k-1' stops the passes with ``reason`` set.
     """
-    Y = np.asarray(Y, dtype=float)
-    if Y.ndim == 1:
-        Y = Y.reshape(-1, 1)
-    if not np.all(np.isfinite(Y)):
-        raise ValueError('multi_pass: Y has non-finite entries')
+    Y = as_record(Y, model.n_outputs, where='multi_pass: Y', finite=True)
     passes = _check_passes(passes)
     n = model.n_states
     A = model.A if A0 is None else _square('A0', A0, n, 'multi_pass')
@@ -1130,11 +1120,7 @@ def batch_multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
     """:func:`multi_pass` over many records Y (S, T, P) at once (per-seed Â as a batch of
     models in :func:`rs_estimator.filters.batch_filter`; for N = P = 1 its elementwise
     scalar form). Equal to the serial version to round-off."""
-    Y = np.asarray(Y, dtype=float)
-    if Y.ndim != 3:
-        raise ValueError(f'Y must be (S, T, P), got shape {Y.shape}')
-    if not np.all(np.isfinite(Y)):
-        raise ValueError('batch_multi_pass: Y has non-finite entries')
+    Y = as_records(Y, 'batch_multi_pass')
     passes = _check_passes(passes)
     S = Y.shape[0]
     n = model.n_states

@@ -48,7 +48,7 @@ from rs_estimator import kernels
 from rs_estimator.filters import FilterState, KalmanFilter, RiskSensitiveFilter
 from rs_estimator.kernels import (ExistenceError, posterior, predictor_admissible,
                                   risk_sensitive_cov)
-from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix
+from rs_estimator.model import LinearGaussianModel, ModelError, as_matrix, as_record
 
 DEFAULT_RTOL = 1e-14
 
@@ -474,15 +474,9 @@ def run_record(model: LinearGaussianModel, Y, theta: float = 0.0, Q=None, x0=Non
     non-finite or misshapen Y, :class:`ExistenceError` at the step Theorem 1 fails).
     """
     from rs_estimator.filters import FilterRun
-    Y = np.asarray(Y, dtype=float)
-    if Y.ndim == 1:
-        Y = Y.reshape(-1, 1)
-    T, P = Y.shape
+    Y = as_record(Y, model.n_outputs, finite=True)
+    T = Y.shape[0]
     N = model.n_states
-    if P != model.n_outputs:
-        raise ValueError(f'Y has shape {Y.shape}, the model has P={model.n_outputs} outputs')
-    if not np.all(np.isfinite(Y)):
-        raise ValueError('Y has non-finite entries')
     Q = np.eye(N) if Q is None else as_matrix('Q', Q, rows=N, cols=N)
     x0 = np.zeros(N) if x0 is None else np.asarray(x0, dtype=float).reshape(N)
     seq = gain_sequence(model, theta, Q, P0, rtol=rtol, max_steps=max(T, 2))

@@ -28,8 +28,8 @@ import numpy as np
 from rs_estimator import kernels
 from rs_estimator.kernels import (ExistenceError, existence_margin, max_theta_for,  # noqa: F401
                                   posterior, predictor_admissible, risk_sensitive_cov)
-from rs_estimator.model import (LinearGaussianModel, ModelError, as_matrix, check_symmetric,
-                                check_theta)
+from rs_estimator.model import (LinearGaussianModel, ModelError, as_matrix, as_record,
+                                check_symmetric, check_theta)
 
 # Older spellings of two kernels, kept for the modules and tests that import them from here.
 _sym, _T = kernels.sym, kernels.T
@@ -299,9 +299,7 @@ class KalmanFilter:
         the step loop.
         """
         from rs_estimator.fast import run_record
-        Y = np.asarray(Y, dtype=float)
-        if Y.ndim == 1:
-            Y = Y.reshape(-1, 1)
+        Y = as_record(Y, self._model.n_outputs)
         if Y.shape[0] == 0:
             return self.run_steps(Y, U)
         theta, Q = (self.theta, self.Q) if isinstance(self, RiskSensitiveFilter) else (0.0, None)
@@ -312,13 +310,9 @@ class KalmanFilter:
 
     def run_steps(self, Y, U=None) -> FilterRun:
         """Restart from the prior and run :meth:`step` over Y (T, P): the reference loop."""
-        Y = np.asarray(Y, dtype=float)
-        if Y.ndim == 1:
-            Y = Y.reshape(-1, 1)
+        Y = as_record(Y, self._model.n_outputs)
         T = Y.shape[0]
         n, p = self._model.n_states, self._model.n_outputs
-        if Y.shape[1] != p:
-            raise ValueError(f'Y has shape {Y.shape}, the model has P={p} outputs')
         if U is not None:
             U = np.asarray(U, dtype=float).reshape(T, -1)
         self.reset()

@@ -41,6 +41,32 @@ def check_theta(theta, name: str = 'theta') -> float:
     return value
 
 
+def as_record(Y, n_outputs: Optional[int] = None, where: str = 'Y',
+              finite: bool = False) -> np.ndarray:
+    """A record of measurements as a (T, P) float array (a 1-D Y is one output), checked
+    against the model's P and, with ``finite``, refused if it holds a NaN or inf."""
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim == 1:
+        Y = Y.reshape(-1, 1)
+    if Y.ndim != 2:
+        raise ValueError(f'{where} must be (T, P), got shape {Y.shape}')
+    if n_outputs is not None and Y.shape[1] != n_outputs:
+        raise ValueError(f'{where} has shape {Y.shape}, the model has P={n_outputs} outputs')
+    if finite and not np.all(np.isfinite(Y)):
+        raise ValueError(f'{where} has non-finite entries')
+    return Y
+
+
+def as_records(Y, where: str) -> np.ndarray:
+    """Many records (S, T, P) as floats, refused if any holds a NaN or inf."""
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim != 3:
+        raise ValueError(f'Y must be (S, T, P), got shape {Y.shape}')
+    if not np.all(np.isfinite(Y)):
+        raise ValueError(f'{where}: Y has non-finite entries')
+    return Y
+
+
 def as_matrix(name: str, value, rows: Optional[int] = None, cols: Optional[int] = None,
               vector_as: str = 'column') -> np.ndarray:
     """Return ``value`` as a finite, read-only 2-D float array, or raise :class:`ModelError`.
