@@ -755,6 +755,8 @@ class FastStepper:
     def x(self) -> np.ndarray:
         if not self._fast:
             return self._ref.x
+        if self._scalar:
+            return np.array((self._kernel_state()[0],))     # the kernel's float, no state
         x = self._product(0, self._N)
         return self._materialise().x if x is None else x.copy()
 
@@ -823,6 +825,11 @@ class FastStepper:
         if not self._fast:
             return self._ref.prediction(u)
         Gu = self._ref.model.input_term(u)
+        if self._scalar and self._kernel_state()[5]:
+            x, z_rs = self._kernel_state()[:2]
+            # z_k: the Banavar-Speyer float of the kernel, or A x̂_k for the KF path
+            z = np.array((z_rs if self._rs else float(self._ref.model.A[0, 0]) * x,))
+            return z if Gu is None else z + Gu
         z = self._product(self._N, 2 * self._N)
         if z is None:
             z = self._materialise().z
