@@ -173,6 +173,10 @@ def run(quick=False):
             'batch_cold': cold,
             'batch_warm': lambda: filter_records(model, Y),
             'rs_batch_cold': lambda: cold(theta),
+            # the first call the README shows: the filter object's own filter(), cold cache
+            'kf_filter': lambda: (clear_cache(), KalmanFilter(model).filter(Y)),
+            'rs_filter': lambda: (clear_cache(),
+                                  RiskSensitiveFilter(model, theta=theta).filter(Y)),
             'c_full': lambda: lib.kf_full(T_batch, N, P, *args),
             'c_fixed': lambda: lib.kf_fixed(T_batch, N, P, *fargs),
         }
@@ -193,6 +197,7 @@ def run(quick=False):
         st, rst, rss = tm['fast_step'], tm['ref_step'], tm['rs_fast_step']
         sc = tm.get('scalar')
         bc, bw, brs = tm['batch_cold'], tm['batch_warm'], tm['rs_batch_cold']
+        kff, rsff = tm['kf_filter'], tm['rs_filter']
         cf, cx, cs = tm['c_full'], tm['c_fixed'], tm.get('c_scalar')
         # consistency of every implementation with the reference (printed, not asserted)
         diffs = {'filterpy': float(np.max(np.abs(fp_x - ref_x[:T_step]))),
@@ -216,6 +221,8 @@ def run(quick=False):
             'ratio_scalar': None if sc is None else fp_step / (sc[0] / T_step),
             'ratio_batch_cold': fp_batch / bc[0], 'ratio_batch_warm': fp_batch / bw[0],
             'ratio_rs_batch_cold': fp_batch / brs[0],
+            'kf_filter_ms': kff[0] * 1e3, 'rs_filter_ms': rsff[0] * 1e3,
+            'ratio_kf_filter': fp_batch / kff[0], 'ratio_rs_filter': fp_batch / rsff[0],
             'ratio_pykalman_batch_cold': pk_step * T_batch / bc[0],
             'max_abs_diff': diffs,
         }
@@ -227,6 +234,9 @@ def run(quick=False):
                  f'({row["ratio_scalar"]:.0f}x)')
               + f'; batch T={T_batch}: cold {row["batch_cold_ms"]:.2f} ms '
               f'({row["ratio_batch_cold"]:.0f}x filterpy), warm {row["batch_warm_ms"]:.2f} ms; '
+              f'KalmanFilter.filter {row["kf_filter_ms"]:.2f} ms ({row["ratio_kf_filter"]:.0f}x), '
+              f'RiskSensitiveFilter.filter {row["rs_filter_ms"]:.2f} ms '
+              f'({row["ratio_rs_filter"]:.0f}x); '
               f'C full {row["c_full_step_ns"]:.1f} ns/step, C fixed '
               f'{row["c_fixed_step_ns"]:.1f} ns/step; diffs {diffs}', flush=True)
     # scaling of the batch path with T (N = 1 and 6, P = 1)

@@ -114,6 +114,18 @@ def filters_section(d):
           ('≥100×: ' + met(r['ratio_batch_cold'], 100)) if r['N'] == 1 else
           ('≥20×: ' + met(r['ratio_batch_cold'], 20)) if r['N'] == 6 else '–']
          for r in rows]))
+    if all('ratio_kf_filter' in r for r in rows):
+        out += ['', 'The filter objects\' own `KalmanFilter(model).filter(Y)` and '
+                '`RiskSensitiveFilter(model, theta).filter(Y)` (θ = 0.5 × the bound), cold cache, '
+                'ms over the same record: the call the README shows first.', '']
+        out.append(table(
+            ['N', 'P', 'model', 'filterpy loop', 'KalmanFilter.filter', '×', 'RS .filter', '×',
+             'target'],
+            [[r['N'], r['P'], r.get('seed', 0), r['filterpy_batch_ms'], r['kf_filter_ms'],
+              r['ratio_kf_filter'], r['rs_filter_ms'], r['ratio_rs_filter'],
+              ('KF ≥20×: ' + met(r['ratio_kf_filter'], 20)) if r['N'] == 1 else
+              ('RS ≥5×: ' + met(r['ratio_rs_filter'], 5)) if r['N'] == 6 else '–']
+             for r in rows]))
     diffs = max(max(r['max_abs_diff'].values()) for r in rows)
     out += ['', f'All implementations agree with the reference filter to {diffs:.1e} '
             '(max abs difference of x̂ over every case).', '']

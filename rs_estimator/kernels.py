@@ -44,9 +44,22 @@ class ExistenceError(RsEstimatorError, ValueError):
             f'{min_eig:.6g} <= 0{bound}')
 
 
+_EYES = {}
+
+
+def _eye(n: int) -> np.ndarray:
+    """A read-only identity of size n, made once (the step is call-bound at these sizes)."""
+    eye = _EYES.get(n)
+    if eye is None:
+        eye = np.eye(n)
+        eye.setflags(write=False)
+        _EYES[n] = eye
+    return eye
+
+
 def T(M: np.ndarray) -> np.ndarray:
     """The transpose of the last two axes (a batch of matrices)."""
-    return np.swapaxes(M, -1, -2)
+    return M.swapaxes(-1, -2)        # the method: np.swapaxes' dispatch costs more than it
 
 
 def sym(M: np.ndarray) -> np.ndarray:
@@ -85,8 +98,11 @@ def posterior(P_pred: np.ndarray, C: np.ndarray, DDt: np.ndarray):
     """
     PCt = P_pred @ T(C)
     S = sym(C @ PCt + DDt)
-    K = T(np.linalg.solve(S, T(PCt)))
-    IKC = np.eye(P_pred.shape[-1]) - K @ C
+    if S.shape[-1] == 1:
+        K = PCt / S[..., 0:1, 0:1]          # one output: the solve is a division
+    else:
+        K = T(np.linalg.solve(S, T(PCt)))
+    IKC = _eye(P_pred.shape[-1]) - K @ C
     Sigma = sym(IKC @ P_pred @ T(IKC) + K @ DDt @ T(K))
     return K, Sigma, S
 
@@ -104,14 +120,14 @@ def risk_sensitive_cov(Sigma: np.ndarray, theta, Q_chol: np.ndarray, k: int = 0)
     θ may be an array over the batch dimensions. At θ = 0 it returns Σ itself.
     """
     th = np.asarray(theta, dtype=float)
-    if not np.any(th):
+    if not th.any():
         return Sigma
     th = th[..., None, None]
     SL = Sigma @ Q_chol
-    M = sym(np.eye(Q_chol.shape[-1]) - th * (T(Q_chol) @ SL))
+    M = sym(_eye(Q_chol.shape[-1]) - th * (T(Q_chol) @ SL))
     try:
         Lm = np.linalg.cholesky(M)
-        ok = bool(np.all(np.diagonal(Lm, axis1=-2, axis2=-1) > 0.0))
+        ok = bool((Lm.diagonal(axis1=-2, axis2=-1) > 0.0).all())
     except np.linalg.LinAlgError:
         ok = False
     if not ok:
@@ -138,7 +154,7 @@ def predictor_admissible(P_prop, A, BBt, theta: float, Q_chol) -> bool:
     and its recursion diverges outside it. The boundary itself (e.g. Simon's θ = 0.5 example,
     a dead-beat predictor) is kept, to round-off."""
     R_next = time_update(P_prop, A, BBt)
-    M = sym(np.eye(Q_chol.shape[-1]) - theta * (T(Q_chol) @ R_next @ Q_chol))
+    M = sym(_eye(Q_chol.shape[-1]) - theta * (T(Q_chol) @ R_next @ Q_chol))
     return bool(np.min(np.linalg.eigvalsh(M)) >= -1e-9)
 
 
