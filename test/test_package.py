@@ -235,8 +235,11 @@ DEPENDENCIES = {
     'mcap_ros2': ('python3-mcap-ros2-support', 'mcap-ros2-support'),
     'zstandard': ('python3-zstandard', 'zstandard'), 'lz4': ('python3-lz4', 'lz4'),
     'matplotlib': ('python3-matplotlib', 'matplotlib'),
+    'rosbags': ('python3-rosbags-pip', 'rosbags'),
 }
 ROS_ONLY = {'launch', 'launch_ros'}
+# Imported only inside the functions that need them, and declared as setup.py extras.
+OPTIONAL = {'distributed': 'dask', 'dask': 'dask'}
 
 
 def _imported_modules():
@@ -270,6 +273,10 @@ def test_package_xml_and_requirements_declare_every_import():
     import re
     import xml.etree.ElementTree as ET
     imported = _imported_modules()
+    setup_text = (REPO / 'setup.py').read_text()
+    for module, extra in OPTIONAL.items():
+        if imported.pop(module, None) is not None:
+            assert f"'{extra}':" in setup_text, f'{module}: no extra {extra!r} in setup.py'
     unmapped = set(imported) - set(DEPENDENCIES)
     assert not unmapped, {m: imported[m] for m in unmapped}
     xml = ET.parse(REPO / 'package.xml').getroot()
