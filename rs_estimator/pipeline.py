@@ -408,13 +408,19 @@ class Pipeline:
         s = src.state
         return s.k, s.P_pred, s.P
 
+    @property
+    def theta_bound(self) -> ThetaBound:
+        """The θ bound's cache and worker (diagnostics' ``max_theta``; tools and tests can
+        :meth:`~rs_estimator.tuning.ThetaBound.wait` for it)."""
+        return self._bound
+
     def max_theta(self, model: Optional[LinearGaussianModel] = None,
                   Q: Optional[np.ndarray] = None) -> float:
         """The largest admissible θ now (:class:`~rs_estimator.tuning.ThetaBound`): what a
         parameter set is checked against and its rejection quotes."""
         k, R, Sigma = self._bound_inputs()
         return self._bound(self._model if model is None else model,
-                           self._Q if Q is None else Q, R, Sigma, k, self._counters['steps'])
+                           self._Q if Q is None else Q, R, Sigma, k)
 
     def _check_model_admissible(self, model: LinearGaussianModel, theta: float,
                                 Q: np.ndarray):
@@ -423,7 +429,7 @@ class Pipeline:
         if theta <= 0.0:
             return
         k, R, Sigma = self._bound_inputs()
-        bound = self._bound(model, Q, R, Sigma, k, self._counters['steps'])
+        bound = self._bound(model, Q, R, Sigma, k)
         where = 'the prior' if k < 0 else f'the current state (k={k})'
         if theta < bound and Sigma is not None:
             # The bound caps θ at the one-step bound of Σ_k, so this holds; it is what
@@ -484,22 +490,6 @@ class Pipeline:
         self.apply({f'model.{k}': np.ravel(v).tolist() for k, v in matrices.items()})
 
     # -- diagnostics ----------------------------------------------------------------------------
-    # A bisection along the path costs up to ~1.5 s: while the Riccati still moves (every
-    # step a new R_k), diagnostics (once a second) refresh it at most every this many steps.
-    BOUND_REFRESH_STEPS = 1000
-
-    def _diagnostic_bound(self, filt):
-        """``max_theta`` and the step whose state it is from: the current one, except in a
-        Riccati transient, where a value up to BOUND_REFRESH_STEPS steps old is shown."""
-        k, R, Sigma = self._bound_inputs()
-        bound = self._bound
-        steps = self._counters['steps']
-        if bound.cached(self._model, self._Q, R, Sigma) is None and bound.value is not None \
-                and not filt.steady and k >= 0 and bound.stamp is not None \
-                and steps - bound.stamp < self.BOUND_REFRESH_STEPS:
-            return bound.value, bound.k
-        return bound(self._model, self._Q, R, Sigma, k, steps), k
-
     def diagnostics(self, now_ns: Optional[int] = None) -> Dict[str, object]:
         """Everything /diagnostics reports, as plain values; ``level`` is OK/WARN/ERROR."""
         filt = self._filters[self._mode]
@@ -510,7 +500,9 @@ class Pipeline:
         if self._mode == 'rs' and filt.k >= 0:
             d['existence_margin'] = filt.existence_margin()
             d['max_theta_step'] = filt.max_theta_now()
-        d['max_theta'], d['max_theta_k'] = self._diagnostic_bound(filt)
+        # The search costs up to ~2 s: never in this call (tuning.ThetaBound.latest).
+        k, R, Sigma = self._bound_inputs()
+        d['max_theta'], d['max_theta_k'] = self._bound.latest(self._model, self._Q, R, Sigma, k)
         d['nis'] = self._last_nis
         watch = self._watch
         d['nis_window_mean'] = watch.mean

@@ -17,6 +17,9 @@ filter's current state. The one-step bound 1/λ_max(L'Σ_k L) of the current Σ_
 
 from __future__ import annotations
 
+import math
+import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Dict, Mapping, Optional
@@ -91,6 +94,7 @@ def parse_changes(changes: Mapping[str, object], *, mode: str, theta: float, Q: 
 
 _BOUNDS: 'OrderedDict[tuple, float]' = OrderedDict()   # shared by all pipelines, LRU
 _BOUNDS_SIZE = 64
+_BOUNDS_LOCK = threading.Lock()
 
 
 class ThetaBound:
@@ -105,15 +109,32 @@ class ThetaBound:
     1/λ_max(L'Σ_k L), caps it, so that θ below the bound can always be set. Every rejection
     quotes this bound, diagnostics report it as ``max_theta``, and θ is accepted iff θ < it.
 
-    A bisection along the path costs 0.2-1.5 s here (slow modes converge slowly), so the last
-    value is kept with its inputs (by value, in a small process-wide LRU table) and reused
-    while they are unchanged (in the steady state of the Riccati, always).
+    The search along the path costs 0.2-2 s (slow modes converge slowly): too long to run in
+    a node's callback while data flows (at 1 kHz the node lost 16 % of a soak run when its
+    diagnostics ran it). So values are kept by their inputs in a small process-wide LRU table
+    (in the Riccati's steady state the inputs stop changing), a parameter set computes the
+    bound for the current state (:meth:`__call__`, synchronous, as the check needs it), and
+    diagnostics use :meth:`latest`, which starts at most one computation at a time in a
+    worker thread, at most every ``refresh_s`` seconds, and meanwhile reports the latest
+    value with the step it is from.
     """
 
-    def __init__(self):
+    def __init__(self, refresh_s: float = 10.0):
+        self.refresh_s = float(refresh_s)
         self.value: Optional[float] = None    # the latest value computed or reused
         self.k: Optional[int] = None          # the step whose state gave ``value``
-        self.stamp: Optional[int] = None      # the caller's counter at that time
+        self._seq = 0                         # orders the values: a late worker loses
+        self._value_seq = 0
+        self._worker: Optional[threading.Thread] = None
+        self._started = -math.inf             # monotonic time of the last worker start
+
+    def _set(self, value: float, k: int, seq: int):
+        if seq >= self._value_seq:
+            self.value, self.k, self._value_seq = value, k, seq
+
+    def _next(self) -> int:
+        self._seq += 1
+        return self._seq
 
     @staticmethod
     def _make_key(model, Q, R_prior, Sigma):
@@ -124,27 +145,66 @@ class ThetaBound:
         return (model.n_states, model.n_outputs) + tuple(
             np.ascontiguousarray(m, dtype=float).tobytes() for m in parts)
 
-    def _find(self, key) -> Optional[float]:
-        value = _BOUNDS.get(key)
-        if value is not None:
-            _BOUNDS.move_to_end(key)
+    @staticmethod
+    def _find(key) -> Optional[float]:
+        with _BOUNDS_LOCK:
+            value = _BOUNDS.get(key)
+            if value is not None:
+                _BOUNDS.move_to_end(key)
         return value
+
+    @staticmethod
+    def _compute(key, model, Q, R_prior, Sigma) -> float:
+        bound = float(existence_bound(model, Q=Q, R0=R_prior))
+        if Sigma is not None:
+            bound = min(bound, float(max_theta_for(Sigma, np.linalg.cholesky(Q))))
+        with _BOUNDS_LOCK:
+            _BOUNDS[key] = bound
+            while len(_BOUNDS) > _BOUNDS_SIZE:
+                _BOUNDS.popitem(last=False)
+        return bound
 
     def cached(self, model, Q, R_prior, Sigma=None) -> Optional[float]:
         """The bound if it was computed for exactly these inputs, else None."""
         return self._find(self._make_key(model, Q, R_prior, Sigma))
 
     def __call__(self, model: LinearGaussianModel, Q: np.ndarray, R_prior: np.ndarray,
-                 Sigma: Optional[np.ndarray] = None, k: int = -1,
-                 stamp: Optional[int] = None) -> float:
+                 Sigma: Optional[np.ndarray] = None, k: int = -1) -> float:
+        """The bound for these inputs, computed now if it is not in the table."""
         key = self._make_key(model, Q, R_prior, Sigma)
         bound = self._find(key)
         if bound is None:
-            bound = float(existence_bound(model, Q=Q, R0=R_prior))
-            if Sigma is not None:
-                bound = min(bound, float(max_theta_for(Sigma, np.linalg.cholesky(Q))))
-            _BOUNDS[key] = bound
-            while len(_BOUNDS) > _BOUNDS_SIZE:
-                _BOUNDS.popitem(last=False)
-        self.value, self.k, self.stamp = bound, k, stamp
+            bound = self._compute(key, model, Q, R_prior, Sigma)
+        self._set(bound, k, self._next())
         return bound
+
+    def latest(self, model: LinearGaussianModel, Q: np.ndarray, R_prior: np.ndarray,
+               Sigma: Optional[np.ndarray] = None, k: int = -1):
+        """(bound, k it is from) without waiting: the current state's from the table, else the
+        latest value known (None before the first), and a worker computes the current one
+        unless one runs or ran less than ``refresh_s`` ago."""
+        key = self._make_key(model, Q, R_prior, Sigma)
+        bound = self._find(key)
+        if bound is not None:
+            self._set(bound, k, self._next())
+            return bound, k
+        now = time.monotonic()
+        if (self._worker is None or not self._worker.is_alive()) and \
+                now - self._started >= self.refresh_s:
+            args = (key, model, np.array(Q), np.array(R_prior),
+                    None if Sigma is None else np.array(Sigma))
+            seq = self._next()
+
+            def work():
+                self._set(self._compute(*args), k, seq)
+
+            self._started = now
+            self._worker = threading.Thread(target=work, name='theta-bound', daemon=True)
+            self._worker.start()
+        return self.value, self.k
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for a running worker; True if none runs any more."""
+        if self._worker is not None:
+            self._worker.join(timeout)
+        return self._worker is None or not self._worker.is_alive()

@@ -483,9 +483,11 @@ def test_one_theta_bound_quoted_reported_and_applied(mode, steps, gate_last):
 
 
 def test_theta_bound_is_computed_once_per_state(monkeypatch):
-    """Diagnostics run once a second: the bound is cached while the state is unchanged (in
-    the steady state always), and recomputed at most every BOUND_REFRESH_STEPS steps in a
-    transient; a second pipeline on the same configuration finds it computed."""
+    """Diagnostics run once a second and must not block the node for the search (up to ~2 s):
+    they report the bound from the table when the state's inputs are in it (in the steady
+    state, always), else the latest value with its step while one worker thread computes the
+    current one, at most every refresh_s; another pipeline on the same configuration finds
+    it computed; a parameter set computes it for the current state."""
     import rs_estimator.tuning as tuning
     calls = []
     real = tuning.existence_bound
@@ -499,23 +501,26 @@ def test_theta_bound_is_computed_once_per_state(monkeypatch):
     p = Pipeline(config(filter__mode='rs', filter__theta=0.5))
     run(p, simulate(MODEL, 400, seed=2).y)
     assert p.filter.steady
+    assert p.diagnostics()['max_theta'] is None          # computing, not waited for
+    assert p.theta_bound.wait(60)
     for _ in range(5):
-        p.diagnostics()
+        d = p.diagnostics()
     run(p, simulate(MODEL, 50, seed=3).y, k0=400)
     for _ in range(5):
-        p.diagnostics()
-    assert len(calls) == 1
+        d = p.diagnostics()
+    assert len(calls) == 1 and d['max_theta_k'] == 449
+    assert d['max_theta'] == p.max_theta()               # the synchronous value, the same
+
     q = Pipeline(config(filter__mode='rs', filter__theta=0.5))
-    q.BOUND_REFRESH_STEPS = 5
-    for _ in range(3):
-        q.diagnostics()                       # the prior's bound: computed once
-    assert len(calls) == 2
+    q.diagnostics()
+    assert q.theta_bound.wait(60) and len(calls) == 2    # the prior's bound
     run(q, simulate(MODEL, 3, seed=4).y)
-    d = q.diagnostics()                       # a transient: the prior's value, marked so
-    assert len(calls) == 2 and d['max_theta_k'] == -1
-    run(q, simulate(MODEL, 3, seed=5).y, k0=3)
-    d = q.diagnostics()                       # 6 steps since: refreshed, for step 5
-    assert len(calls) == 3 and d['max_theta_k'] == 5
+    d = q.diagnostics()                                  # a transient: refresh_s not over
+    assert q.theta_bound.wait(60) and len(calls) == 2 and d['max_theta_k'] == -1
+    q.theta_bound.refresh_s = 0.0
+    q.diagnostics()
+    assert q.theta_bound.wait(60) and len(calls) == 3
+    assert q.diagnostics()['max_theta_k'] == 2
     assert Pipeline(config(filter__mode='rs', filter__theta=0.5)).max_theta() == \
         pytest.approx(existence_bound(MODEL, Q=np.eye(1), R0=np.eye(1)))
-    assert len(calls) == 3                    # another pipeline: from the table
+    assert len(calls) == 3                               # from the table
