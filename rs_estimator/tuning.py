@@ -45,9 +45,6 @@ class Changes:
     model: LinearGaussianModel
     action: str
 
-    def model_changed(self, model: LinearGaussianModel) -> bool:
-        return self.model is not model
-
 
 def _matrix_like(name: str, value, n: int, m: int) -> np.ndarray:
     arr = np.asarray(value, dtype=float)
