@@ -29,8 +29,9 @@ setup(
             'rs-experiment = rs_estimator.experiments:main',
             'rs-tune = rs_estimator.tune:main',
             'rs-bag = rs_estimator.bag.cli:main',
-            'estimator_node = rs_estimator.nodes.estimator_node:main',
-            'simulator_node = rs_estimator.nodes.simulator_node:main',
+            # nodes.entry records stop signals before rclpy is imported (clean early stops)
+            'estimator_node = rs_estimator.nodes.entry:estimator',
+            'simulator_node = rs_estimator.nodes.entry:simulator',
             'rs-demo = rs_estimator.demo:main',
         ],
     },

@@ -502,3 +502,25 @@ def test_stop_signals_while_data_flows_end_both_nodes_cleanly(tmp_path, ros_doma
     finally:
         probe.node.destroy_node()
     assert len(outcomes) == 2 * STOPS_PER_RATE
+
+
+def test_a_stop_during_the_imports_ends_the_node_before_it_starts(capsys):
+    """nodes/entry.py records a stop signal before rclpy is imported; run() then returns 0
+    without creating anything (the signal handler is the real one, the signal is raised in
+    this process while it is installed)."""
+    from rs_estimator.nodes.common import run
+    from rs_estimator.nodes.entry import StopRequest
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    stop = StopRequest().install()
+    try:
+        signal.raise_signal(signal.SIGTERM)
+        assert stop.signum == signal.SIGTERM
+
+        def never():
+            raise AssertionError('the node must not be created')
+        assert run(never, ['estimator_node', '--defaults'], 'estimator_node', '',
+                   stop=stop) == 0
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+    assert 'estimator_node: stopped by SIGTERM while starting' in capsys.readouterr().err

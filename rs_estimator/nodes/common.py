@@ -25,6 +25,7 @@ from rclpy.task import Future
 from msg_adapters import normalize_type
 from rs_estimator.config import (ConfigError, ParamSpec, QosConfig, check_names,
                                  read_params_files)
+from rs_estimator.nodes.entry import STOP_SIGNALS, StopRequest
 
 RCLError = _rclpy.RCLError
 
@@ -129,30 +130,7 @@ def make_executor(kind: str):
     raise ValueError(f'executor must be events or single, got {kind!r}')
 
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 SPIN_SLICE_S = 0.2      # the longest a stop request waits for the spin loop to notice it
-
-
-class StopRequest:
-    """A signal handler that only records the first stop signal; the spin loop reads it.
-
-    rclpy's own handler (SignalHandlerOptions.ALL) shuts the context down from its signal
-    thread while a callback may be publishing: 'Failed to publish: publisher's context is
-    invalid', rc 1 (issue 14). Here nothing is torn down until the loop has returned, so no
-    callback runs during the teardown.
-    """
-
-    def __init__(self):
-        self.signum: Optional[int] = None
-
-    def __call__(self, signum, frame):
-        if self.signum is None:
-            self.signum = signum
-
-    def install(self):
-        for sig in STOP_SIGNALS:
-            signal.signal(sig, self)
-        return self
 
 
 def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, description: str,
@@ -170,6 +148,9 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
     (the message names the parameter).
     """
     stop = (stop or StopRequest()).install()
+    if stop.signum is not None:     # during the imports (nodes/entry.py): nothing to stop
+        print(f'{prog}: stopped by {stop.name} while starting', file=sys.stderr, flush=True)
+        return 0
     args = list(sys.argv if argv is None else argv)
     try:
         ros_args_free = rclpy.utilities.remove_ros_args(args)
@@ -234,8 +215,7 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
                       file=sys.stderr, flush=True)
         rclpy.try_shutdown()
     if stop.signum is not None:
-        print(f'{prog}: stopped by {signal.Signals(stop.signum).name}', file=sys.stderr,
-              flush=True)
+        print(f'{prog}: stopped by {stop.name}', file=sys.stderr, flush=True)
     return code
 
 

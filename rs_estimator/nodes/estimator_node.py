@@ -390,7 +390,7 @@ class LifecycleEstimatorNode(_EstimatorMixin, LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def main(argv: Optional[Sequence[str]] = None, stop=None) -> int:
     args = list(sys.argv if argv is None else argv)
     flags = {flag: flag in args for flag in ('--lifecycle', '--autostart')}
     for flag, given in flags.items():
@@ -402,9 +402,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     make = LifecycleEstimatorNode if flags['--lifecycle'] else EstimatorNode
     if flags['--autostart']:
         make = _autostarted
-    return run(make, args, 'estimator_node',
-               __doc__.splitlines()[0] + ' (--lifecycle: a managed node; --autostart: '
-               'configured and activated at start, as a launch file wants it)',
+    description = (__doc__.splitlines()[0] + ' (--lifecycle: a managed node; --autostart: '
+                   'configured and activated at start, as a launch file wants it)')
+    return run(make, args, 'estimator_node', description, stop=stop,
                check_config=strict_parameters(NODE_NAME, 'estimator', _estimator_specs))
 
 

@@ -132,8 +132,8 @@ class SimulatorNode(Node):
             self._control_pub.publish(cmsg)
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    return run(SimulatorNode, argv, 'simulator_node', __doc__.splitlines()[0],
+def main(argv: Optional[Sequence[str]] = None, stop=None) -> int:
+    return run(SimulatorNode, argv, 'simulator_node', __doc__.splitlines()[0], stop=stop,
                check_config=strict_parameters(NODE_NAME, 'simulator',
                                               lambda raw: SIMULATOR_PARAMS))
 
