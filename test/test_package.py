@@ -203,7 +203,12 @@ def test_each_launch_combination_makes_a_working_graph(monkeypatch, tmp_path, ro
         spin_until(node, ready, 60.0, what=f'{fq}/state and /diagnostics')
         assert got['diag'][-1]['active'] == 'true'
         assert int(got['diag'][-1]['received']) > 0
-        assert bool(got['clock']) == (use_sim_time == 'true')
+        if use_sim_time == 'true':      # its subscription may match after the estimator's
+            spin_until(node, lambda: got['clock'], 30.0, what='/clock')
+        else:   # once the simulator is discovered here, it has no /clock publisher
+            spin_until(node, lambda: node.count_publishers('/target/position') >= 1, 30.0,
+                       what='the simulator discovered')
+            assert node.count_publishers('/clock') == 0
         services = {n for n, _ in node.get_service_names_and_types()}
         assert (f'{fq}/change_state' in services) == (lifecycle == 'true'), services
     finally:
