@@ -319,6 +319,9 @@ def batch_filter_run(config, Y: np.ndarray, U_step: Optional[np.ndarray] = None)
 
 # ----------------------------------------------------------------------------- driver
 
+KEEP_BYTES = 256 << 20
+
+
 class _Progress:
     def __init__(self, total: int, enabled: bool, stream=sys.stderr):
         self.total = max(int(total), 1)
@@ -497,9 +500,18 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
     from rs_estimator.bag.msgdef import schema_matches
     checked = False
     wanted = [(mc.type, mc.fields)] + ([(cc.type, cc.fields)] if cc.enabled else [])
+    # With an output bag, the blocks read here are kept for the second pass (which copies
+    # them beside the estimates) unless they pass KEEP_BYTES: then it reads the bag again.
+    kept = [] if writer is not None else None
+    kept_bytes = 0
     try:
         for names, types, blk in reader.blocks():
             n_in += len(blk)
+            if kept is not None:
+                kept_bytes += blk.buf.nbytes
+                kept.append((names, types, blk))
+                if kept_bytes > KEEP_BYTES:
+                    kept = None
             if not checked:
                 texts = reader._schema_texts()
                 for t, _ in wanted:
@@ -546,7 +558,7 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
                          'state_names': list(c.state_names),
                          'frame_id': c.output.frame_id}))
     if writer is not None:
-        _write_outputs_interleaved(reader, writer, topic_ids, results, error, bar, n_in)
+        _write_outputs_interleaved(reader, writer, topic_ids, results, error, bar, n_in, kept)
     bar.close()
     truth = _join_truth(truth_parts) if has_truth else None
     return results, n_in, truth, error
@@ -578,12 +590,13 @@ def _inputs_at_steps(config, meas_order, stamps, Us, USs, UQs) -> Optional[np.nd
     return out
 
 
-def _write_outputs_interleaved(reader, writer, topic_ids, results, error, bar, n_in):
+def _write_outputs_interleaved(reader, writer, topic_ids, results, error, bar, n_in,
+                               kept=None):
     """Second pass: each input chunk with the estimates stamped inside its time span."""
     pos = [0] * len(results)
     done = 0
     try:
-        for names, types, blk in reader.blocks():
+        for names, types, blk in (kept if kept is not None else reader.blocks()):
             _copy_block(writer, names, types, blk, topic_ids)
             t_hi = int(blk.log_time.max())
             for i, r in enumerate(results):
