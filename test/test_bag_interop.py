@@ -463,7 +463,7 @@ def test_fuzz_metadata_never_a_traceback(tmp_path, capsys, doc, junk):
         lines = err.strip().splitlines()
         assert lines and all(ln.startswith('rs-bag: ') for ln in lines), err
         # a BagError (naming the file), never the catch-all for an unexpected exception
-        assert str(d) in lines[-1] and 'error: ' + 'Error' not in lines[-1], err
+        assert str(d) in lines[-1] and 'internal error' not in err, err
 
 
 _GOOD = {}
@@ -495,6 +495,7 @@ def test_fuzz_file_bytes_never_a_traceback(tmp_path, capsys, cut, flips):
     except BagError as exc:
         assert str(p) in str(exc) and '\n' not in str(exc)
     code, err = _cli_in_process(['info', p], capsys)
+    assert 'internal error' not in err, err
     for ln in err.strip().splitlines():
         assert ln.startswith('rs-bag: ') and str(p) in ln, err
 

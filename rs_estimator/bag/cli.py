@@ -246,7 +246,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print('rs-bag: interrupted', file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 -- a CLI never ends in a traceback
-        print(f'rs-bag: error: {type(exc).__name__}: {_one_line(exc)}', file=sys.stderr)
+        print(f'rs-bag: internal error ({type(exc).__name__}): {_one_line(exc)}',
+              file=sys.stderr)
         return 1
 
 
