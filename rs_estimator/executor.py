@@ -27,11 +27,13 @@ from __future__ import annotations
 import os
 from typing import Any, Callable, Iterable, Iterator, List, Optional, Tuple
 
+from rs_estimator.errors import RsEstimatorError
+
 SCHEDULER_ENV = 'DASK_SCHEDULER_ADDRESS'
 _NOTHING = object()
 
 
-class ExecutorError(ValueError):
+class ExecutorError(RsEstimatorError, ValueError):
     """The executor cannot be set up (bad worker count, no Dask, unreachable scheduler)."""
 
 

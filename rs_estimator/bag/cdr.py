@@ -21,6 +21,7 @@ from typing import Dict, List, Optional, Tuple
 import numpy as np
 
 from rs_estimator.bag.msgdef import field_types, normalize_type
+from rs_estimator.errors import RsEstimatorError
 
 ENCAPSULATION = bytes((0, 1, 0, 0))  # CDR_LE
 
@@ -33,11 +34,11 @@ _PRIM = {
 }
 
 
-class Unsupported(ValueError):
+class Unsupported(RsEstimatorError, ValueError):
     """The type has a part the array codec does not lay out (string or message arrays)."""
 
 
-class CdrError(ValueError):
+class CdrError(RsEstimatorError, ValueError):
     """Bytes that are not a CDR message of the expected type."""
 
 

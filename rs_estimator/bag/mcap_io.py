@@ -41,6 +41,8 @@ from mcap.stream_reader import (breakup_chunk, CRCValidationError, get_chunk_dat
                                 StreamReader)
 from mcap.writer import CompressionType, IndexType, Writer
 
+from rs_estimator.errors import RsEstimatorError
+
 MAGIC = b'\x89MCAP0\r\n'
 
 # A Message record: opcode u8, length u64, channel_id u16, sequence u32, log_time u64,
@@ -54,7 +56,7 @@ __all__ = ['BagError', 'BagTruncatedError', 'BagCorruptError', 'Channel', 'McapR
            'McapWriter', 'MessageBlock', 'Schema', 'Summary']
 
 
-class BagError(Exception):
+class BagError(RsEstimatorError):
     """A bag cannot be read as asked; the message says why and what the bag holds."""
 
 

@@ -11,8 +11,10 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from rs_estimator.errors import RsEstimatorError
 
-class PlotUnavailable(RuntimeError):
+
+class PlotUnavailable(RsEstimatorError, RuntimeError):
     """matplotlib is not installed (pip install 'rs_estimator[plot]')."""
 
 
