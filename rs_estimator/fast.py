@@ -436,7 +436,7 @@ def _predictor_records(model, X, Y, Gu_prev, seq: GainSequence, theta: float, Q_
     T, N = X.shape
     if theta == 0.0 or T == 0:
         return X @ A.T
-    ok = np.array([predictor_admissible(Pp, A, model.BBt, theta, Q_chol) for Pp in seq.P_prop])
+    ok = predictor_admissible(seq.P_prop, A, model.BBt, theta, Q_chol)       # (n,) over the steps
     Mg = kernels.predictor_gain(seq.P_prop, C, model.DDt)             # (n, N, P)
     F = A @ (np.eye(N) - Mg @ C)
     Ky = A @ Mg
@@ -462,18 +462,8 @@ def _predictor_records(model, X, Y, Gu_prev, seq: GainSequence, theta: float, Q_
     return Z
 
 
-def run_record(model: LinearGaussianModel, Y, theta: float = 0.0, Q=None, x0=None, P0=None,
-               U=None, rtol: float = DEFAULT_RTOL):
-    """Every per-step quantity of ``KalmanFilter.run`` / ``RiskSensitiveFilter.run`` for one
-    record Y (T, P), vectorised: the gain sequence once, then (2.14) and the predictor as
-    linear recursions, innovations and NIS as array expressions of the same kernels.
-
-    U (T, U) holds u_k (step k applies u_k-1, the prediction of step k uses u_k). Returns
-    (FilterRun, the FilterState the reference holds after the last step), equal to the step
-    loop within the module's tolerance. Raises where the reference would (ValueError for a
-    non-finite or misshapen Y, :class:`ExistenceError` at the step Theorem 1 fails).
-    """
-    from rs_estimator.filters import FilterRun
+def _record(model, Y, theta, Q, x0, P0, U, rtol):
+    """What both record paths share: the validated record, the gain sequence, G u_k and x̂."""
     Y = as_record(Y, model.n_outputs, finite=True)
     T = Y.shape[0]
     N = model.n_states
@@ -489,25 +479,59 @@ def run_record(model: LinearGaussianModel, Y, theta: float = 0.0, Q=None, x0=Non
         Gu = U @ model.G.T
         Ut = U[:, None, :]
     X = filter_time_major(model, Y[:, None, :], seq, x0[None, :], Ut)[:, 0, :]
-    idx = np.minimum(np.arange(T), seq.n - 1)
     Gu_prev = np.concatenate([np.zeros((1, N)), Gu[:-1]])[:T]
+    return Y, T, np.linalg.cholesky(Q), x0, seq, Gu, Gu_prev, X
+
+
+def _last_state(model, theta, Q_chol, seq, X, z, x_pred, nu) -> FilterState:
+    """The FilterState the reference step holds after the record's last step."""
+    i = min(X.shape[0], seq.n) - 1
+    ok = theta == 0.0 or predictor_admissible(seq.P_prop[i], model.A, model.BBt, theta, Q_chol)
+    return FilterState(k=X.shape[0] - 1, x=X[-1].copy(), P=seq.Sigma[i].copy(),
+                       P_prop=seq.P_prop[i].copy(), z=np.array(z, dtype=float),
+                       x_pred=np.array(x_pred, dtype=float), P_pred=seq.P_pred[i].copy(),
+                       innovation=np.array(nu, dtype=float), S=seq.S[i].copy(),
+                       prediction_ok=bool(ok))
+
+
+def run_record(model: LinearGaussianModel, Y, theta: float = 0.0, Q=None, x0=None, P0=None,
+               U=None, rtol: float = DEFAULT_RTOL):
+    """Every per-step quantity of ``KalmanFilter.run`` / ``RiskSensitiveFilter.run`` for one
+    record Y (T, P), vectorised: the gain sequence once, then (2.14) and the predictor as
+    linear recursions, innovations and NIS as array expressions of the same kernels.
+
+    U (T, U) holds u_k (step k applies u_k-1, the prediction of step k uses u_k). Returns
+    (FilterRun, the FilterState the reference holds after the last step; None for T = 0),
+    equal to the step loop within the module's tolerance. Raises where the reference would
+    (ValueError for a non-finite or misshapen Y, :class:`ExistenceError` at the step
+    Theorem 1 fails).
+    """
+    from rs_estimator.filters import FilterRun
+    Y, T, Q_chol, x0, seq, Gu, Gu_prev, X = _record(model, Y, theta, Q, x0, P0, U, rtol)
+    idx = np.minimum(np.arange(T), seq.n - 1)
     x_pred = np.concatenate([x0[None, :], kernels.predict_mean(X[:-1], model.A, Gu[:-1])])[:T]
     nu = kernels.innovation(Y, model.C, x_pred)
     S = seq.S[idx]
-    Z = _predictor_records(model, X, Y, Gu_prev, seq, float(theta), np.linalg.cholesky(Q), x0)
+    Z = _predictor_records(model, X, Y, Gu_prev, seq, float(theta), Q_chol, x0)
     run = FilterRun(x=X, P=seq.Sigma[idx], x_pred=x_pred, P_pred=seq.P_pred[idx],
                     innovation=nu, nis=np.atleast_1d(kernels.nis(nu, S)) if T else
                     np.empty(0), prediction=Z + Gu)
-    last = None
-    if T:
-        i = idx[-1]
-        ok = theta == 0.0 or predictor_admissible(seq.P_prop[i], model.A, model.BBt, theta,
-                                                  np.linalg.cholesky(Q))
-        last = FilterState(k=T - 1, x=X[-1].copy(), P=seq.Sigma[i].copy(),
-                           P_prop=seq.P_prop[i].copy(), z=Z[-1].copy(), x_pred=x_pred[-1].copy(),
-                           P_pred=seq.P_pred[i].copy(), innovation=nu[-1].copy(),
-                           S=seq.S[i].copy(), prediction_ok=bool(ok))
+    last = _last_state(model, theta, Q_chol, seq, X, Z[-1], x_pred[-1], nu[-1]) if T else None
     return run, last
+
+
+def filter_record(model: LinearGaussianModel, Y, theta: float = 0.0, Q=None, x0=None,
+                  P0=None, U=None, rtol: float = DEFAULT_RTOL):
+    """x̂ (T, N) of one record and the reference's last FilterState, as :func:`run_record`
+    computes them, without the per-step covariances, innovations and NIS (``filter``)."""
+    Y, T, Q_chol, x0, seq, Gu, Gu_prev, X = _record(model, Y, theta, Q, x0, P0, U, rtol)
+    if not T:
+        return X, None
+    x_pred = x0 if T == 1 else kernels.predict_mean(X[-2], model.A, Gu[-2])
+    nu = kernels.innovation(Y[-1], model.C, x_pred)
+    z = model.A @ X[-1] if theta == 0.0 else _predictor_records(
+        model, X, Y, Gu_prev, seq, float(theta), Q_chol, x0)[-1]
+    return X, _last_state(model, theta, Q_chol, seq, X, z, x_pred, nu)
 
 
 # -- one step at a time -------------------------------------------------------------------------
@@ -903,7 +927,8 @@ class FastStepper:
 
     def filter(self, Y, U=None) -> np.ndarray:
         """x̂ (T, N) of a record, as the reference's ``filter``."""
-        return self.run(Y, U).x
+        self._leave_fast()
+        return self._ref.filter(Y, U)
 
 
 def _u_scalar(u) -> float:

@@ -330,9 +330,16 @@ class KalmanFilter:
         return FilterRun(**out)
 
     def filter(self, Y, U=None) -> np.ndarray:
-        """Filtered estimates x̂_0..x̂_T-1 (T, N) of a record Y (T, P), from the prior
-        (vectorised, as :meth:`run`)."""
-        return self.run(Y, U).x
+        """Filtered estimates x̂_0..x̂_T-1 (T, N) of a record Y (T, P), from the prior; ends at
+        the record's last state (vectorised, as :meth:`run`, without the per-step extras)."""
+        from rs_estimator.fast import filter_record
+        Y = as_record(Y, self._model.n_outputs)
+        if Y.shape[0] == 0:
+            return self.run_steps(Y, U).x
+        theta, Q = (self.theta, self.Q) if isinstance(self, RiskSensitiveFilter) else (0.0, None)
+        self.reset()
+        X, self._state = filter_record(self._model, Y, theta, Q, self._x0, self._P0, U)
+        return X
 
 
 class RiskSensitiveFilter(KalmanFilter):

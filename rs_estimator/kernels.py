@@ -148,14 +148,15 @@ def predictor_gain(P_prop: np.ndarray, C: np.ndarray, DDt: np.ndarray) -> np.nda
     return T(np.linalg.solve(DDt, C @ P_prop))          # DD' and P̃ are symmetric
 
 
-def predictor_admissible(P_prop, A, BBt, theta: float, Q_chol) -> bool:
+def predictor_admissible(P_prop, A, BBt, theta: float, Q_chol):
     """Whether R_k+1^-1 - θQ >= 0, with R_k+1 = A P̃_k A' + BB': the predictive estimate
     x̂_k+1|k has a finite cost only inside this set (a stronger condition than Theorem 1's),
     and its recursion diverges outside it. The boundary itself (e.g. Simon's θ = 0.5 example,
-    a dead-beat predictor) is kept, to round-off."""
+    a dead-beat predictor) is kept, to round-off. A bool, or a bool array over a stack."""
     R_next = time_update(P_prop, A, BBt)
     M = sym(_eye(Q_chol.shape[-1]) - theta * (T(Q_chol) @ R_next @ Q_chol))
-    return bool(np.min(np.linalg.eigvalsh(M)) >= -1e-9)
+    ok = np.linalg.eigvalsh(M).min(axis=-1) >= -1e-9
+    return bool(ok) if ok.ndim == 0 else ok
 
 
 def existence_margin(Sigma: np.ndarray, theta, Q: np.ndarray):

@@ -130,6 +130,10 @@ def run_vectorised(m, theta, Q, Y, U):
                 innovation=run.innovation, nis=run.nis, prediction=run.prediction)
 
 
+def filter_only(m, theta, Q, Y, U):
+    return dict(x=make(m, theta, Q).filter(Y, U))
+
+
 def stepper(m, theta, Q, Y, U):
     """The node's steady-state stepper (scalar kernel for N = P = 1, else the vector map)."""
     s = FastStepper(make(m, theta, Q))
@@ -212,6 +216,7 @@ def pipeline(m, theta, Q, Y, U):
 
 IMPLEMENTATIONS = {
     'run': run_vectorised,
+    'filter': filter_only,
     'FastStepper': stepper,
     'fast.filter_records': records,
     'filters.batch_filter': batched_step,
@@ -368,3 +373,21 @@ def test_theta_inadmissible_along_the_path_fails_at_the_same_step_everywhere(nam
     with pytest.raises(ExistenceError) as got:
         IMPLEMENTATIONS[name](m, theta, Q, Y, U)
     assert got.value.k == k_star, f'{name} failed at step {got.value.k}, the step at {k_star}'
+
+
+@pytest.mark.parametrize('how', ['run', 'filter'])
+@pytest.mark.parametrize('m,frac', cases()[::5])
+def test_the_vectorised_calls_leave_the_reference_state(m, frac, how):
+    """run() and filter() end, like run_steps(), at the record's last FilterState."""
+    theta, Q = risk(m, frac)
+    Y, U = data(m)
+    ref = make(m, theta, Q)
+    ref.run_steps(Y, U)
+    f = make(m, theta, Q)
+    getattr(f, how)(Y, U)
+    a, b = f.state, ref.state
+    assert a.k == b.k and a.prediction_ok == b.prediction_ok
+    for name in ('x', 'P', 'P_prop', 'z', 'x_pred', 'P_pred', 'innovation', 'S'):
+        want = getattr(b, name)
+        err = np.max(np.abs(getattr(a, name) - want)) / max(1.0, np.max(np.abs(want)))
+        assert err <= TOL_ILL, f'{how}: state.{name} differs by {err:.3g}'
