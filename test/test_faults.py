@@ -452,7 +452,7 @@ STOPS_PER_RATE = int(os.environ.get('RS_SHUTDOWN_STOPS', '6'))   # 20 for the fu
 
 @pytest.mark.ros
 @pytest.mark.slow
-@pytest.mark.parametrize('rate_factor', [1.0, 30.0], ids=['100Hz', '3kHz'])
+@pytest.mark.parametrize('rate_factor', [1.0, 30.0, 100.0], ids=['100Hz', '3kHz', '10kHz'])
 def test_stop_signals_while_data_flows_end_both_nodes_cleanly(tmp_path, ros_domain,
                                                               rclpy_context, rate_factor):
     """SIGINT, SIGTERM and SIGHUP, in turn, reach the estimator and the simulator while
@@ -510,7 +510,8 @@ def test_a_stop_during_the_imports_ends_the_node_before_it_starts(capsys):
     this process while it is installed)."""
     from rs_estimator.nodes.common import run
     from rs_estimator.nodes.entry import StopRequest
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    previous = {s: signal.getsignal(s)
+                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGALRM)}
     stop = StopRequest().install()
     try:
         signal.raise_signal(signal.SIGTERM)
@@ -524,3 +525,30 @@ def test_a_stop_during_the_imports_ends_the_node_before_it_starts(capsys):
         for s, h in previous.items():
             signal.signal(s, h)
     assert 'estimator_node: stopped by SIGTERM while starting' in capsys.readouterr().err
+
+
+def test_a_stop_signal_completes_the_spin_future_even_while_its_lock_is_held():
+    """The handler completes the future the spin waits on (a flooded EventsExecutor returns
+    only then: the 10 kHz case above hung 20 s without it); if the signal lands while the
+    main thread holds the future's lock, it retries from SIGALRM instead of deadlocking."""
+    from rclpy.task import Future
+    from rs_estimator.nodes.entry import StopRequest
+    previous = {s: signal.getsignal(s)
+                for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGALRM)}
+    stop = StopRequest().install()
+    try:
+        stop.future = Future()
+        with stop.future._lock:
+            signal.raise_signal(signal.SIGHUP)
+            assert stop.signum == signal.SIGHUP and not stop.future.done()
+        deadline = time.monotonic() + 10.0
+        while not stop.future.done():
+            assert time.monotonic() < deadline, 'the SIGALRM retry did not complete it'
+            time.sleep(0.01)
+        assert stop.future.result() == signal.SIGHUP
+        signal.raise_signal(signal.SIGTERM)           # later signals change nothing
+        assert stop.signum == signal.SIGHUP
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0.0)
+        for s, h in previous.items():
+            signal.signal(s, h)

@@ -188,15 +188,17 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
             executor = make_executor(opts.executor)
             executor.add_node(node)
         # Spin in slices until a stop: this build's EventsExecutor.spin() never runs timers
-        # and holds the GIL, while spin_until_future_complete with a timeout runs both and,
+        # and holds the GIL, while spin_until_future_complete with a timeout runs both (it
+        # does not return at the timeout while callbacks are always ready: a stop completes
+        # the future, and the simulator cancels its timer when it finishes) and,
         # unlike a spin_once loop, dispatches in C++ between its returns (~12 µs less per
         # message, README.md Performance). A node that finishes (the simulator after
         # simulator.steps) sets ``finished``, which ends the loop like a signal does.
-        never = Future()
+        stop.future = stopped = Future()    # completed by a stop signal (entry.py)
         while stop.signum is None and not getattr(node, 'finished', False) \
                 and rclpy.ok(context=node.context):
             try:
-                executor.spin_until_future_complete(never, timeout_sec=SPIN_SLICE_S)
+                executor.spin_until_future_complete(stopped, timeout_sec=SPIN_SLICE_S)
             except (RCLError, InvalidHandle, ExternalShutdownException):
                 if rclpy.ok(context=node.context):
                     raise
@@ -208,6 +210,7 @@ def run(make_node: Callable, argv: Optional[Sequence[str]], prog: str, descripti
         # A second signal (a supervisor stopping a node that is already finishing) must not
         # interrupt the teardown or kill the interpreter on its way out.
         _ignore_stop_signals()
+        stop.future = None
         if node is not None:
             raced += close_node(node, executor)
             if raced:
@@ -384,7 +387,8 @@ def guard_transitions(node) -> None:
 
 
 def _ignore_stop_signals():
-    for sig in STOP_SIGNALS:
+    signal.setitimer(signal.ITIMER_REAL, 0.0)
+    for sig in STOP_SIGNALS + (signal.SIGALRM,):
         signal.signal(sig, signal.SIG_IGN)
 
 

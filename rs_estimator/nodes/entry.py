@@ -16,23 +16,49 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 class StopRequest:
-    """A signal handler that only records the first stop signal; the spin loop reads it.
+    """A signal handler that records the first stop signal and ends the spin.
 
     rclpy's own handler (SignalHandlerOptions.ALL) shuts the context down from its signal
     thread while a callback may be publishing: 'Failed to publish: publisher's context is
-    invalid', rc 1 (issue 14). Here nothing is torn down until the loop has returned, so no
-    callback runs during the teardown.
+    invalid', rc 1 (issue 14). Here nothing is torn down until the spin has returned, so no
+    callback runs during the teardown. The spin is ended by completing ``future`` (the one
+    :func:`rs_estimator.nodes.common.run` spins on): a flooded EventsExecutor (a timer or
+    subscription always ready, the simulator at 10 kHz) never returns at its timeout, but
+    it does return when its future completes. Python runs the handler in the main thread
+    between bytecodes; should it land while that thread holds the future's (non-reentrant)
+    lock, completing is retried 50 ms later from SIGALRM instead of deadlocking.
     """
+
+    RETRY_S = 0.05
 
     def __init__(self):
         self.signum: Optional[int] = None
+        self.future = None              # an rclpy Future, set once rclpy is imported
+        self._busy = False
 
     def __call__(self, signum, frame):
-        if self.signum is None:
+        if signum != signal.SIGALRM and self.signum is None:
             self.signum = signum
+        if self.signum is not None:
+            self.wake()
+
+    def wake(self):
+        """Complete ``future`` (ends the spin), now or from a retry."""
+        future = self.future
+        if future is None or self._busy or future.done():
+            return
+        self._busy = True               # a second signal during this one must not re-enter
+        try:
+            if future._lock.acquire(blocking=False):
+                future._lock.release()
+                future.set_result(self.signum)
+            else:
+                signal.setitimer(signal.ITIMER_REAL, self.RETRY_S)
+        finally:
+            self._busy = False
 
     def install(self) -> 'StopRequest':
-        for sig in STOP_SIGNALS:
+        for sig in STOP_SIGNALS + (signal.SIGALRM,):
             signal.signal(sig, self)
         return self
 
