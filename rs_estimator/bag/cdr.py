@@ -224,7 +224,7 @@ def decode_rows(type_name: str, rows: np.ndarray) -> Dict[str, np.ndarray]:
                        f'{bytes(rows[0, :4]).hex() if rows.shape[1] >= 4 else "missing"})')
 
     def go(idx):
-        sub = rows[idx]
+        sub = rows if idx.shape[0] == n else rows[idx]
         try:
             plan = _plan_decode(fields, sub)
         except _Split as s:
@@ -245,10 +245,18 @@ def decode_block(type_name: str, block, idx=None) -> Dict[str, np.ndarray]:
     out: Dict[str, np.ndarray] = {}
     if n == 0:
         return out
-    lengths = np.unique(ln)
+    lengths = np.array([ln[0]]) if np.all(ln == ln[0]) else np.unique(ln)
     for L in lengths.tolist():
         sel = np.nonzero(ln == L)[0] if lengths.shape[0] > 1 else np.arange(n)
-        rows = block.buf[off[sel][:, None] + np.arange(L)]
+        o = off[sel]
+        step = int(o[1] - o[0]) if o.shape[0] > 1 else L
+        if L and step >= L and np.all(np.diff(o) == step):
+            # evenly spaced (one topic, or topics interleaved regularly): a strided view of
+            # the chunk, no gather
+            rows = np.lib.stride_tricks.as_strided(block.buf[int(o[0]):], shape=(o.shape[0], L),
+                                                   strides=(step, 1), writeable=False)
+        else:
+            rows = block.buf[o[:, None] + np.arange(L)]
         part = decode_rows(type_name, rows)
         for k, v in part.items():
             if k not in out:

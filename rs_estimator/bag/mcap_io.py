@@ -91,9 +91,11 @@ def _compress(data: bytes, compression: str) -> bytes:
     if compression == 'zstd':
         import zstandard
         # A block ends every FLUSH_EVERY input bytes, so a chunk cut short still decompresses
-        # up to its last complete block: a cut loses at most ~16 KiB of messages, not the chunk
-        # (at some cost: 342 MB/s against 455 for 64 KiB blocks or one shot).
-        c = zstandard.ZstdCompressor(level=1).compressobj(size=len(data))
+        # up to its last complete block: a cut loses at most ~16 KiB of messages, not the chunk.
+        # Level -3 pays for the block ends: on a replay's output chunks 525 MB/s and a ratio
+        # of 8.0, against 342 MB/s and 8.1 at level 1 (and 419 MB/s, 8.5 for level 1 in one
+        # shot, the library's way).
+        c = zstandard.ZstdCompressor(level=-3).compressobj(size=len(data))
         parts = []
         mv = memoryview(data)
         for a in range(0, len(data), FLUSH_EVERY):
