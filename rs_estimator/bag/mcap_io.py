@@ -15,6 +15,10 @@ of Python per message each way, which would cap a replay at ~150k msg/s):
 * writing: the message records of a chunk are laid out as arrays and handed to the library's
   ``Chunk`` / ``MessageIndex`` / ``ChunkIndex`` records (:class:`McapWriter`).
 
+Hand-written MCAP byte handling: ~480 code lines before the library took over (a record
+parser and walker, a summary/footer writer), ~100 now (the message-record layout of a chunk
+both ways, MessageIndex bytes, the head of a cut chunk, zstd block ends).
+
 Damage: reading stops at the first record that is cut short or malformed, after yielding every
 complete message before it -- including the complete messages at the front of a chunk the
 file cuts (the writer ends a zstd block every 16 KiB so that a cut loses little). The error

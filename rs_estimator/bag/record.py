@@ -9,7 +9,10 @@ depends on the wall clock: equal config and seed give byte-equal bags.
 
 Live recording (rclpy imported only then) subscribes to the named topics with their
 publishers' type, waits for the publishers, and writes every serialized message as received
-(log time = receive time of the node's clock, so use_sim_time records sim time).
+(log time = receive time of the node's clock, so use_sim_time records sim time). It also
+records /parameter_events, /diagnostics, the estimator node's outputs and, with sim time,
+/clock, so that ``rs-bag replay`` can apply the node's parameter changes where they happened
+and be compared with what the node published.
 """
 
 from __future__ import annotations
