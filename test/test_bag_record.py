@@ -165,10 +165,13 @@ def test_record_live_topics(tmp_path, ros_domain):
 
 
 @pytest.mark.ros
-def test_replay_reproduces_live_tuning(tmp_path, ros_domain):
+@pytest.mark.parametrize('sim_time', [False, True], ids=['wall_clock', 'use_sim_time'])
+def test_replay_reproduces_live_tuning(tmp_path, ros_domain, sim_time):
     """estimator_node, `rs-bag record live` and this process (the sensor and the operator)
     on one graph: θ and then the mode change while the node runs; the replay of the
-    recording, following the recorded /parameter_events, equals what the node published."""
+    recording, following the recorded /parameter_events, equals what the node published.
+    With --use-sim-time this process also publishes /clock (the stamp of each measurement,
+    before it): the recorder logs in sim time and records /clock."""
     import shutil
     import signal
     import rclpy
@@ -176,6 +179,7 @@ def test_replay_reproduces_live_tuning(tmp_path, ros_domain):
     from geometry_msgs.msg import Vector3Stamped
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
+    from rosgraph_msgs.msg import Clock
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from conftest import ros_environment
     from rs_estimator.bag.replay import replay, variants
@@ -197,6 +201,7 @@ def test_replay_reproduces_live_tuning(tmp_path, ros_domain):
     reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     try:
         pub = node.create_publisher(Vector3Stamped, '/measurement', reliable)
+        clock = node.create_publisher(Clock, '/clock', reliable)
 
         def until(cond, timeout=30.0):
             deadline = time.monotonic() + timeout
@@ -206,14 +211,17 @@ def test_replay_reproduces_live_tuning(tmp_path, ros_domain):
         assert until(lambda: node.count_publishers('/rs_estimator/state') > 0), \
             f'no estimator_node: {est.poll() is not None and est.communicate()[0]}'
         rec = subprocess.Popen(RS_BAG + ['record', 'live', str(out), '--topics',
-                                         '/measurement', '--wait', '30'],
+                                         '/measurement', '--wait', '30'] +
+                               (['--use-sim-time'] if sim_time else []),
                                env=env, cwd=REPO, stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
         assert until(lambda: pub.get_subscription_count() >= 2 and
                      node.count_subscribers('/parameter_events') >= 1 and
                      node.count_subscribers('/rs_estimator/state') >= 1, 40), \
             'recorder did not subscribe'
-        time.sleep(0.5)         # let the recorder's subscriptions match the node's publishers
+        # let the recorder's subscriptions match the node's publishers (discovery can lag;
+        # states it misses at the start are left out of the comparison below)
+        time.sleep(1.5)
         client = AsyncParameterClient(node, 'rs_estimator')
         assert client.wait_for_services(timeout_sec=20)
 
@@ -230,6 +238,11 @@ def test_replay_reproduces_live_tuning(tmp_path, ros_domain):
                 s = 5_000_000_000 + k * 20_000_000
                 m.header.stamp.sec, m.header.stamp.nanosec = s // 10**9, s % 10**9
                 m.vector.x = float(np.sin(0.3 * k) + 0.1 * k % 1.0)
+                if sim_time:
+                    c = Clock()
+                    c.clock.sec, c.clock.nanosec = m.header.stamp.sec, m.header.stamp.nanosec
+                    clock.publish(c)
+                    time.sleep(0.002)
                 pub.publish(m)
                 k += 1
                 time.sleep(0.02)
@@ -253,9 +266,17 @@ def test_replay_reproduces_live_tuning(tmp_path, ros_domain):
     assert {'/measurement', '/parameter_events', '/diagnostics', '/rs_estimator/state',
             '/rs_estimator/prediction', '/rs_estimator/model'} <= set(conns)
     assert len(msgs['/measurement']) == 120
+    logged = np.array([t for t, _ in msgs['/measurement']])
+    if sim_time:     # log times are the sim clock's: the stamps of this run, not wall time
+        assert '/clock' in conns and len(msgs['/clock']) >= 100
+        assert np.all((logged >= 5_000_000_000) & (logged <= 5_000_000_000 + 119 * 20_000_000))
+    else:
+        assert '/clock' not in conns and logged.min() > 1_600_000_000 * 10**9
     live = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec: np.array(m.position)
             for _, m in msgs['/rs_estimator/state']}
-    assert len(live) >= 100
+    ks = {(s - 5_000_000_000) // 20_000_000 for s in live}
+    # every state after the mode change, and some after the θ change, were recorded
+    assert set(range(80, 120)) <= ks and len(ks & set(range(40, 80))) >= 20, sorted(ks)
     r = replay(str(out), variants(str(cfg)), progress=False).results[0]
     got = {int(s): np.concatenate([x, P.ravel()]) for s, x, P in zip(r.stamps, r.x, r.P)}
     assert len(got) == 120

@@ -138,8 +138,9 @@ class BagWriter:
                                                                        ''))
         return cid
 
-    def write(self, topic: str, log_time_ns: int, data: bytes):
-        self.mcap.write(self.topics[topic][0], log_time_ns, data)
+    def write(self, topic: str, log_time_ns: int, data: bytes,
+              publish_time_ns: Optional[int] = None):
+        self.mcap.write(self.topics[topic][0], log_time_ns, data, publish_time_ns)
 
     def write_columns(self, topic: str, log_time_ns, columns: Dict[str, object]):
         """Encode n messages of the topic's type from columns (see cdr) and buffer them."""

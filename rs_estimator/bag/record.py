@@ -224,8 +224,12 @@ def record_live(out: str, topics: Sequence[str], duration: Optional[float] = Non
                                  else ReliabilityPolicy.BEST_EFFORT,
                                  durability=DurabilityPolicy.VOLATILE)
 
-            def cb(data, topic=topic):
-                writer.write(topic, node.get_clock().now().nanoseconds, data)
+            def cb(data, info, topic=topic):
+                # publish time: the sender's source timestamp (as rosbag2 records it), which
+                # orders the estimator's parameter events against the measurements even when
+                # this process is slow to take them (a replay applies them by it)
+                sent = info.get('source_timestamp') or None if isinstance(info, dict) else None
+                writer.write(topic, node.get_clock().now().nanoseconds, data, sent)
                 received['n'] += 1
 
             subs.append(node.create_subscription(cls, topic, cb, sub_qos, raw=True))

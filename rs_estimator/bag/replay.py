@@ -629,6 +629,36 @@ def _write_result_slice(writer, r: FilterResult, a: int, b: int):
     writer.write_columns(t['model'], st, model_columns(cfg_frame, st, A, C))
 
 
+def _recorded_changes(reader, variants_):
+    """[(publish time, log time, {variant index: changes})] of the bag's /parameter_events
+    for the variants that follow a node, in time order. The publish time (the sender's
+    source timestamp, which rosbag2 and ``record live`` record) orders them against the
+    measurements as the node saw them; a bag without one falls back to log times."""
+    out = []
+    try:
+        for names, types, blk in reader.blocks([PARAMETER_EVENTS]):
+            objs = decode_block_objects(types, blk, reader._schema_texts())
+            for o, lt, pt in zip(objs, blk.log_time.tolist(), blk.publish_time.tolist()):
+                per = {i: ch for i, v in enumerate(variants_) if v.node
+                       for ch in [parameter_changes(o, v.node)] if ch}
+                if per:
+                    out.append((pt or lt, lt, per))
+    except BagError:
+        pass               # the main pass reports the damage
+    out.sort(key=lambda e: (e[0], e[1]))
+    return out
+
+
+def _apply_recorded(event, variants_, pipes, warnings, error_type):
+    """One recorded change, through each following pipeline's own parameter API."""
+    for i, changes in event[2].items():
+        try:
+            pipes[i].apply(changes)
+        except error_type as exc:
+            warnings.append(f'recorded parameter change at {event[1]} ns not applied to '
+                            f'{variants_[i].label}: {exc}')
+
+
 def _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth, total, progress,
               follow=False, warnings=None):
     from rs_estimator.config import ConfigError
@@ -637,9 +667,10 @@ def _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth, tota
     sensors = {mc.topic for mc in variants_[0].config.measurements}
     control = variants_[0].config.control.topic if variants_[0].config.control.enabled \
         else None
-    wanted = sensors | ({control} if control else set()) | \
-        ({PARAMETER_EVENTS} if follow else set())
+    wanted = sensors | ({control} if control else set())
     warnings = [] if warnings is None else warnings
+    events = _recorded_changes(reader, variants_) if follow else []
+    ev = 0
     acc = [[] for _ in variants_]
     truth_parts = []
     error = None
@@ -659,19 +690,13 @@ def _run_step(reader, variants_, writer, topic_ids, truth_topic, has_truth, tota
                 objs = decode_block_objects(types, sub, schemas)
                 chans = sub.channel.tolist()
                 lts = sub.log_time.tolist()
-                for o, c, lt in zip(objs, chans, lts):
+                pts = sub.publish_time.tolist()
+                for o, c, lt, pt in zip(objs, chans, lts, pts):
                     topic = names[c]
-                    if topic == PARAMETER_EVENTS:
-                        for v, p in zip(variants_, pipes):
-                            changes = parameter_changes(o, v.node) if v.node else {}
-                            if not changes:
-                                continue
-                            try:     # the node's own parameter API, at the recorded place
-                                p.apply(changes)
-                            except ConfigError as exc:
-                                warnings.append(f'recorded parameter change at {lt} ns not '
-                                                f'applied to {v.label}: {exc}')
-                        continue
+                    t = pt or lt
+                    while ev < len(events) and events[ev][0] < t:
+                        _apply_recorded(events[ev], variants_, pipes, warnings, ConfigError)
+                        ev += 1
                     for i, p in enumerate(pipes):
                         if topic == control:
                             p.on_control(topic, o, lt)
