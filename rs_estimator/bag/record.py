@@ -9,7 +9,10 @@ depends on the wall clock: equal config and seed give byte-equal bags.
 
 Live recording (rclpy imported only then) subscribes to the named topics with their
 publishers' type, waits for the publishers, and writes every serialized message as received
-(log time = receive time of the node's clock, so use_sim_time records sim time).
+(log time = receive time of the node's clock, so use_sim_time records sim time). It also
+records /parameter_events, /diagnostics, the estimator node's outputs and, with sim time,
+/clock, so that ``rs-bag replay`` can apply the node's parameter changes where they happened
+and be compared with what the node published.
 """
 
 from __future__ import annotations
@@ -221,8 +224,12 @@ def record_live(out: str, topics: Sequence[str], duration: Optional[float] = Non
                                  else ReliabilityPolicy.BEST_EFFORT,
                                  durability=DurabilityPolicy.VOLATILE)
 
-            def cb(data, topic=topic):
-                writer.write(topic, node.get_clock().now().nanoseconds, data)
+            def cb(data, info, topic=topic):
+                # publish time: the sender's source timestamp (as rosbag2 records it), which
+                # orders the estimator's parameter events against the measurements even when
+                # this process is slow to take them (a replay applies them by it)
+                sent = info.get('source_timestamp') or None if isinstance(info, dict) else None
+                writer.write(topic, node.get_clock().now().nanoseconds, data, sent)
                 received['n'] += 1
 
             subs.append(node.create_subscription(cls, topic, cb, sub_qos, raw=True))
