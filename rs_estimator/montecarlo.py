@@ -914,6 +914,12 @@ def _costs(model, Y, seq, x0, Xt, output_error=True):
             acc_o += eo
     T = T1 - 1
     cost = (acc[:, 0] if N == 1 else acc.sum(axis=1)) / T
+    if not np.all(np.isfinite(cost)):
+        # a non-finite sample reaches every later x̂, so the sums show it at no extra cost:
+        # the step's policy (a NaN is refused, never filtered) holds here too
+        bad = np.flatnonzero(~np.isfinite(cost))
+        raise ValueError(f'Monte Carlo: non-finite entries in the records or the states of '
+                         f'runs {bad[:5].tolist()} (an unstable or overflowing true model?)')
     if not output_error:
         return cost, None
     return cost, (acc_o[:, 0] if P == 1 else acc_o.sum(axis=1)) / T

@@ -309,7 +309,7 @@ def test_a_nan_sample_is_refused_by_every_implementation(name):
                                        err_msg=f'{name}: {key}')
         return
     if name == 'montecarlo._costs':
-        pytest.skip('the Monte Carlo engine filters only what it simulates itself')
+        U = None        # the engine simulates without input
     if name == 'estimation._scalar_batch_filter':
         m = random_model(1, 1, 0, seed=5)
         theta, Q = risk(m, 0.5)
