@@ -72,6 +72,7 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
+from rs_estimator import kernels
 from rs_estimator.filters import (
     ExistenceError, FilterState, KalmanFilter, RiskSensitiveFilter, _sym, _T, batch_filter,
     posterior, risk_sensitive_cov)
@@ -556,7 +557,7 @@ class AdaptiveEstimator:
                     if x_pred is None:
                         x_pred = Af @ xp
                     if smoother_gain is None:
-                        R = _sym(Af @ P_prev @ Af.T + m.BBt)
+                        R = kernels.time_update(P_prev, Af, m.BBt)
                         smoother_gain = np.linalg.solve(R, Af @ P_prev).T
                 x_pred = _vector('x_pred', x_pred, n, where)
                 smoother_gain = _square('smoother_gain', smoother_gain, n, where)
@@ -595,7 +596,7 @@ def feedback_margins(theta, Q_chol, P_prop, A, C, BBt, DDt):
     dimensions: :func:`batch_adaptive_filter` calls it over seeds, :class:`AdaptationLoop`
     on one filter.
     """
-    R_next = _sym(A @ P_prop @ _T(A) + BBt)
+    R_next = kernels.time_update(P_prop, A, BBt)
     CDC = _T(C) @ np.linalg.solve(DDt, C)
     Q = Q_chol @ _T(Q_chol)
     info = np.linalg.inv(R_next) + CDC - np.asarray(theta, dtype=float)[..., None, None] * Q
@@ -937,11 +938,11 @@ def _batch_measure(k, x, P_prop, A_f, C_f, BBt, DDt, y):
     if k == 0:
         x_pred, P_pred = x, P_prop
     else:
-        x_pred = (A_f @ x[..., None])[..., 0]
-        P_pred = _sym(A_f @ P_prop @ _T(A_f) + BBt)
+        x_pred = kernels.predict_mean(x, A_f)
+        P_pred = kernels.time_update(P_prop, A_f, BBt)
     K, Sigma, _ = posterior(P_pred, C_f, DDt)
-    nu = y - (C_f @ x_pred[..., None])[..., 0]
-    return x_pred, P_pred, Sigma, x_pred + (K @ nu[..., None])[..., 0]
+    nu = kernels.innovation(y, C_f, x_pred)
+    return x_pred, P_pred, Sigma, kernels.update_mean(x_pred, K, nu)
 
 
 def _batch_solve_right(M, Og, max_condition):
