@@ -35,6 +35,7 @@ from rs_estimator.bag.bag import BagReader, BagTopicError, BagWriter, decode_blo
 from rs_estimator.bag.mcap_io import BagError
 from rs_estimator.bag.msgdef import normalize_type
 from rs_estimator.bag.record import stamp_columns
+from rs_estimator.tuning import RUNTIME_SPECS
 
 OUTPUT_TYPE = 'sensor_msgs/msg/JointState'
 GROUND_TRUTH = '/ground_truth'
@@ -54,10 +55,6 @@ class Variant:
 
 
 PARAMETER_EVENTS = '/parameter_events'
-# What the estimator node lets change at run time (its ParamSpec ``dynamic`` entries), and
-# so what a recorded ParameterEvent can carry to Pipeline.apply.
-_RUNTIME = ('filter.mode', 'filter.theta', 'filter.Q', 'model.A', 'model.B', 'model.C',
-            'model.D', 'model.G', 'consistency.action')
 # rcl_interfaces/msg/ParameterType -> the ParameterValue field holding the value
 _VALUE_FIELD = {1: 'bool_value', 2: 'integer_value', 3: 'double_value', 4: 'string_value',
                 5: 'byte_array_value', 6: 'bool_array_value', 7: 'integer_array_value',
@@ -73,7 +70,7 @@ def parameter_changes(event, node: str) -> Dict[str, object]:
         return {}
     out = {}
     for p in list(event.new_parameters) + list(event.changed_parameters):
-        if p.name not in _RUNTIME:
+        if p.name not in RUNTIME_SPECS:     # what Pipeline.apply takes (the dynamic specs)
             continue
         f = _VALUE_FIELD.get(int(p.value.type))
         if f is None:
