@@ -303,6 +303,81 @@ def run(quick=False):
     return rows, worst_eq
 
 
+def _smoother_rerun(model, run, k):
+    """What 'exact' replaces: an RTS smoother with the lag-one cross term over 0..k, from
+    scratch (the statistics' sums at one k), as the test's reference computes them."""
+    A = model.A
+    xs, Ps = run.x[k], run.P[k]
+    J = np.zeros_like(Ps)
+    OA = np.zeros_like(Ps)
+    for j in range(k - 1, -1, -1):
+        L = np.linalg.solve(run.P_pred[j + 1], A @ run.P[j]).T
+        xj = run.x[j] + L @ (xs - run.x_pred[j + 1])
+        Pj = run.P[j] + L @ (Ps - run.P_pred[j + 1]) @ L.T
+        J += np.outer(xs, xj) + Ps @ L.T
+        OA += np.outer(xj, xj) + Pj
+        xs, Ps = xj, Pj
+    return J, OA
+
+
+def run_exact(quick=False):
+    """AdaptationLoop.update per step (KF-driven, Â and Ĉ, λ = 1), plugin / covariance /
+    exact, N = 1..6, P = 1, interleaved; memory of the exact forms; one smoother re-run."""
+    from rs_estimator.estimation import AdaptationLoop
+    import time
+    reps = 3 if quick else 5
+    T = 200 if quick else 800
+    rows = []
+    for N in range(1, 7):
+        model = bench_model(N, 1)
+        Y = simulate(model, T, seed=3).y
+        f = KalmanFilter(model)
+        pairs = []
+        for k in range(T):
+            prev = f.state
+            f.step(Y[k])
+            pairs.append((prev, f.state, Y[k]))
+        loops = {s: AdaptationLoop(AdaptiveEstimator(model, estimate='both', statistics=s))
+                 for s in ('plugin', 'covariance', 'exact')}
+
+        def job(loop):
+            def fn():
+                loop.reset()
+                A = model.A
+                for prev, st, y in pairs:
+                    loop.update(prev, st, y, A)
+            return fn
+
+        res = interleaved({s: job(lp) for s, lp in loops.items()}, reps)
+        run_ = KalmanFilter(model).run_steps(Y)
+        t0 = time.perf_counter()
+        _smoother_rerun(model, run_, T - 1)
+        t_smooth = time.perf_counter() - t0
+        n_stats = 3 * N * N + N
+        rows.append(dict(N=N, plugin_us=1e6 * res['plugin'][0] / T,
+                         covariance_us=1e6 * res['covariance'][0] / T,
+                         exact_us=1e6 * res['exact'][0] / T,
+                         exact_bytes=8 * n_stats * (N + 1) ** 2,
+                         exact_flops=4 * n_stats * (N + 1) ** 3,
+                         smoother_rerun_us=1e6 * t_smooth, T=T))
+    return rows
+
+
+def markdown_exact(rows):
+    lines = ['AdaptationLoop.update, KF-driven, estimate both, λ = 1, P = 1 (µs/step, min over '
+             'repeats, interleaved); exact: memory of the forms and flops per step '
+             '(4 (3N²+PN)(N+1)³); one RTS smoother re-run over the whole record at k = T-1 '
+             '(what the exact statistics replace at every step):', '',
+             '| N | plugin | covariance | exact | exact memory | exact flops/step | '
+             'smoother re-run at k = T-1 |', '|---|---|---|---|---|---|---|']
+    for r in rows:
+        lines.append(f"| {r['N']} | {r['plugin_us']:.1f} | {r['covariance_us']:.1f} | "
+                     f"{r['exact_us']:.1f} | {r['exact_bytes'] / 1024:.1f} KiB | "
+                     f"{r['exact_flops']:,} | {r['smoother_rerun_us'] / 1e3:.1f} ms "
+                     f"(T = {r['T']}) |")
+    return '\n'.join(lines)
+
+
 def markdown(rows, worst_eq):
     lines = ['| call | N | P | estimate | statistics | λ | before µs/step (min / med) | '
              'after µs/step (min / med) | before/after |',
@@ -326,11 +401,13 @@ def main():
     ap.add_argument('--json', help='write {"rows", "markdown"} here (for bench/run_all.py)')
     args = ap.parse_args()
     rows, worst_eq = run(args.quick)
-    md = markdown(rows, worst_eq)
+    exact_rows = run_exact(args.quick)
+    md = markdown(rows, worst_eq) + '\n\n' + markdown_exact(exact_rows)
     print(md)
     if args.json:
         with open(args.json, 'w') as fh:
-            json.dump({'rows': rows, 'markdown': md, 'max_rel_diff': worst_eq}, fh, indent=1)
+            json.dump({'rows': rows, 'exact_rows': exact_rows, 'markdown': md,
+                       'max_rel_diff': worst_eq}, fh, indent=1)
 
 
 if __name__ == '__main__':

@@ -129,7 +129,9 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('adaptation.warmup', 'integer', 10, 'steps before the first estimate', 1,
               1000000000),
     ParamSpec('adaptation.statistics', 'string', 'plugin', 'plugin: x̂x̂\' (Example 2, '
-              'Remark 3); covariance: x̂x̂\' + P', choices=('plugin', 'covariance')),
+              'Remark 3); covariance: x̂x̂\' + P with the one-step smoother cross term; '
+              'exact: the conditional expectations of the whole sums of (3.4) [12]',
+              choices=('plugin', 'covariance', 'exact')),
     ParamSpec('adaptation.feedback', 'bool', False,
               'feed Â, Ĉ back into the filter model (adaptive filtering)'),
     ParamSpec('step.mode', 'string', 'primary', 'primary: each message of the primary sensor '

@@ -31,6 +31,26 @@ The expectations E[.] come in two forms, side by side:
     (no conditional-mean meaning, Remark 1 of Section 2.2) the same formulas are applied with
     its Σ_k and propagated covariance P̃ = (Σ^-1 - θQ)^-1: a heuristic, not a theorem.
 
+``statistics='exact'`` (what (3.4) asks for; the finite-dimensional filters of [12],
+Elliott & Krishnamurthy)
+    Ĵ_k, Ô_k, T̂_k are the conditional expectations of the *whole* sums given y_0..k,
+    revised as data arrive (the plug-in and one-step forms never revise a past term). Given
+    y_0..k and x_k, the past is a backward Gauss-Markov chain (the RTS kernel
+    x_k-1 | x_k ~ N(x̂_k-1 + L_k (x_k - x̂_k|k-1), (I - L_k A) P̃_k-1)), so E[H_k | x_k, y_0..k]
+    of each scalar entry H of the four sums is a quadratic form z̄' M z̄ in z̄ = [1; x_k],
+    M (N+1)×(N+1). A step substitutes the kernel, M <- λ (Φ' M Φ + tr(M_xx Σ̃) e_0 e_0')
+    with Φ = [[1, 0], [x̂_k-1 - L x̂_k|k-1, L]], then adds the new term as a quadratic form;
+    the statistic is E[z̄' M z̄ | y_0..k] = [1; x̂_k]' M [1; x̂_k] + tr(M_xx P_k). There are
+    3N² + PN entries: memory (3N² + PN)(N+1)² floats, O(N⁴); flops per step about
+    4 (3N² + PN)(N+1)³, O(N⁵) (two batched (N+1)-matrix products per entry). Equal to the
+    sums a full RTS smoother with the lag-one cross covariance gives, re-run from scratch at
+    every k (test_estimation.py, 1e-10). A step without measurement (rule 1 below) still
+    carries M across it (the chain needs the link), adding nothing. For the risk-sensitive
+    filter, which has no conditional-mean meaning, its own quantities stand in: x̂_k, the
+    propagated P̃_k-1 = (Σ_k-1^-1 - θQ)^-1 in the backward kernel (the covariance its R_k is
+    built from) and Σ_k for the last state: the exact statistics of a Gaussian pseudo-model
+    whose prior at each step is inflated by θ.
+
 Feedback (adaptive filtering, :class:`AdaptiveFilter`): the estimates can be substituted into
 the filter's model after each step. That lets the filter follow the plant (damage) but closes
 a loop the paper does not analyse: a biased Ĉ or an early noisy Â feeds into x̂ and from there
@@ -77,7 +97,7 @@ from rs_estimator.filters import (
     posterior, risk_sensitive_cov)
 from rs_estimator.model import LinearGaussianModel, ModelError
 
-STATISTICS = ('plugin', 'covariance')
+STATISTICS = ('plugin', 'covariance', 'exact')
 PARAMETERS = ('A', 'C', 'both')
 
 
@@ -169,6 +189,10 @@ def _solve_right_one(m: list, o: float, max_condition: float):
     if not all(map(math.isfinite, vals)):
         return None, 'estimate would be non-finite; not updated'
     return np.array(vals).reshape(-1, 1), ''
+
+
+def _missing(name):
+    raise ValueError(f"AdaptiveEstimator.update: statistics='exact' needs {name}")
 
 
 def uniform_theta_bound(model: LinearGaussianModel, Q=None) -> float:
@@ -268,15 +292,17 @@ class AdaptiveEstimator:
     model : the assumed model; gives N, P, B, D, and the default initial guesses Â_0 = A,
         Ĉ_0 = C (override with ``A0``/``C0``).
     estimate : 'A', 'C' or 'both'.
-    statistics : 'plugin' (x̂x̂', the paper) or 'covariance' (one-step conditional moments);
-        see the module docstring for what each does and its bias.
+    statistics : 'plugin' (x̂x̂', the paper), 'covariance' (one-step conditional moments) or
+        'exact' (the conditional expectations of the whole sums, (3.4) with [12]); see the
+        module docstring for what each does and its bias.
     forgetting : λ in (0, 1]; the statistics are discounted by λ per step, an effective
         memory of about 1/(1 - λ) steps, so the estimate can track a changing plant.
     warmup : no estimate is formed before this many (x̂_k-1, x̂_k) pairs (for C: states).
     max_condition : Ô with a larger condition number is treated as singular: the estimate is
         not updated and :attr:`last_reason` says why.
 
-    Memory is O(N²): the four accumulators, never the history.
+    Memory is O(N²): the four accumulators, never the history ('exact': O(N⁴), one
+    (N+1)×(N+1) quadratic form per entry of the four).
     """
 
     def __init__(self, model: LinearGaussianModel, estimate: str = 'A',
@@ -330,6 +356,20 @@ class AdaptiveEstimator:
         self._A_ready = not self.estimates_A
         self._C_ready = not self.estimates_C
         self.last_reason = 'no data yet'
+        if self.statistics == 'exact':
+            self._reset_exact()
+
+    def _reset_exact(self):
+        # One quadratic form [1; x_k]' M [1; x_k] per scalar entry of Ĵ, Ô^A, T̂, Ô^C, in the
+        # row-major order of the buffer _S, so that the evaluated forms fill _S directly.
+        n, p = self.model.n_states, self.model.n_outputs
+        self._M = np.zeros((3 * n * n + p * n, n + 1, n + 1))
+        self._linked = False        # M has a variable (some x_k), i.e. a step was taken
+        a, b = np.divmod(np.arange(n * n), n)
+        self._ij = (a, b)                               # entry (a, b) of an N×N block
+        self._oc = 2 * n * n + p * n                    # first row of Ô^C
+        i, c = np.divmod(np.arange(p * n), n)
+        self._tc = (i, c)                               # entry (i, c) of T̂
 
     _VIEWS = ('_J', '_OA', '_T', '_OC', '_SA', '_SC', '_WJ', '_WO', '_WA', '_WC', '_Ux',
               '_Uxp', '_Uy', '_Ux2', '_UA', '_UC', '_Sflat')
@@ -384,7 +424,7 @@ class AdaptiveEstimator:
                 'O_C': self._OC.copy()}
 
     def update(self, x_prev, x, y, P_prev=None, P=None, *, x_pred=None, smoother_gain=None,
-               A_filter=None) -> np.ndarray:
+               A_filter=None, P_pred=None, pair=None) -> np.ndarray:
         """Incorporate one filter step and return Â_k (Ĉ_k is :attr:`C_hat`).
 
         Arguments, all for the step that has just incorporated y_k:
@@ -401,10 +441,21 @@ class AdaptiveEstimator:
             and the known BB': x̂_k|k-1 = A x̂_k-1, R_k = A P_k-1 A' + BB', which is exact for
             a Kalman filter without input that runs with that A.
 
+        With ``statistics='exact'``: ``P_prev`` is the covariance the filter propagated from
+        x̂_k-1 (KF: P_k-1; RS: P̃_k-1 = (Σ_k-1^-1 - θQ)^-1), ``P`` the posterior covariance of
+        x̂_k, ``x_pred`` x̂_k|k-1 (default A x̂_k-1), ``P_pred`` R_k (default A P_prev A' + BB'),
+        ``A_filter`` the A the step predicted with. ``x_prev`` links x_k to the previous
+        state and is required after the first step; ``pair=False`` links without adding the
+        A terms (rule 1: the step after a gap), and :meth:`propagate` carries the statistics
+        across a step without measurement.
+
         Never returns NaN: non-finite or mis-shaped input raises ValueError (nothing is
         accumulated); a singular or ill-conditioned Ô, or the warm-up, leaves the estimate
         unchanged with the reason in :attr:`last_reason` ('' after a successful update).
         """
+        if self.statistics == 'exact':
+            return self._update_exact(x_prev, x, y, P_prev, P, x_pred, A_filter, P_pred,
+                                      pair)
         m = self.model
         n, p = m.n_states, m.n_outputs
         estimate = self.estimate
@@ -467,6 +518,109 @@ class AdaptiveEstimator:
                 np.multiply(self._UA, xp, out=self._WA)
                 self._SA += self._WA
             self._pairs += 1
+        mc = self.max_condition
+        return self._estimates(need_pair, eA, eC,
+                               lambda: _solve_right(self._J, self._OA, mc),
+                               lambda: _solve_right(self._T, self._OC, mc))
+
+    # -- statistics='exact' (module docstring) ----------------------------------------------
+    def _exact_inputs(self, x_prev, x, y, P_prev, P, x_pred, A_filter, P_pred):
+        where = 'AdaptiveEstimator.update'
+        m = self.model
+        n, p = m.n_states, m.n_outputs
+        x = _vector('x', x, n, where)
+        y = None if y is None else _vector('y', y, p, where)
+        P = _square('P', P if P is not None else _missing('P'), n, where)
+        if x_prev is None:
+            return None, x, y, None, P, None, None, None
+        xp = _vector('x_prev', x_prev, n, where)
+        Pp = _square('P_prev', P_prev if P_prev is not None else _missing('P_prev'), n, where)
+        A = m.A if A_filter is None else _square('A_filter', A_filter, n, where)
+        x_pred = A @ xp if x_pred is None else _vector('x_pred', x_pred, n, where)
+        if P_pred is None:
+            R = _sym(A @ Pp @ A.T + m.BBt)
+        else:
+            R = _square('P_pred', P_pred, n, where)
+        return xp, x, y, Pp, P, x_pred, A, R
+
+    def _substitute(self, x_from, P_from, x_to, P_to, A, decay: bool):
+        """Carry every form from x_from's step to x_to's through the backward kernel
+        x_from | x_to ~ N(x_from + L (x_to - x̂_to), P_from - L P_to L'), L = P_from A' P_to^-1
+        (P_to: the a-priori covariance of x_to, x̂_to its mean). Returns Φ and Σ̃."""
+        n = self.model.n_states
+        L = np.linalg.solve(P_to, A @ P_from).T
+        St = _sym(P_from - L @ P_to @ L.T)
+        Phi = np.eye(n + 1)
+        Phi[1:, 0] = x_from - L @ x_to
+        Phi[1:, 1:] = L
+        M = self._M
+        const = np.tensordot(M[:, 1:, 1:], St, axes=([1, 2], [0, 1]))
+        M = np.matmul(Phi.T, M) @ Phi
+        M[:, 0, 0] += const
+        if decay:
+            M *= self.forgetting
+        self._M = M
+        return Phi, St
+
+    def propagate(self, x_prev, P_prev, x, P, A_filter=None) -> None:
+        """'exact' statistics across steps without measurement (rule 1): from x̂_j (P_prev:
+        the covariance propagated from it) to the predicted x̂_k = E[x_k | y_0..j] with
+        covariance P; ``A_filter`` is the transition from j to k (A^(k-j) for k - j steps
+        of one A). Nothing is added and nothing forgotten: the statistics' sums keep their
+        index sets; only their variable moves to x_k."""
+        if self.statistics != 'exact':
+            raise ValueError(f"propagate is for statistics='exact', not {self.statistics!r}")
+        if not self._linked:
+            return
+        where = 'AdaptiveEstimator.propagate'
+        n = self.model.n_states
+        xp = _vector('x_prev', x_prev, n, where)
+        Pp = _square('P_prev', P_prev, n, where)
+        x = _vector('x', x, n, where)
+        P = _square('P', P, n, where)
+        A = self.model.A if A_filter is None else _square('A_filter', A_filter, n, where)
+        self._substitute(xp, Pp, x, P, A, decay=False)
+
+    def _update_exact(self, x_prev, x, y, P_prev, P, x_pred, A_filter, P_pred, pair):
+        if x_prev is None and self._linked:
+            raise ValueError("AdaptiveEstimator.update: statistics='exact' needs x_prev after "
+                             'the first step (pair=False links without a pair)')
+        xp, x, y, Pp, P, x_pred, A, R = self._exact_inputs(x_prev, x, y, P_prev, P, x_pred,
+                                                           A_filter, P_pred)
+        if y is None:
+            raise ValueError('AdaptiveEstimator.update: y is None (use propagate for a step '
+                             'without measurement)')
+        eA, eC = self.estimates_A, self.estimates_C
+        n = self.model.n_states
+        need_pair = xp is not None and eA and (pair is None or bool(pair))
+        self._k += 1
+        a, b = self._ij
+        if xp is not None:
+            Phi, St = self._substitute(xp, Pp, x_pred, R, A, decay=False)
+            M = self._M
+            if self.forgetting != 1.0:
+                # λ on the sums that get a term this step, as in the other statistics
+                lo = 0 if need_pair else 2 * n * n
+                hi = M.shape[0] if eC else 2 * n * n
+                M[lo:hi] *= self.forgetting
+            if need_pair:
+                # J[a, b] += x_k[a] E[x_k-1[b] | x_k]: row a+1 of the form gets Φ's row b+1.
+                M[np.arange(n * n), a + 1, :] += Phi[b + 1, :]
+                # Ô^A[a, b] += E[x_k-1[a] x_k-1[b] | x_k] = (Φ z̄)_a+1 (Φ z̄)_b+1 + Σ̃[a, b]
+                oa = n * n + np.arange(n * n)
+                M[oa] += Phi[a + 1, :, None] * Phi[b + 1, None, :]
+                M[oa, 0, 0] += St[a, b]
+                self._pairs += 1
+        M = self._M
+        if eC:
+            i, c = self._tc
+            M[2 * n * n + np.arange(i.size), 0, c + 1] += y[i]
+            M[self._oc + np.arange(n * n), a + 1, b + 1] += 1.0
+            self._states += 1
+        self._linked = True
+        z = np.concatenate(([1.0], x))
+        self._Sflat[...] = (np.einsum('sij,i,j->s', M, z, z)
+                            + np.tensordot(M[:, 1:, 1:], P, axes=([1, 2], [0, 1])))
         mc = self.max_condition
         return self._estimates(need_pair, eA, eC,
                                lambda: _solve_right(self._J, self._OA, mc),
@@ -635,6 +789,10 @@ def feedback_existence_problem(theta: float, Q, P_prop, new: LinearGaussianModel
     return ''
 
 
+def _A_or_model(A_used, model):
+    return model.A if A_used is None else A_used
+
+
 class AdaptationLoop:
     """Filter step, estimator update, feedback: the one loop of adaptive filtering, with the
     two rules of the module docstring. :class:`AdaptiveFilter` is this loop around one filter;
@@ -651,6 +809,7 @@ class AdaptationLoop:
         self.model0 = estimator.model if model0 is None else model0
         self.last_reason = ''
         self._gap = False
+        self._last: Optional[FilterState] = None   # 'exact': the state the statistics sit on
 
     def reset(self, model0: Optional[LinearGaussianModel] = None):
         """Estimator back to Â_0, Ĉ_0; a new run starts (no pair with the last one)."""
@@ -659,16 +818,31 @@ class AdaptationLoop:
             self.model0 = model0
         self.last_reason = ''
         self._gap = False
+        self._last = None
 
     def reverts(self, model: LinearGaussianModel) -> bool:
         """Rule 2: whether a step that failed Theorem 1 under ``model`` is redone under the
         initial model (it is, unless ``model`` is the initial model: the last resort)."""
         return model is not self.model0
 
-    def skip(self, reason: str = 'no measurement: estimator not updated'):
-        """Rule 1: a step without a measurement update; the next step forms no pair."""
+    def skip(self, reason: str = 'no measurement: estimator not updated',
+             prev: Optional[FilterState] = None, state: Optional[FilterState] = None,
+             A_used: Optional[np.ndarray] = None):
+        """Rule 1: a step without a measurement update; the next step forms no pair.
+
+        'exact' statistics are carried across the step now if its states are given (``prev``
+        before it, ``state`` after it, ``A_used`` its A); otherwise at the next update, over
+        all the skipped steps at once (exact for the KF; for the RS filter over two or more
+        consecutive skipped steps an approximation, as its θ-inflation at the skipped steps
+        is not seen)."""
         self._gap = True
         self.last_reason = reason
+        est, last = self.estimator, self._last
+        if (est.statistics == 'exact' and state is not None and prev is not None
+                and last is not None and prev.k == last.k):
+            est.propagate(last.x, last.P_prop, state.x, state.P,
+                          _A_or_model(A_used, est.model))
+            self._last = state
 
     def update(self, prev: FilterState, state: FilterState, y, A_used: np.ndarray):
         """The estimator update of a measurement-updated step from ``prev`` to ``state``
@@ -677,6 +851,9 @@ class AdaptationLoop:
         est = self.estimator
         pair = prev.k >= 0 and not self._gap
         self._gap = False
+        if est.statistics == 'exact':
+            self._update_exact(prev, state, y, A_used, pair)
+            return
         kwargs = {}
         if pair and est.statistics == 'covariance':
             # The exact cross term of Ĵ needs this step's x̂_k|k-1 (with its input) and
@@ -684,6 +861,19 @@ class AdaptationLoop:
             kwargs['x_pred'], kwargs['smoother_gain'] = filter_step_terms(prev, state, A_used)
         est.update(prev.x if pair else None, state.x, y, P_prev=prev.P if pair else None,
                    P=state.P, **kwargs)
+        self.last_reason = est.last_reason
+
+    def _update_exact(self, prev: FilterState, state: FilterState, y, A_used, pair: bool):
+        est, last = self.estimator, self._last
+        if last is not None and prev.k > last.k:
+            # Steps without measurement since the statistics' state (rule 1): carry them
+            # across, x_prev = A^d x_last + inputs with covariance prev.P, cross P̃ A^d'.
+            est.propagate(last.x, last.P_prop, prev.x, prev.P,
+                          np.linalg.matrix_power(A_used, prev.k - last.k))
+        linked = last is not None and prev.k >= 0
+        est.update(prev.x if linked else None, state.x, y, P_prev=prev.P_prop, P=state.P,
+                   x_pred=state.x_pred, P_pred=state.P_pred, A_filter=A_used, pair=pair)
+        self._last = state
         self.last_reason = est.last_reason
 
     def proposal(self, model: LinearGaussianModel, theta: float = 0.0, Q=None,
@@ -768,7 +958,7 @@ class AdaptiveFilter:
         A_used = f.model.A          # the A this step predicted with
         self.fed_back = False
         if y is None:
-            loop.skip()             # rule 1
+            loop.skip(prev=prev, state=f.state, A_used=A_used)     # rule 1
             loop.last_reason = reverted + loop.last_reason
             return x
         loop.update(prev, f.state, y, A_used)
