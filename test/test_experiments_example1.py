@@ -153,3 +153,30 @@ def test_two_dask_workers_print_the_in_process_json(capsys):
     local = json.loads(capsys.readouterr().out)
     assert main(args + ['--workers', '2']) == 0
     assert json.loads(capsys.readouterr().out) == local
+
+
+def test_paper_scaling_is_sum_of_squares_over_T_squared_at_T_250_with_z_scores(capsys):
+    """--paper-scaling: T = 250 and each cost Σ_k=1..T e_k² / T², against the filter objects
+    run one record at a time; z = (paper - mean) / std over seeds."""
+    seeds = range(7, 12)
+    res = json.loads(_run(['--paper-scaling', '--seeds', '5', '--seed-base', '7', '--json'],
+                          capsys))
+    assert res['config']['steps'] == 250
+    m = LinearGaussianModel(A=0.9, B=1, C=1, D=1.2)
+    per_seed = {'kf': [], 'rs': []}
+    for seed in seeds:
+        sim = simulate(LinearGaussianModel(A=0.8, B=1, C=1, D=1), 251, seed=seed, x0=[0.0])
+        for name, filt in (('kf', KalmanFilter(m, x0=[0.0], P0=[[1.0]])),
+                           ('rs', RiskSensitiveFilter(m, theta=0.5, Q=1.0, x0=[0.0],
+                                                      R0=[[1.0]]))):
+            e = sim.x[1:, 0] - filt.filter(sim.y)[1:, 0]
+            per_seed[name].append(np.sum(e ** 2) / 250 ** 2)
+    row = res['table2'][0]                   # assumed Â = 0.9, true A = 0.8
+    for name in ('kf', 'rs'):
+        v = np.array(per_seed[name])
+        assert row[name]['mean'] == pytest.approx(v.mean(), rel=1e-9)
+        assert row[name]['std'] == pytest.approx(v.std(ddof=1), rel=1e-9)
+        assert row['z'][name] == pytest.approx(
+            (row['paper'][name] - v.mean()) / v.std(ddof=1), rel=1e-9)
+    assert [r['true']['A'] for r in res['table1_true_0.9']] == [0.9, 0.9, 0.9]
+    assert 'z' in res['expected_cost']

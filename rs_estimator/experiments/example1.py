@@ -13,8 +13,10 @@ Each row is the measured cost W^m (2.7), averaged over k = 1..T, for every seed:
 spread over seeds, and the fraction of seeds where the RS filter's W^m is below the KF's. Every
 true model is simulated with the same seeds (common random numbers), so the row Â = 0.9 of
 Table 1 and the row A = 1.0 of Table 2 are the same experiment, and differences between the
-filters are measured on identical noise. The paper's numbers come from one unseeded run under
-another scaling; what should reproduce is the comparison, not the absolute values.
+filters are measured on identical noise. The paper's numbers come from one unseeded run, and
+they are Σ_k e_k² / T² at T = 250 (W^m divided by T once more): ``--paper-scaling`` runs
+that and prints z = (paper - mean) / std over seeds beside each of them (README: every
+Table 2 row and W(φ) within |z| <= 0.8; Table 1 likewise on a true A = 0.9).
 """
 
 from __future__ import annotations
@@ -47,6 +49,44 @@ PAPER_TABLE1 = ((0.8, 0.002515, 0.002505), (0.9, 0.002480, 0.002442),
 PAPER_TABLE2 = ((0.8, 0.002550, 0.002531), (0.9, 0.002480, 0.002442),
                 (1.0, 0.004887, 0.003923))
 PAPER_EXPECTED = (0.003306, 0.002965)
+PAPER_T = 250     # the record length under which the paper's numbers are Σe²/T²
+
+
+def paper_scaled(result: Dict) -> Dict:
+    """``result`` with every cost divided by T once more (Σ_k e_k² / T², the paper's
+    scaling) and, per row with a paper value, z = (paper - mean) / std over seeds: where one
+    unseeded run of that length would put the paper's number."""
+    T = result['config']['steps']
+    out = json.loads(json.dumps(result))
+
+    def scale(row):
+        for f in ('kf', 'rs'):
+            row[f] = {'mean': row[f]['mean'] / T, 'std': row[f]['std'] / T}
+        row['rs_minus_kf'] = {k: v / T for k, v in row['rs_minus_kf'].items()}
+        if 'paper' in row:
+            row['z'] = {f: (row['paper'][f] - row[f]['mean']) / row[f]['std']
+                        for f in ('kf', 'rs')}
+
+    # The paper's Table 1 Â = 0.9 row equals its Table 2 A = 0.9 row: as if run on A = 0.9.
+    by_pair = {(r['assumed']['A'], r['true']['A']): r for r in out['grid']}
+    out['table1_true_0.9'] = []
+    for a_hat, p_kf, p_rs in PAPER_TABLE1:
+        row = json.loads(json.dumps(by_pair[(a_hat, 0.9)]))
+        row['paper'] = {'kf': p_kf, 'rs': p_rs}
+        out['table1_true_0.9'].append(row)
+    for key in ('table1', 'table2', 'grid', 'table1_true_0.9'):
+        for row in out[key]:
+            scale(row)
+    e = out['expected_cost']
+    n = out['config']['seeds']
+    for f in ('kf', 'rs'):
+        e[f] /= T
+        e[f + '_std_error'] /= T
+        std = e[f + '_std_error'] * np.sqrt(n)
+        e.setdefault('z', {})[f] = (e['paper'][f] - e[f]) / std if std > 0 else float('nan')
+    e['rs_minus_kf'] = {k: v / T for k, v in e['rs_minus_kf'].items()}
+    out['config']['scaling'] = 'paper: Σ_k=1..T e_k² / T²'
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,6 +96,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='T, steps per record; W^m averages k = 1..T (default 1000)')
     parser.add_argument('--seed-base', type=int, default=0,
                         help='first seed; records use seeds seed_base .. seed_base+N-1')
+    parser.add_argument('--paper-scaling', action='store_true',
+                        help='the paper\'s scaling: T = %d and the costs as Σe²/T² (W^m '
+                             'divided by T once more), with z-scores of the paper\'s numbers '
+                             'against the spread of one run over seeds' % PAPER_T)
     parser.add_argument('--theta', type=float, default=THETA,
                         help='risk parameter θ of the RS filter (paper: 0.5)')
     parser.add_argument('--json', action='store_true',
@@ -187,6 +231,7 @@ def _verdict(row: Dict) -> str:
 
 def format_table(result: Dict) -> str:
     cfg = result['config']
+    scaled = 'scaling' in cfg
     lines = [
         'Example 1 (Ford, DSTO-TR-0764, Section 2): Kalman filter vs risk-sensitive filter '
         f'(θ = {cfg["theta"]:g}, Q = {cfg["Q"]:g})',
@@ -194,8 +239,10 @@ def format_table(result: Dict) -> str:
         f'start at x̂ = {cfg["x0"]:g}, P0 = R0 = {cfg["P0"]:g}; W^m averages k = 1..T (2.7).',
         'Columns: W^m mean ± std over seeds; "RS<KF" = fraction of seeds where RS has the '
         'lower W^m;',
-        'RS-KF = mean paired difference ± 2 standard errors. Paper: one run, another '
-        'scaling (compare the ordering).',
+        'RS-KF = mean paired difference ± 2 standard errors. Paper: one run.',
+        ('Scaling: the paper\'s, Σ e_k² / T² (W^m / T); z = (paper - mean) / std over seeds '
+         '(KF, RS).' if scaled else 'Scaling: W^m (2.7); the paper\'s numbers are Σe²/T² at '
+         f'T = {PAPER_T} (--paper-scaling).'),
         '',
     ]
     head = (f'{"":16s} {"W^m(KF)":>18s} {"W^m(RS)":>18s} {"RS<KF":>6s} '
@@ -205,6 +252,14 @@ def format_table(result: Dict) -> str:
         d = row['rs_minus_kf']
         paper = row.get('paper')
         paper = (f'{paper["kf"]:8.6f} {paper["rs"]:8.6f}' if paper else f'{"":17s}')
+        z = row.get('z')
+        z = f'  z {z["kf"]:+5.2f} {z["rs"]:+5.2f}' if z else ''
+        if scaled:
+            return (f'{label:16s} {row["kf"]["mean"]:9.6f} ± {row["kf"]["std"]:8.6f} '
+                    f'{row["rs"]["mean"]:9.6f} ± {row["rs"]["std"]:8.6f} '
+                    f'{row["rs_better_fraction"]:6.3f} '
+                    f'{d["mean"]:+10.7f} ± {2 * d["std_error"]:9.7f}  {paper}{z}  '
+                    f'{_verdict(row)}')
         return (f'{label:16s} {row["kf"]["mean"]:9.5f} ± {row["kf"]["std"]:7.4f} '
                 f'{row["rs"]["mean"]:9.5f} ± {row["rs"]["std"]:7.4f} '
                 f'{row["rs_better_fraction"]:6.3f} '
@@ -223,8 +278,15 @@ def format_table(result: Dict) -> str:
     w_row = {'kf': {'mean': e['kf'], 'std': e['kf_std_error']},
              'rs': {'mean': e['rs'], 'std': e['rs_std_error']},
              'rs_better_fraction': e['rs_better_fraction'], 'rs_minus_kf': e['rs_minus_kf'],
-             'paper': e['paper']}
+             'paper': e['paper'], 'z': e.get('z')}
     lines.append(row_line('W(φ) (± s.e.)', w_row))
+    if scaled:
+        lines.append('')
+        lines.append('Table 1 on a true A = 0.9 (B = C = D = 1; the paper\'s Table 1 Â = 0.9 '
+                     'row is its Table 2 A = 0.9 row):')
+        lines.append(head)
+        for row in result['table1_true_0.9']:
+            lines.append(row_line(f'Â = {row["assumed"]["A"]:.1f}', row))
     lines.append('')
     lines.append('All pairs (assumed Â, D̂ = 1.2; true A, B = C = D = 1):')
     lines.append(head)
@@ -298,6 +360,9 @@ def run(args: argparse.Namespace, out=None) -> int:
         sys.stderr.write(f'example1: --theta must be finite and >= 0, got {args.theta}\n')
         return 2
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
+    paper = getattr(args, 'paper_scaling', False)
+    if paper:
+        args.steps = PAPER_T
     try:
         with executors.make_executor(getattr(args, 'workers', None),
                                      getattr(args, 'scheduler', None)) as ex:
@@ -316,6 +381,8 @@ def run(args: argparse.Namespace, out=None) -> int:
             sys.stderr.write(f'example1: --plot needs matplotlib '
                              f'(pip install "rs_estimator[plot]"): {exc}\n')
             return 1
+    if paper:
+        result = paper_scaled(result)
     if args.json:
         out.write(json.dumps(result) + '\n')
     else:
