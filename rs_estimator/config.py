@@ -874,6 +874,15 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
         if control.topic in topics:
             raise ConfigError(f'parameter control.topic={control.topic!r} is also a sensor')
 
+    if (values['adaptation.enabled'] and values['adaptation.feedback']
+            and values['adaptation.estimate'] == 'both'
+            and values['adaptation.statistics'] == 'plugin'):
+        # Measured (rs-experiment joint, README): the plug-in Ĉ is biased by +DD'K/E[x̂²],
+        # and fed back it drives Ĉ to 2.1 (DD' = 0.01) or 5.2 (DD' = 0.05) from a true C of 1.
+        raise ConfigError(
+            "parameter adaptation.statistics='plugin' with adaptation.estimate='both' and "
+            'adaptation.feedback=true is refused: fed back, the plug-in Ĉ diverges from C '
+            "(rs-experiment joint); use adaptation.statistics 'covariance' or 'exact'")
     primary = values['step.primary'] or names[0]
     if primary not in names:
         raise ConfigError(f'parameter step.primary={primary!r} is not one of '

@@ -1314,12 +1314,79 @@ def _filter_records(A, model, Y, theta, Q, x0, P0):
     return batch_filter(A, model.BBt, model.C, model.DDt, Y, theta=theta, Q=Q, x0=x0, P0=P0)
 
 
+def pass_statistics(A, model: LinearGaussianModel, Y, theta=0.0, Q=None, x0=None, P0=None,
+                    statistics: str = 'covariance'):
+    """One pass of the multi-pass estimator with (3.4)-style statistics over records
+    Y (S, T, P), per-seed A (S, N, N): the filtered x̂ (S, T, N) and Ĵ, Ô (S, N, N) over the
+    pairs k = 1..T-1.
+
+    'covariance': the one-step moments of the module docstring, summed (each term fixed when
+    its step is filtered). 'exact': the conditional expectations given the whole record,
+    from an RTS smoother with the lag-one cross covariance -- what ``statistics='exact'``
+    of :class:`AdaptiveEstimator` holds at the record's end, and the E-step of EM for A.
+    For the RS filter its x̂, P̃ = (Σ^-1 - θQ)^-1 (kernel) and Σ (last state) stand in, as
+    there. Built on the kernels' equations (batched over seeds)."""
+    from rs_estimator import kernels
+    Y = np.asarray(Y, dtype=float)
+    S, T, _ = Y.shape
+    n = model.n_states
+    A = np.broadcast_to(np.asarray(A, dtype=float), (S, n, n))
+    C, BBt, DDt = model.C, model.BBt, model.DDt
+    Q_chol = np.eye(n) if Q is None else np.linalg.cholesky(
+        np.asarray(Q, float).reshape(n, n))
+    x = np.broadcast_to(np.zeros(n) if x0 is None else np.asarray(x0, float).reshape(n),
+                        (S, n)).copy()
+    P_prop = np.broadcast_to(np.eye(n) if P0 is None else np.asarray(P0, float).reshape(n, n),
+                             (S, n, n)).copy()
+    X = np.empty((S, T, n))
+    Xp = np.empty((S, T, n))
+    R = np.empty((S, T, n, n))
+    Sig = np.empty((S, T, n, n))
+    Pp = np.empty((S, T, n, n))
+    for k in range(T):
+        if k > 0:
+            x_pred = kernels.predict_mean(x, A)
+            P_pred = kernels.time_update(P_prop, A, BBt)
+        else:
+            x_pred, P_pred = x, P_prop
+        K, Sigma, _ = kernels.posterior(P_pred, C, DDt)
+        x = kernels.update_mean(x_pred, K, kernels.innovation(Y[:, k], C, x_pred))
+        P_prop = kernels.risk_sensitive_cov(Sigma, theta, Q_chol, k)
+        X[:, k], Xp[:, k], R[:, k], Sig[:, k], Pp[:, k] = x, x_pred, P_pred, Sigma, P_prop
+    # L_k = P̃_k-1 A' R_k^-1 (k = 1..T-1), the smoother gain of both forms
+    L = _T(np.linalg.solve(R[:, 1:], A[:, None] @ Pp[:, :-1]))
+    if statistics == 'covariance':
+        xs = X[:, :-1] + (L @ (X[:, 1:] - Xp[:, 1:])[..., None])[..., 0]
+        J = _T(X[:, 1:]) @ xs + np.sum(Sig[:, 1:] @ _T(L), axis=1)
+        Og = _T(X[:, :-1]) @ X[:, :-1] + np.sum(Sig[:, :-1], axis=1)
+        return X, J, Og
+    if statistics != 'exact':
+        raise ValueError(f"pass_statistics: statistics must be 'covariance' or 'exact', got "
+                         f'{statistics!r}')
+    xs, Ps = X[:, -1], Sig[:, -1]
+    J = np.zeros((S, n, n))
+    Og = np.zeros((S, n, n))
+    for j in range(T - 2, -1, -1):
+        Lj = L[:, j]
+        xj = X[:, j] + (Lj @ (xs - Xp[:, j + 1])[..., None])[..., 0]
+        Pj = kernels.sym(Pp[:, j] + Lj @ (Ps - R[:, j + 1]) @ _T(Lj))
+        J += xs[:, :, None] * xj[:, None, :] + Ps @ _T(Lj)
+        Og += xj[:, :, None] * xj[:, None, :] + Pj
+        xs, Ps = xj, Pj
+    return X, J, Og
+
+
 def batch_multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
                      tol: Optional[float] = None, theta=0.0, Q=None, x0=None,
-                     P0=None) -> BatchMultiPassResult:
+                     P0=None, statistics: str = 'plugin') -> BatchMultiPassResult:
     """:func:`multi_pass` over many records Y (S, T, P) at once (per-seed Â as a batch of
     models in :func:`rs_estimator.filters.batch_filter`; for N = P = 1 its elementwise
-    scalar form). Equal to the serial version to round-off."""
+    scalar form). Equal to the serial version to round-off.
+
+    ``statistics``: 'plugin' refits A to the filtered x̂ (the paper); 'covariance' and
+    'exact' refit it to the statistics of :func:`pass_statistics` ('exact' is EM for A)."""
+    if statistics not in STATISTICS:
+        raise ValueError(f'statistics must be one of {STATISTICS}, got {statistics!r}')
     Y = np.asarray(Y, dtype=float)
     if Y.ndim != 3:
         raise ValueError(f'Y must be (S, T, P), got shape {Y.shape}')
@@ -1341,12 +1408,18 @@ def batch_multi_pass(model: LinearGaussianModel, Y, A0=None, passes: int = 10,
     count = np.zeros(S, dtype=int)
     As[:, 0] = A
     for pass_no in range(passes + 1):
-        X = _filter_records(A, model, Y, theta, Q, x0, P0)
+        if statistics == 'plugin' or pass_no == passes:
+            X = _filter_records(A, model, Y, theta, Q, x0, P0)
+        else:
+            X, J, Og = pass_statistics(A, model, Y, theta, Q, x0, P0, statistics)
         oe[:, pass_no] = _output_error(Y, X, C)
         pe[:, pass_no] = _prediction_error(Y, X, A, C)
         if pass_no == passes:
             break
-        A_new, Og = least_squares_A(X)
+        if statistics == 'plugin':
+            A_new, Og = least_squares_A(X)
+        else:
+            A_new = _T(np.linalg.solve(_T(Og), _T(J)))
         bad = (np.linalg.cond(Og) > 1e12) | ~np.all(np.isfinite(A_new), axis=(-2, -1))
         if np.any(bad & ~done):
             raise ValueError(f'batch_multi_pass: Σ x̂ x̂\' singular for seeds '
@@ -1381,5 +1454,5 @@ __all__: Sequence[str] = (
     'BatchMultiPassResult', 'ExtendedLeastSquares', 'MultiPassResult', 'PARAMETERS',
     'STATISTICS', 'batch_adaptive_filter', 'batch_multi_pass', 'existence_after_feedback',
     'filter_step_terms', 'least_squares_A', 'AdaptationLoop', 'feedback_margins',
-    'feedback_existence_problem', 'make_filter', 'multi_pass', 'steps_to_converge',
-    'uniform_theta_bound')
+    'feedback_existence_problem', 'make_filter', 'multi_pass', 'pass_statistics',
+    'steps_to_converge', 'uniform_theta_bound')

@@ -198,3 +198,27 @@ def test_config_accepts_exact_and_the_pipeline_runs_the_librarys_loop():
     assert abs(ref.estimator.A_hat.item() - 0.9) > 0.05          # it moved off the prior
     with pytest.raises(ConfigError, match='adaptation.statistics'):
         load_config(dict(params, **{'adaptation.statistics': 'smoothed'}))
+
+
+@pytest.mark.parametrize('statistics', ['covariance', 'exact'])
+@pytest.mark.parametrize('theta', [0.0, 35.0])
+def test_batched_pass_statistics_equal_the_online_estimator_at_the_records_end(statistics,
+                                                                               theta):
+    """The multi-pass estimator's (3.4)-style statistics (batched over seeds) are what the
+    online estimator holds after the last step of each record."""
+    from rs_estimator.estimation import pass_statistics
+    true = LinearGaussianModel(A=0.9, B=0.1, C=1.0, D=0.1)
+    m = true.replace(A=0.6, C=0.6)
+    Y = np.stack([simulate(true, 150, seed=s).y for s in range(3)])
+    _, J, Og = pass_statistics(np.full((3, 1, 1), 0.6), m, Y, theta, P0=np.array([[0.01]]),
+                               statistics=statistics)
+    for s in range(3):
+        f = KalmanFilter(m, P0=[[0.01]]) if theta == 0.0 else RiskSensitiveFilter(
+            m, theta=theta, R0=[[0.01]])
+        af = AdaptiveFilter(f, AdaptiveEstimator(m, estimate='A', statistics=statistics,
+                                                 warmup=1))
+        for y in Y[s]:
+            af.step(y)
+        got = af.estimator.statistics_arrays
+        np.testing.assert_allclose(J[s], got['J'], rtol=1e-11)
+        np.testing.assert_allclose(Og[s], got['O_A'], rtol=1e-11)

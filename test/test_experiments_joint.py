@@ -1,0 +1,42 @@
+"""``rs-experiment joint`` and the configuration rule it decides: joint estimation of A and
+C with plug-in statistics and feedback is refused."""
+
+import argparse
+import json
+
+import pytest
+
+from rs_estimator.config import ConfigError, load_config
+from rs_estimator.experiments import joint
+
+BASE = {'model.A': [0.6], 'model.B': [0.1], 'model.C': [0.8], 'model.D': [0.1],
+        'measurements.names': ['pos'], 'measurements.pos.topic': '/pos',
+        'measurements.pos.type': 'geometry_msgs/msg/Vector3Stamped',
+        'measurements.pos.fields': ['vector.x'], 'adaptation.enabled': True,
+        'adaptation.estimate': 'both', 'adaptation.feedback': True}
+
+
+def test_plugin_joint_estimation_with_feedback_is_refused_naming_the_parameters():
+    with pytest.raises(ConfigError, match=r"adaptation.statistics='plugin' with "
+                       r"adaptation.estimate='both' and adaptation.feedback=true"):
+        load_config(dict(BASE, **{'adaptation.statistics': 'plugin'}))
+    for stats in ('covariance', 'exact'):
+        assert load_config(dict(BASE, **{'adaptation.statistics': stats})).adaptation.\
+            statistics == stats
+    for change in ({'adaptation.feedback': False}, {'adaptation.estimate': 'A'},
+                   {'adaptation.enabled': False}):
+        load_config(dict(BASE, **{'adaptation.statistics': 'plugin'}, **change))
+
+
+def test_the_measurement_behind_the_rule(capsys):
+    """Fed back, the plug-in Ĉ runs away from C = 1; with covariance or exact statistics the
+    KF-driven Ĉ stays near it (3 seeds x 800 steps: the effect is many spreads wide)."""
+    parser = argparse.ArgumentParser()
+    joint.add_arguments(parser)
+    assert joint.run(parser.parse_args(['--seeds', '3', '--steps', '800', '--json'])) == 0
+    rows = json.loads(capsys.readouterr().out)['rows']
+    by = {(r['DDt'], r['statistics'], r['driver']): r for r in rows}
+    for ddt in (0.01, 0.05):
+        assert by[(ddt, 'plugin', 'kf')]['C_5'] > 1.5
+        for stats in ('covariance', 'exact'):
+            assert abs(by[(ddt, stats, 'kf')]['C_median'] - 1.0) < 0.25
