@@ -111,3 +111,48 @@ def test_dispatcher_runs_example2(capsys):
     from rs_estimator.experiments import main
     assert main(['example2'] + ARGS + ['--json']) == 0
     assert 'rs_closer_fraction' in json.loads(capsys.readouterr().out)
+
+
+def _em_pass(model, y, theta):
+    """One pass with the exact statistics of (3.4) over the record, written here: the filter
+    object's run, then an RTS smoother with the lag-one cross term (scalar model)."""
+    from rs_estimator.filters import KalmanFilter, RiskSensitiveFilter
+    f = KalmanFilter(model, P0=[[0.01]]) if theta == 0.0 else RiskSensitiveFilter(
+        model, theta=theta, Q=1.0, R0=[[0.01]])
+    run = f.run_steps(y)
+    x, sig = run.x[:, 0], run.P[:, 0, 0]
+    xp, R = run.x_pred[:, 0], run.P_pred[:, 0, 0]
+    pp = 1.0 / (1.0 / sig - theta)                      # (Σ^-1 - θQ)^-1
+    a = model.A.item()
+    xs, ps, J, O_ = x[-1], sig[-1], 0.0, 0.0
+    for j in range(len(x) - 2, -1, -1):
+        L = pp[j] * a / R[j + 1]
+        xj = x[j] + L * (xs - xp[j + 1])
+        pj = pp[j] + L * (ps - R[j + 1]) * L
+        J += xs * xj + ps * L
+        O_ += xj * xj + pj
+        xs, ps = xj, pj
+    return J / O_, x
+
+
+def test_exact_statistics_multi_pass_is_em_with_a_smoother_written_here():
+    out, _ = example2.compute(seeds=SEEDS, length=LENGTH, passes=PASSES, seed_base=BASE,
+                              statistics='exact')
+    assert out['setting']['statistics'] == 'exact'
+    truth = LinearGaussianModel(A=0.9, B=0.1, C=1.0, D=0.1)
+    finals = {0.0: [], 35.0: []}
+    common = {0.0: [], 35.0: []}
+    for seed in range(BASE, BASE + SEEDS):
+        y = simulate(truth, LENGTH, seed=seed).y
+        for theta in finals:
+            a = 0.6
+            for _ in range(PASSES):
+                a, _x = _em_pass(LinearGaussianModel(A=a, B=0.1, C=0.6, D=0.1), y, theta)
+            finals[theta].append(a)
+            _, xk = _em_pass(LinearGaussianModel(A=a, B=0.1, C=0.6, D=0.1), y, 0.0)
+            common[theta].append(np.mean((y[1:, 0] - 0.6 * xk[1:]) ** 2))
+    assert out['kf']['A_mean'] == pytest.approx(np.mean(finals[0.0]), rel=1e-9)
+    assert out['rs']['A_mean'] == pytest.approx(np.mean(finals[35.0]), rel=1e-9)
+    cf = out['common_filter']
+    assert cf['kf_output_error_mean'] == pytest.approx(np.mean(common[0.0]), rel=1e-9)
+    assert cf['rs_output_error_mean'] == pytest.approx(np.mean(common[35.0]), rel=1e-9)

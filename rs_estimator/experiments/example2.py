@@ -28,8 +28,9 @@ import time
 import numpy as np
 
 from rs_estimator.estimation import (
-    batch_adaptive_filter, batch_multi_pass, steps_to_converge, uniform_theta_bound)
-from rs_estimator.filters import existence_bound
+    STATISTICS, AdaptiveEstimator, AdaptiveFilter, BatchAdaptiveRun, batch_adaptive_filter,
+    batch_multi_pass, make_filter, steps_to_converge, uniform_theta_bound)
+from rs_estimator.filters import batch_filter, existence_bound
 from rs_estimator.model import LinearGaussianModel
 from rs_estimator.plant import simulate
 
@@ -50,6 +51,10 @@ def add_arguments(parser):
     parser.add_argument('--length', type=int, default=1000, help='data points (default 1000)')
     parser.add_argument('--passes', type=int, default=10, help='passes (default 10)')
     parser.add_argument('--theta', type=float, default=35.0, help='θ for C̄=0.6 (default 35)')
+    parser.add_argument('--statistics', choices=STATISTICS, default='plugin',
+                        help='statistics of the fits: plugin (x̂x̂\', the paper), covariance '
+                             '(one-step moments), exact (conditional expectations given all '
+                             'the data: the smoother, EM for A); default plugin')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
     parser.add_argument('--plot', metavar='PNG', help='write Â per pass and Â_k online')
 
@@ -93,12 +98,25 @@ def _cached(key, fn):
     return _CACHE[key]
 
 
-def _multi_pass_setting(Y, C_bar, theta, passes, a0=A0):
+def common_filter_output_error(Y, A_hat, C_bar) -> np.ndarray:
+    """Each seed's estimated Â (S,) scored by one common filter: the Kalman filter with
+    (Â, C̄, B̄, D̄) -- 1/T Σ_k=1..T (y_k - C̄ x̂_k)² per seed. (Scoring each model with its own
+    filter mixes the model with the filter's θ.)"""
+    assumed = TRUE.replace(C=C_bar)
+    X = batch_filter(A_hat.reshape(-1, 1, 1), assumed.BBt, assumed.C, assumed.DDt, Y,
+                     P0=np.array([[R0]]))
+    e = Y[:, 1:, 0] - C_bar * X[:, 1:, 0]
+    return np.mean(e * e, axis=1)
+
+
+def _multi_pass_setting(Y, C_bar, theta, passes, a0=A0, statistics='plugin'):
     assumed = TRUE.replace(A=a0, C=C_bar)
-    tag = (id(Y), Y.shape, C_bar, passes, a0)
+    tag = (id(Y), Y.shape, C_bar, passes, a0, statistics)
     kf = _cached(('kf',) + tag, lambda: batch_multi_pass(assumed, Y, A0=a0, passes=passes,
-                                                         theta=0.0, P0=R0))
-    rs = batch_multi_pass(assumed, Y, A0=a0, passes=passes, theta=theta, P0=R0)
+                                                         theta=0.0, P0=R0,
+                                                         statistics=statistics))
+    rs = batch_multi_pass(assumed, Y, A0=a0, passes=passes, theta=theta, P0=R0,
+                          statistics=statistics)
     bound = _cached(('bound', C_bar, a0), lambda: existence_bound(assumed,
                                                                   R0=np.array([[R0]])))
     out = {'C_bar': C_bar, 'theta': theta,
@@ -106,14 +124,33 @@ def _multi_pass_setting(Y, C_bar, theta, passes, a0=A0):
            'theta_bound_at_A0': bound,
            'kf': _summary(kf), 'rs': _summary(rs)}
     out.update(_compare(kf, rs))
+    ck = common_filter_output_error(Y, kf.A_final[:, 0, 0], C_bar)
+    cr = common_filter_output_error(Y, rs.A_final[:, 0, 0], C_bar)
+    out['common_filter'] = {'kf_output_error_mean': float(ck.mean()),
+                            'rs_output_error_mean': float(cr.mean()),
+                            'rs_higher_fraction': float(np.mean(cr > ck))}
     return out, kf, rs
 
 
 def _online(Y, assumed, theta, warmup, a0, statistics='plugin'):
-    run = batch_adaptive_filter(assumed, Y, theta=theta, P0=R0, estimate='A',
-                                statistics=statistics, warmup=warmup, feedback=True,
-                                A0=np.array([[a0]]))
-    return run
+    if statistics != 'exact':
+        return batch_adaptive_filter(assumed, Y, theta=theta, P0=R0, estimate='A',
+                                     statistics=statistics, warmup=warmup, feedback=True,
+                                     A0=np.array([[a0]]))
+    # 'exact' has no batched form: AdaptiveFilter seed by seed (the same semantics).
+    S, T, _ = Y.shape
+    m0 = assumed.replace(A=a0)
+    x = np.empty((S, T, 1))
+    A = np.empty((S, T, 1, 1))
+    for s in range(S):
+        af = AdaptiveFilter(make_filter(m0, theta, P0=np.array([[R0]])),
+                            AdaptiveEstimator(m0, estimate='A', statistics='exact',
+                                              warmup=warmup), feedback=True)
+        for k in range(T):
+            x[s, k] = af.step(Y[s, k])
+            A[s, k] = af.estimator.A_hat
+    return BatchAdaptiveRun(x=x, A_hat=A, C_hat=np.broadcast_to(assumed.C, (S, T, 1, 1)),
+                            ready=np.ones((S, T), bool), fed_back=np.ones((S, T), bool))
 
 
 def _online_summary(run, Y, C_bar) -> dict:
@@ -150,43 +187,48 @@ def _speed(run, tol) -> dict:
             '_settle': settle}
 
 
-def compute(seeds=200, length=1000, passes=10, theta=35.0, seed_base=0):
+def compute(seeds=200, length=1000, passes=10, theta=35.0, seed_base=0, statistics='plugin'):
     """All Example 2 numbers; returns (summary dict, traces for plotting)."""
     t0 = time.perf_counter()
     Y = np.stack([simulate(TRUE, length, seed=seed_base + s).y for s in range(seeds)])
-    main, kf, rs = _multi_pass_setting(Y, 0.6, theta, passes)
+    main, kf, rs = _multi_pass_setting(Y, 0.6, theta, passes, statistics=statistics)
     out = dict(main)
     out['setting'] = {'A': A_TRUE, 'C': 1.0, 'B': 0.1, 'D': 0.1, 'C_bar': 0.6, 'B_bar': 0.1,
                       'D_bar': 0.1, 'A0': A0, 'length': length, 'passes': passes,
                       'theta': theta, 'Q': 1.0, 'R0': R0, 'seeds': seeds,
-                      'seed_base': seed_base, 'statistics': 'plugin'}
+                      'seed_base': seed_base, 'statistics': statistics}
     out['paper'] = PAPER
     others = []
     for C_bar in (0.8, 0.9):
         bound = uniform_theta_bound(TRUE.replace(C=C_bar))
         for th in (theta, round(PAPER_MARGIN * bound, 2)):
-            o, _, _ = _multi_pass_setting(Y, C_bar, th, passes)
+            o, _, _ = _multi_pass_setting(Y, C_bar, th, passes, statistics=statistics)
             others.append(o)
     out['other_settings'] = others
     out['initial_guesses'] = []
     for a0 in (0.3, 0.95):
-        o, _, _ = _multi_pass_setting(Y, 0.6, theta, passes, a0=a0)
+        o, _, _ = _multi_pass_setting(Y, 0.6, theta, passes, a0=a0, statistics=statistics)
         out['initial_guesses'].append({'A0': a0, 'kf_A_mean': o['kf']['A_mean'],
                                        'rs_A_mean': o['rs']['A_mean']})
 
     # The online estimator (3.3)/(3.6) on the same data: Â_k fed back into the filter.
     assumed = TRUE.replace(A=A0, C=0.6)
     warmup = 20
-    on_kf = _online(Y, assumed, 0.0, warmup, A0)
-    on_rs = _online(Y, assumed, theta, warmup, A0)
+    on_kf = _online(Y, assumed, 0.0, warmup, A0, statistics)
+    on_rs = _online(Y, assumed, theta, warmup, A0, statistics)
     skf, srs = _online_summary(on_kf, Y, 0.6), _online_summary(on_rs, Y, 0.6)
     online = {'setting': {'C_bar': 0.6, 'A0': A0, 'theta': theta, 'warmup': warmup,
-                          'forgetting': 1.0, 'statistics': 'plugin', 'feedback': True},
+                          'forgetting': 1.0, 'statistics': statistics, 'feedback': True},
               'kf': {k: v for k, v in skf.items() if not k.startswith('_')},
               'rs': {k: v for k, v in srs.items() if not k.startswith('_')},
               'rs_closer_fraction': float(np.mean(np.abs(srs['_A'] - A_TRUE)
                                                   < np.abs(skf['_A'] - A_TRUE))),
               'rs_lower_output_error_fraction': float(np.mean(srs['_oe'] < skf['_oe']))}
+    ck = common_filter_output_error(Y, skf['_A'], 0.6)
+    cr = common_filter_output_error(Y, srs['_A'], 0.6)
+    online['common_filter'] = {'kf_output_error_mean': float(ck.mean()),
+                               'rs_output_error_mean': float(cr.mean()),
+                               'rs_higher_fraction': float(np.mean(cr > ck))}
     out['online'] = online
     # The same with the filter covariance added to the statistics (E[xx'|y] ≈ x̂x̂' + P).
     cov = {'setting': dict(online['setting'], statistics='covariance')}
@@ -233,8 +275,10 @@ def _fmt_row(name, d):
 
 def format_text(out) -> str:
     s = out['setting']
+    cf = out['common_filter']
     lines = [f'Example 2: multi-pass estimation of A (true A = {A_TRUE}), {s["seeds"]} seeds '
-             f'x {s["length"]} points, {s["passes"]} passes, Â^0 = {s["A0"]}, R0 = {s["R0"]}',
+             f'x {s["length"]} points, {s["passes"]} passes, Â^0 = {s["A0"]}, R0 = {s["R0"]}, '
+             f'statistics {s["statistics"]}',
              f'C̄ = 0.6, θ = {out["theta"]:g} (uniform bound {out["theta_uniform_bound"]:.4g}, '
              f'bound at Â^0 {out["theta_bound_at_A0"]:.4g})',
              _fmt_row('KF', out['kf']) + f'   (paper: Â = {PAPER["kf_A"]}, '
@@ -244,6 +288,9 @@ def format_text(out) -> str:
              f'  RS closer to A in {out["rs_closer_fraction"]:.1%} of seeds; lower output '
              f'error in {out["rs_lower_output_error_fraction"]:.1%}; lower prediction error '
              f'|y - C̄Âx̂_k-1|² in {out["rs_lower_prediction_error_fraction"]:.1%}',
+             f'  each Â scored by one common Kalman filter: output error KF-estimated '
+             f'{cf["kf_output_error_mean"]:.6f}, RS-estimated {cf["rs_output_error_mean"]:.6f}'
+             f' (RS-estimated higher on {cf["rs_higher_fraction"]:.1%} of seeds)',
              f'  largest |Â^{s["passes"]} - Â^{s["passes"] - 1}|: KF '
              f'{out["kf"]["last_pass_change_max"]:.2e}, '
              f'RS {out["rs"]["last_pass_change_max"]:.2e}',
@@ -258,11 +305,14 @@ def format_text(out) -> str:
         f'Â^0 = {g["A0"]}: KF {g["kf_A_mean"]:.4f}, RS {g["rs_A_mean"]:.4f}'
         for g in out['initial_guesses']))
     on = out['online']
-    lines += ['Online estimator (3.3)/(3.6), Â_k fed back, plug-in statistics, warm-up '
-              f'{on["setting"]["warmup"]}:',
+    ocf = on['common_filter']
+    lines += [f'Online estimator (3.3)/(3.6), Â_k fed back, {on["setting"]["statistics"]} '
+              f'statistics, warm-up {on["setting"]["warmup"]}:',
               _fmt_row('KF', on['kf']), _fmt_row('RS', on['rs']),
               f'  RS closer in {on["rs_closer_fraction"]:.1%}, lower output error in '
-              f'{on["rs_lower_output_error_fraction"]:.1%}']
+              f'{on["rs_lower_output_error_fraction"]:.1%}; one common KF: KF-estimated '
+              f'{ocf["kf_output_error_mean"]:.6f}, RS-estimated {ocf["rs_output_error_mean"]:.6f}'
+              f' (RS higher on {ocf["rs_higher_fraction"]:.1%})']
     oc = out['online_covariance']
     lines += ['Online estimator with covariance statistics (x̂x̂\' + P):',
               _fmt_row('KF', oc['kf']), _fmt_row('RS', oc['rs']),
@@ -270,7 +320,8 @@ def format_text(out) -> str:
               f'{oc["rs_lower_output_error_fraction"]:.1%}']
     cv = out['convergence']
     lines.append(f'Convergence from Â_0 = {cv["setting"]["A0"]} with the true model in the set '
-                 f'(C̄ = 1), |Â_k - A| < {cv["setting"]["tol"]}:')
+                 f'(C̄ = 1), plug-in statistics, |Â_k - A| < {cv["setting"]["tol"]} '
+                 '(see rs-experiment convergence):')
     for name in ('kf', 'rs', 'rs_theta10'):
         c = cv[name]
         lines.append(f'  {name:<10} θ={c["theta"]:<5g} first within: median '
@@ -313,7 +364,8 @@ def run(args) -> int:
         print('example2: need --seeds >= 2, --length >= 20, --passes >= 1', file=sys.stderr)
         return 2
     out, traces = compute(seeds=args.seeds, length=args.length, passes=args.passes,
-                          theta=args.theta, seed_base=args.seed_base)
+                          theta=args.theta, seed_base=args.seed_base,
+                          statistics=getattr(args, 'statistics', 'plugin'))
     if args.plot:
         out['plot'] = plot(args.plot, out, traces)
     if args.json:
