@@ -14,6 +14,7 @@ COMMANDS = {
     'example1': 'Example 1: KF vs RS filter under model error (Tables 1 and 2)',
     'example2': 'Example 2: multi-pass and online estimation of A, KF- vs RS-driven',
     'damage': 'A plant whose A changes mid-run, tracked by the adaptive estimator',
+    'convergence': 'Does the RS-driven estimator converge faster from a poor guess? Sign test',
     'joint': 'Joint A and C estimation, fed back, under plugin / covariance / exact statistics',
 }
 
