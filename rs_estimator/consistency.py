@@ -90,6 +90,13 @@ def chi2_ppf(p: float, dof: float) -> float:
     return 0.5 * (lo + hi)
 
 
+def chi2_bounds(dof: float, probability: float = 0.95, scale: float = 1.0):
+    """Two-sided χ²_dof bounds of ``probability``, divided by ``scale``: e.g. the bounds of
+    an average of ``scale`` NEES values of a consistent filter (dof = scale · N)."""
+    alpha = 1.0 - probability
+    return chi2_ppf(alpha / 2.0, dof) / scale, chi2_ppf(1.0 - alpha / 2.0, dof) / scale
+
+
 def gate_threshold(probability: float, p: int) -> float:
     """The NIS gate: the χ²_P quantile of ``probability``."""
     return chi2_ppf(probability, p)

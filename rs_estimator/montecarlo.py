@@ -395,8 +395,24 @@ class SweepStats:
     kf_n: np.ndarray
     kf_wm1: np.ndarray
     kf_wm2: np.ndarray
+    nees1: Optional[np.ndarray] = None      # Σ over runs of the run's mean NEES (nees=True)
+    nees2: Optional[np.ndarray] = None
+    nees_in: Optional[np.ndarray] = None    # runs whose mean NEES is inside its χ² bounds
+    kf_nees1: Optional[np.ndarray] = None
+    kf_nees2: Optional[np.ndarray] = None
+    kf_nees_in: Optional[np.ndarray] = None
 
-    FIELDS = ('n', 'wm1', 'wm2', 'oe1', 'oe2', 'better', 'kf_n', 'kf_wm1', 'kf_wm2')
+    FIELDS = ('n', 'wm1', 'wm2', 'oe1', 'oe2', 'better', 'kf_n', 'kf_wm1', 'kf_wm2',
+              'nees1', 'nees2', 'nees_in', 'kf_nees1', 'kf_nees2', 'kf_nees_in')
+
+    def __post_init__(self):
+        # Sweeps saved before NEES was measured load with these at 0.
+        for f in self.FIELDS[9:]:
+            if getattr(self, f) is None:
+                shape = (self.n if not f.startswith('kf_') else self.kf_n).shape
+                a = np.empty(shape, dtype=object)
+                a.fill(0)
+                object.__setattr__(self, f, a)
 
     @classmethod
     def zeros(cls, A: int, n_theta: int, M: int) -> 'SweepStats':
@@ -417,6 +433,10 @@ class SweepStats:
 
 def _mean(s1, n):
     return np.vectorize(lambda a, b: _to_float(a, b) if b else math.nan, otypes=[float])(s1, n)
+
+
+def _ratio(count, n):
+    return np.vectorize(lambda b, c: b / c if c else math.nan, otypes=[float])(count, n)
 
 
 def _std(s1, s2, n):
@@ -451,6 +471,7 @@ class SweepResult:
     oe: Optional[np.ndarray] = None
     wm_kf: Optional[np.ndarray] = None
     timing: dict = field(default_factory=dict, compare=False)
+    nees_states: int = 0          # N when the sweep measured NEES (nees=True), else 0
 
     # -- summaries --------------------------------------------------------------------------
     @property
@@ -469,6 +490,37 @@ class SweepResult:
 
     def std_output_error(self) -> np.ndarray:
         return _std(self.stats.oe1, self.stats.oe2, self.stats.n)
+
+    def anees(self) -> np.ndarray:
+        """ANEES per (A, Θ, M): the NEES e_k' Σ_k^-1 e_k (Σ_k the filter's own posterior
+        covariance: KF P_k, RS Σ_k) averaged over k = 1..T and the runs (``nees=True``)."""
+        return _mean(self.stats.nees1, self.stats.n)
+
+    def kf_anees(self) -> np.ndarray:
+        return _mean(self.stats.kf_nees1, self.stats.kf_n)
+
+    def anees_bounds(self, level: float = 0.95) -> Tuple[np.ndarray, np.ndarray]:
+        """Two-sided χ² bounds of the ANEES of a consistent filter over n runs × T steps:
+        χ²_{nTN}((1 ± level)/2) / (nT) per (A, Θ, M) (the steps of a run are correlated, so
+        this treats them as independent: a first-order check, as in Bar-Shalom's)."""
+        from rs_estimator.consistency import chi2_bounds
+        N = self.nees_states
+        lo = np.full(self.stats.n.shape, np.nan)
+        hi = np.full(self.stats.n.shape, np.nan)
+        cache = {}
+        for idx, n in np.ndenumerate(self.stats.n):
+            if n:
+                if n not in cache:
+                    cache[n] = chi2_bounds(n * self.T * N, level, n * self.T)
+                lo[idx], hi[idx] = cache[n]
+        return lo, hi
+
+    def nees_in_fraction(self) -> np.ndarray:
+        """Fraction of runs whose own mean NEES lies in χ²_{TN}((1 ± 0.95)/2) / T."""
+        return _ratio(self.stats.nees_in, self.stats.n)
+
+    def kf_nees_in_fraction(self) -> np.ndarray:
+        return _ratio(self.stats.kf_nees_in, self.stats.kf_n)
 
     def kf_mean_wm(self) -> np.ndarray:
         return _mean(self.stats.kf_wm1, self.stats.kf_n)
@@ -557,6 +609,8 @@ class SweepResult:
             meta = json.loads(bytes(z['meta']).decode())
             stats = {}
             for f in SweepStats.FIELDS:
+                if f not in meta['stats']:
+                    continue                    # saved before the field existed: zeros
                 a = np.empty(len(meta['stats'][f]), dtype=object)
                 a[:] = [int(v) for v in meta['stats'][f]]
                 stats[f] = a.reshape(meta['shapes'][f])
@@ -613,6 +667,8 @@ class _SweepSpec:
     keep_runs: bool
     output_error: bool
     exact: bool
+    nees_U: Optional[dict] = None           # per (a, θ): inv(chol(Σ_k))' (n, N, N)
+    nees_run_bounds: Tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -662,12 +718,19 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
                              exact=spec.exact, noise=noises[L, Mw], reuse=True)
         t1, c1 = time.perf_counter(), time.thread_time()
         for a, model in enumerate(spec.assumed):
-            kf_cost, kf_out = _costs(model, Y, spec.seqs[a, None], spec.fx0, X,
-                                     spec.output_error)
+            U = spec.nees_U
+            kf_cost, kf_out, kf_nees = _costs(model, Y, spec.seqs[a, None], spec.fx0, X,
+                                              spec.output_error,
+                                              None if U is None else U[a, None])
             kf_cost = kf_cost[:R]
             stats.kf_n[a, m] += R
             stats.kf_wm1[a, m] += exact_sum(kf_cost)
             stats.kf_wm2[a, m] += exact_sum(kf_cost * kf_cost)
+            if kf_nees is not None:
+                kf_nees = kf_nees[:R]
+                stats.kf_nees1[a, m] += exact_sum(kf_nees)
+                stats.kf_nees2[a, m] += exact_sum(kf_nees * kf_nees)
+                stats.kf_nees_in[a, m] += _inside(kf_nees, spec.nees_run_bounds)
             if wm_kf is not None:
                 wm_kf[a, m] = kf_cost
             run_steps += R * (T + 1)
@@ -675,11 +738,17 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
                 if not spec.admissible[a, t]:
                     continue
                 if spec.thetas[t] == 0.0:
-                    cost, out = kf_cost, kf_out
+                    cost, out, nees = kf_cost, kf_out, kf_nees
                 else:
-                    cost, out = _costs(model, Y, spec.seqs[a, t], spec.fx0, X,
-                                       spec.output_error)
+                    cost, out, nees = _costs(model, Y, spec.seqs[a, t], spec.fx0, X,
+                                             spec.output_error,
+                                             None if U is None else U[a, t])
                     run_steps += R * (T + 1)
+                if nees is not None:
+                    nees = nees[:R]
+                    stats.nees1[a, t, m] += exact_sum(nees)
+                    stats.nees2[a, t, m] += exact_sum(nees * nees)
+                    stats.nees_in[a, t, m] += _inside(nees, spec.nees_run_bounds)
                 cost = cost[:R]
                 out = None if out is None else out[:R]
                 stats.n[a, t, m] += R
@@ -704,6 +773,16 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
                                          'simulate_run_steps': (m_hi - m_lo) * R * (T + 1)})
 
 
+def _inside(values: np.ndarray, bounds) -> int:
+    return int(np.count_nonzero((values >= bounds[0]) & (values <= bounds[1])))
+
+
+def _nees_factor(seq) -> np.ndarray:
+    """U_k = inv(chol(Σ_k))' per step, so that e_k' Σ_k^-1 e_k = |e_k U_k|² (row e_k)."""
+    L = np.linalg.cholesky(seq.Sigma)
+    return np.ascontiguousarray(np.swapaxes(np.linalg.inv(L), -1, -2))
+
+
 def run_bytes(model: LinearGaussianModel, T: int) -> int:
     """An upper bound of the bytes one run of a chunk holds while it is simulated and
     filtered (T + 1 samples): its noise (L + M per step), x twice (N > 1: the runs-last
@@ -723,7 +802,8 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
               max_bytes: int = 256 << 20, chunk_runs: Optional[int] = None,
               models_per_chunk: Optional[int] = None,
               executor: Optional[Executor] = None, exact_simulation: bool = False,
-              progress: Optional[Callable[[int, int], None]] = None) -> SweepResult:
+              progress: Optional[Callable[[int, int], None]] = None,
+              nees: bool = False) -> SweepResult:
     """W^m (2.7), W(φ) (2.5) and the output error of the filters over a Monte Carlo sweep.
 
     Each seed and true model α of ``true_models`` gives a record of T + 1 samples
@@ -749,6 +829,11 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     finished (save it, run the failed seeds, merge).
     ``exact_simulation``: records bit-equal to :func:`rs_estimator.plant.simulate` for N > 1
     too (see :func:`simulate_runs`; a 3-4x slower simulation for N = 6).
+    ``nees``: also the consistency of each filter's reported covariance under the model
+    error: the NEES e_k' Σ_k^-1 e_k per run averaged over k = 1..T (KF: its P_k; RS: its
+    Σ_k), summed exactly like the costs: :meth:`SweepResult.anees` with its two-sided χ²
+    bounds (:meth:`SweepResult.anees_bounds`) and the fraction of runs inside their own
+    bounds (:meth:`SweepResult.nees_in_fraction`). One more product per step.
     """
     t_wall = time.perf_counter()
     assumed_list = [assumed] if isinstance(assumed, LinearGaussianModel) else list(assumed)
@@ -781,6 +866,11 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
                 admissible[a, t] = False
             seqs[a, t] = seq
 
+    nees_U, run_bounds = None, (0.0, 0.0)
+    if nees:
+        from rs_estimator.consistency import chi2_bounds
+        nees_U = {k: (_nees_factor(q) if q.Sigma.shape[0] else None) for k, q in seqs.items()}
+        run_bounds = chi2_bounds(T * N, 0.95, T)
     executor = InProcessExecutor() if executor is None else executor
     if not isinstance(executor, InProcessExecutor):
         # what a worker needs of a gain sequence (2.14): F and K; the covariances stay here
@@ -803,7 +893,8 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
                       admissible=admissible, seqs=seqs, seeds=seeds, T=T,
                       x0=None if x0 is None else np.asarray(x0, dtype=float),
                       prior=prior, fx0=fx0, keep_runs=keep_runs, output_error=output_error,
-                      exact=bool(exact_simulation))
+                      exact=bool(exact_simulation), nees_U=nees_U,
+                      nees_run_bounds=run_bounds)
     parts, failures = {}, []
     for done, (i, chunk, exc) in enumerate(executor.map_unordered(_run_chunk, ranges,
                                                                   shared=spec), 1):
@@ -867,10 +958,12 @@ def _assemble(spec, names, mset, seed_ranges, groups, done, parts, chunk_runs, p
     return SweepResult(assumed_names=names, model_names=tuple(mset.names),
                        probabilities=np.asarray(mset.probabilities, dtype=float),
                        thetas=spec.thetas, seeds=spec.seeds[idx], T=spec.T, stats=stats,
-                       admissible=spec.admissible, timing=timing, **runs)
+                       admissible=spec.admissible, timing=timing,
+                       nees_states=spec.true[0].n_states if spec.nees_U is not None else 0,
+                       **runs)
 
 
-def _costs(model, Y, seq, x0, Xt, output_error=True):
+def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
     """Per-run W^m (2.7) and output error 1/T Σ |y_k - C x̂_k|² (or None), over k = 1..T.
 
     The recursion (2.14) and the sums run together, step by step over (runs, N) buffers, so
@@ -893,6 +986,8 @@ def _costs(model, Y, seq, x0, Xt, output_error=True):
     acc = np.zeros((R, N))
     acc_o = np.zeros((R, P)) if output_error else None
     eo = np.empty((R, P))
+    acc_n = np.zeros((R, N)) if U is not None else None
+    zn = np.empty((R, N))
     for k in range(T1):
         i = k if k < n_tv else seq.n - 1
         np.matmul(x, Ft[i], out=nxt)
@@ -905,6 +1000,13 @@ def _costs(model, Y, seq, x0, Xt, output_error=True):
         if k == 0:
             continue
         np.subtract(Xt[k], x, out=tmp)
+        if U is not None:           # NEES: |e_k U_k|² = e_k' Σ_k^-1 e_k
+            if N == 1:
+                np.multiply(tmp, U[i, 0, 0], out=zn)
+            else:
+                np.matmul(tmp, U[i], out=zn)
+            zn *= zn
+            acc_n += zn
         tmp *= tmp
         acc += tmp
         if output_error:
@@ -914,9 +1016,10 @@ def _costs(model, Y, seq, x0, Xt, output_error=True):
             acc_o += eo
     T = T1 - 1
     cost = (acc[:, 0] if N == 1 else acc.sum(axis=1)) / T
+    nees = None if U is None else (acc_n[:, 0] if N == 1 else acc_n.sum(axis=1)) / T
     if not output_error:
-        return cost, None
-    return cost, (acc_o[:, 0] if P == 1 else acc_o.sum(axis=1)) / T
+        return cost, None, nees
+    return cost, (acc_o[:, 0] if P == 1 else acc_o.sum(axis=1)) / T, nees
 
 
 __all__ = ['CHUNK_RUNS', 'MIN_CHUNK_RUNS', 'ExistenceError', 'SweepIncomplete', 'SweepResult',

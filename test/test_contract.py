@@ -180,7 +180,7 @@ def monte_carlo(m, theta, Q, Y, U):
     x0, P0 = prior(m)
     seq = gain_sequence(m, theta, Q if theta else None, P0, max_steps=T + 1)
     truth = np.cumsum(np.ones((T, 1, m.n_states)), axis=0) * 0.01
-    cost, _ = _costs(m, Y[:, None, :], seq, x0[None, :], truth)
+    cost, _, _ = _costs(m, Y[:, None, :], seq, x0[None, :], truth)
     return dict(wm=cost)
 
 

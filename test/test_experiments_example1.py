@@ -180,3 +180,28 @@ def test_paper_scaling_is_sum_of_squares_over_T_squared_at_T_250_with_z_scores(c
             (row['paper'][name] - v.mean()) / v.std(ddof=1), rel=1e-9)
     assert [r['true']['A'] for r in res['table1_true_0.9']] == [0.9, 0.9, 0.9]
     assert 'z' in res['expected_cost']
+
+
+def test_rows_carry_the_anees_of_each_filters_own_covariance(capsys):
+    """The ANEES column: e'P^-1e with the KF's P and the RS filter's Σ, averaged over
+    k = 1..T and the seeds, against the filter objects; the bounds are χ²_{STN}/(ST)."""
+    from scipy import stats
+    res = json.loads(_run(['--seeds', str(SEEDS), '--steps', str(STEPS), '--seed-base',
+                           str(BASE), '--json'], capsys))
+    row = res['table2'][0]                  # assumed Â = 0.9, true A = 0.8
+    m = LinearGaussianModel(A=0.9, B=1, C=1, D=1.2)
+    vals = {'kf': [], 'rs': []}
+    for seed in range(BASE, BASE + SEEDS):
+        sim = simulate(LinearGaussianModel(A=0.8, B=1, C=1, D=1), STEPS + 1, seed=seed,
+                       x0=[0.0])
+        for name, f in (('kf', KalmanFilter(m, x0=[0.0], P0=[[1.0]])),
+                        ('rs', RiskSensitiveFilter(m, theta=0.5, Q=1.0, x0=[0.0],
+                                                   R0=[[1.0]]))):
+            run = f.run_steps(sim.y)
+            e = sim.x[1:, 0] - run.x[1:, 0]
+            vals[name].append(np.mean(e * e / run.P[1:, 0, 0]))
+    for name in ('kf', 'rs'):
+        assert row['anees'][name] == pytest.approx(np.mean(vals[name]), rel=1e-10)
+    dof = SEEDS * STEPS
+    assert row['anees']['bounds'] == pytest.approx(
+        [stats.chi2.ppf(0.025, dof) / dof, stats.chi2.ppf(0.975, dof) / dof], rel=1e-9)

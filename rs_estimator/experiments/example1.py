@@ -148,12 +148,16 @@ def measured_costs(a_assumed: Sequence[float], a_true: Sequence[float], thetas: 
     all records advanced at once, chunked over runs; the chunks run on ``executor``
     (default in process), with the same result on any.
     """
+    return _sweep(a_assumed, a_true, thetas, seeds, T, progress, executor).wm.transpose(
+        1, 0, 2, 3)
+
+
+def _sweep(a_assumed, a_true, thetas, seeds, T, progress=None, executor=None):
     assumed = [LinearGaussianModel(a, 1.0, 1.0, D_ASSUMED) for a in a_assumed]
     true = ModelSet([LinearGaussianModel(a, 1.0, 1.0, 1.0) for a in a_true])
-    sweep = run_sweep(assumed, true, thetas, list(seeds), T, x0=np.full(1, X0),
-                      Q=np.full((1, 1), Q), filter_x0=[X0], filter_P0=np.full((1, 1), P0),
-                      output_error=False, progress=progress, executor=executor)
-    return sweep.wm.transpose(1, 0, 2, 3)
+    return run_sweep(assumed, true, thetas, list(seeds), T, x0=np.full(1, X0),
+                     Q=np.full((1, 1), Q), filter_x0=[X0], filter_P0=np.full((1, 1), P0),
+                     output_error=False, progress=progress, executor=executor, nees=True)
 
 
 def _summary(kf: np.ndarray, rs: np.ndarray) -> Dict:
@@ -176,9 +180,19 @@ def _model(a: float, d: float) -> Dict:
 def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None,
             executor=None) -> Dict:
     """Tables 1 and 2 and the expected cost W, as the JSON object ``--json`` prints."""
-    costs = measured_costs(A_VALUES, A_VALUES, (0.0, theta), seeds, T, progress=progress,
-                           executor=executor)
+    sweep = _sweep(A_VALUES, A_VALUES, (0.0, theta), seeds, T, progress=progress,
+                   executor=executor)
+    costs = sweep.wm.transpose(1, 0, 2, 3)
     kf, rs = costs[0], costs[1]
+    anees = sweep.anees()                       # (Â, θ, A)
+    lo, hi = sweep.anees_bounds()
+    inside = sweep.nees_in_fraction()
+
+    def consistency(i, j):
+        # NEES (2-sided χ² bounds): is the filter's own P / Σ the size of its actual errors?
+        return {'kf': float(anees[i, 0, j]), 'rs': float(anees[i, 1, j]),
+                'bounds': [float(lo[i, 0, j]), float(hi[i, 0, j])],
+                'runs_inside': {'kf': float(inside[i, 0, j]), 'rs': float(inside[i, 1, j])}}
     i_true1 = A_VALUES.index(A_TRUE_TABLE1)
     i_hat2 = A_VALUES.index(A_ASSUMED_TABLE2)
     table1, table2 = [], []
@@ -186,11 +200,13 @@ def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None,
         row = {'assumed': _model(a_hat, D_ASSUMED), 'true': _model(A_TRUE_TABLE1, 1.0)}
         row.update(_summary(kf[i, i_true1], rs[i, i_true1]))
         row['paper'] = {'kf': p_kf, 'rs': p_rs}
+        row['anees'] = consistency(i, i_true1)
         table1.append(row)
     for j, (a_true, p_kf, p_rs) in enumerate(PAPER_TABLE2):
         row = {'assumed': _model(A_ASSUMED_TABLE2, D_ASSUMED), 'true': _model(a_true, 1.0)}
         row.update(_summary(kf[i_hat2, j], rs[i_hat2, j]))
         row['paper'] = {'kf': p_kf, 'rs': p_rs}
+        row['anees'] = consistency(i_hat2, j)
         table2.append(row)
     # W (2.5): equal priors over the three true models; per seed, then over seeds.
     p = np.full(len(A_VALUES), 1.0 / len(A_VALUES))
@@ -210,6 +226,7 @@ def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None,
         for j, a_true in enumerate(A_VALUES):
             row = {'assumed': _model(a_hat, D_ASSUMED), 'true': _model(a_true, 1.0)}
             row.update(_summary(kf[i, j], rs[i, j]))
+            row['anees'] = consistency(i, j)
             grid.append(row)
     config = {'seeds': len(seeds), 'seed_base': int(seeds[0]) if len(seeds) else 0,
               'steps': T, 'theta': theta, 'Q': Q, 'x0': X0, 'P0': P0, 'R0': P0,
@@ -239,7 +256,8 @@ def format_table(result: Dict) -> str:
         f'start at x̂ = {cfg["x0"]:g}, P0 = R0 = {cfg["P0"]:g}; W^m averages k = 1..T (2.7).',
         'Columns: W^m mean ± std over seeds; "RS<KF" = fraction of seeds where RS has the '
         'lower W^m;',
-        'RS-KF = mean paired difference ± 2 standard errors. Paper: one run.',
+        'RS-KF = mean paired difference ± 2 standard errors. Paper: one run. ANEES KF RS '
+        '[two-sided 95 % χ² bounds]: NEES e\'P^-1e with each filter\'s own P (RS: Σ).',
         ('Scaling: the paper\'s, Σ e_k² / T² (W^m / T); z = (paper - mean) / std over seeds '
          '(KF, RS).' if scaled else 'Scaling: W^m (2.7); the paper\'s numbers are Σe²/T² at '
          f'T = {PAPER_T} (--paper-scaling).'),
@@ -254,6 +272,10 @@ def format_table(result: Dict) -> str:
         paper = (f'{paper["kf"]:8.6f} {paper["rs"]:8.6f}' if paper else f'{"":17s}')
         z = row.get('z')
         z = f'  z {z["kf"]:+5.2f} {z["rs"]:+5.2f}' if z else ''
+        an = row.get('anees')
+        if an:
+            z += (f'  ANEES {an["kf"]:.2f} {an["rs"]:.2f} '
+                  f'[{an["bounds"][0]:.3f}, {an["bounds"][1]:.3f}]')
         if scaled:
             return (f'{label:16s} {row["kf"]["mean"]:9.6f} ± {row["kf"]["std"]:8.6f} '
                     f'{row["rs"]["mean"]:9.6f} ± {row["rs"]["std"]:8.6f} '
@@ -263,7 +285,7 @@ def format_table(result: Dict) -> str:
         return (f'{label:16s} {row["kf"]["mean"]:9.5f} ± {row["kf"]["std"]:7.4f} '
                 f'{row["rs"]["mean"]:9.5f} ± {row["rs"]["std"]:7.4f} '
                 f'{row["rs_better_fraction"]:6.3f} '
-                f'{d["mean"]:+10.6f} ± {2 * d["std_error"]:8.6f}  {paper}  {_verdict(row)}')
+                f'{d["mean"]:+10.6f} ± {2 * d["std_error"]:8.6f}  {paper}  {_verdict(row)}{z}')
 
     lines.append('Table 1: true A = B = C = D = 1; assumed B̂ = Ĉ = 1, D̂ = 1.2')
     lines.append(head)
