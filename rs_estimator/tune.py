@@ -329,6 +329,27 @@ def report(result: TuneResult, out=None):
           f'T = {result.sweep.T})', file=out)
 
 
+def mm_expected_cost(problem: TuneProblem, seeds=None, switching=None):
+    """W(φ) (2.5) of the multiple-model bank over ``problem.models`` (their priors as the
+    bank's) on the sweep's records (:func:`rs_estimator.multiple_model.mm_sweep`)."""
+    from rs_estimator.multiple_model import mm_sweep
+    seeds = range(*problem.seeds) if seeds is None else seeds
+    return mm_sweep(problem.models, problem.models, seeds, problem.T, x0=problem.plant_x0,
+                    prior=problem.plant_prior, filter_x0=problem.filter_x0,
+                    filter_P0=problem.filter_P0, switching=switching)
+
+
+def report_mm(problem: TuneProblem, result: TuneResult, out=None):
+    out = sys.stdout if out is None else out
+    mm = mm_expected_cost(problem, result.sweep.seeds.tolist())
+    W, se = mm.expected_cost()
+    b = result.best
+    print(f'multiple-model bank over the {len(problem.models)} models: W = {W:.6g} (95% CI '
+          f'{W - 1.96 * se:.6g} .. {W + 1.96 * se:.6g}); RS at θ* {result.W[b]:.6g}, KF '
+          f'{result.W_kf:.6g}', file=out)
+    return mm
+
+
 PARTIAL_SWEEP = 'rs_tune_partial.npz'
 
 
@@ -373,6 +394,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--models-per-chunk', type=int, metavar='M',
                         help='also cut the ModelSet into groups of M models per chunk (more '
                              'chunks for many workers); the result does not depend on it')
+    parser.add_argument('--mm', action='store_true',
+                        help='also score the Bayesian multiple-model bank over the same '
+                             'ModelSet (one KF per model, posterior model probabilities) on '
+                             'the same seeds: W(φ) beside the KF\'s and the RS filter\'s')
     parser.add_argument('--quiet', action='store_true', help='no progress bar')
     executors.add_arguments(parser)
     args = parser.parse_args(argv)
@@ -404,6 +429,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f'rs-tune: {exc}', file=sys.stderr)
         return 2
     report(result)
+    if args.mm:
+        if args.merge:
+            print('rs-tune: --mm needs the seeds: not with --merge', file=sys.stderr)
+            return 2
+        report_mm(problem, result)
     if args.save_sweep:
         result.sweep.save(args.save_sweep)
     if args.plot:

@@ -3,10 +3,12 @@
 The reference is the step loop, ``KalmanFilter.run_steps`` / ``RiskSensitiveFilter.run_steps``
 (kernels.py's equations, one call per step). Every other path — the vectorised run, the
 steady-state stepper (vector map and scalar kernel), the batch records, the batched step,
-the elementwise scalar batch, the Monte Carlo cost loop, the replay's batch engine and the
-node's pipeline — is listed in IMPLEMENTATIONS below and must give the same x̂, covariances,
-prediction and NIS on every case to TOL (relative to the data scale), and follow the same
-policy for a NaN sample and for a θ that becomes inadmissible along the path:
+the elementwise scalar batch, the Monte Carlo cost loop, the multiple-model bank's filters
+(two copies of the model: the mixture of equal filters is that filter), the replay's batch
+engine and the node's pipeline — is listed in IMPLEMENTATIONS below and must give the
+same x̂, covariances, prediction and NIS on every case to TOL (relative to the data scale),
+and follow the same policy for a NaN sample and for a θ that becomes inadmissible along
+the path:
 
 * NaN: refused, never filtered. A step-at-a-time path raises ValueError and keeps its state
   (so the run continues as if the sample had never come); the pipeline counts it
@@ -28,7 +30,9 @@ from rs_estimator.config import ConfigError, load_config
 from rs_estimator.estimation import _scalar_batch_filter
 from rs_estimator.fast import FastStepper, filter_records, gain_sequence
 from rs_estimator.filters import ExistenceError, KalmanFilter, RiskSensitiveFilter, batch_filter
+from rs_estimator.model import ModelSet
 from rs_estimator.montecarlo import _costs
+from rs_estimator.multiple_model import batch_mm_filter
 from rs_estimator.pipeline import Pipeline
 
 from conftest import ill_conditioned_measurement_model, nearly_unobservable_model
@@ -184,6 +188,17 @@ def monte_carlo(m, theta, Q, Y, U):
     return dict(wm=cost)
 
 
+def mm_bank(m, theta, Q, Y, U):
+    """The multiple-model bank's per-model filters (batched over runs × models): a bank of
+    one model is that model's Kalman filter."""
+    if theta != 0.0:
+        pytest.skip('the bank is made of Kalman filters')
+    x0, P0 = prior(m)
+    X, P, _ = batch_mm_filter(ModelSet([m, m]), Y[None], U=None if U is None else U[None],
+                              x0=x0, P0=P0)
+    return dict(x=X[0], P=P[0])
+
+
 def replay_batch(m, theta, Q, Y, U):
     """The replay's batch engine: its x_pred uses the input held at the step (U_step)."""
     cfg = config(m, theta, Q)
@@ -217,6 +232,7 @@ IMPLEMENTATIONS = {
     'filters.batch_filter': batched_step,
     'estimation._scalar_batch_filter': scalar_batch,
     'montecarlo._costs': monte_carlo,
+    'multiple_model.batch_mm_filter': mm_bank,
     'replay.batch_filter_run': replay_batch,
     'Pipeline': pipeline,
 }

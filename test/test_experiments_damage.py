@@ -56,7 +56,8 @@ def serial():
 
 def test_json_structure(capsys):
     out = json.loads(_run(ARGS + ['--json'], capsys))
-    assert set(out['filters']) == {'kf', 'rs', 'adaptive_kf', 'adaptive_rs'}
+    assert set(out['filters']) == {'kf', 'rs', 'adaptive_kf', 'adaptive_rs', 'rs_theta_star',
+                                   'mm', 'imm'}
     for f in out['filters'].values():
         assert {'Wm_before', 'Wm_after', 'Wm_after_transient'} <= set(f)
     for t in out['tracking'].values():
@@ -108,3 +109,21 @@ def test_dispatcher_runs_damage(capsys):
     from rs_estimator.experiments import main
     assert main(['damage'] + ARGS + ['--json']) == 0
     assert 'tracking' in json.loads(capsys.readouterr().out)
+
+
+def test_mm_and_imm_rows_match_the_serial_bank(result):
+    from rs_estimator.model import ModelSet
+    from rs_estimator.multiple_model import MultipleModelFilter
+    kd = LENGTH // 2
+    damaged = damage.NOMINAL.replace(A=damage.A_NEW)
+    sched = Schedule(((0, damage.NOMINAL), (kd, damaged)))
+    bank = ModelSet([damage.NOMINAL, damaged], probabilities=[0.99, 0.01])
+    p = 1.0 / LENGTH
+    for name, switching in (('mm', None), ('imm', [[1 - p, p], [p, 1 - p]])):
+        after = []
+        for seed in range(BASE, BASE + SEEDS):
+            sim = simulate(sched, LENGTH, seed=seed)
+            run = MultipleModelFilter(bank, P0=[[damage.P0]], switching=switching).filter(
+                sim.y)
+            after.append(np.mean((sim.x[kd:, 0] - run.x[kd:, 0]) ** 2))
+        assert result['filters'][name]['Wm_after'] == pytest.approx(np.mean(after), rel=1e-9)

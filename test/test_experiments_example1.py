@@ -205,3 +205,18 @@ def test_rows_carry_the_anees_of_each_filters_own_covariance(capsys):
     dof = SEEDS * STEPS
     assert row['anees']['bounds'] == pytest.approx(
         [stats.chi2.ppf(0.025, dof) / dof, stats.chi2.ppf(0.975, dof) / dof], rel=1e-9)
+
+
+def test_mm_reports_w_of_kf_rs_at_theta_star_and_the_bank(capsys):
+    from rs_estimator.model import ModelSet
+    from rs_estimator.multiple_model import mm_sweep
+    res = json.loads(_run(['--seeds', '4', '--steps', '50', '--mm', '--json'], capsys))
+    mm = res['multiple_model']
+    assert set(mm) >= {'theta_star', 'kf', 'rs_theta_0.5', 'rs_theta_star', 'mm_true_set',
+                       'mm_assumed_noise'}
+    assert 0.0 < mm['theta_star'] <= 0.98 * mm['existence_bound']
+    assert mm['rs_theta_0.5']['W'] == pytest.approx(res['expected_cost']['rs'], rel=1e-12)
+    true = ModelSet([LinearGaussianModel(A=a, B=1, C=1, D=1) for a in (0.8, 0.9, 1.0)])
+    direct = mm_sweep(true, true, range(4), 50, x0=np.zeros(1), filter_x0=[0.0],
+                      filter_P0=np.eye(1))
+    assert mm['mm_true_set']['W'] == pytest.approx(direct.expected_cost()[0], rel=1e-12)

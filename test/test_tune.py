@@ -175,3 +175,25 @@ def test_bad_executor_options_are_one_line_errors(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith('rs-tune: give --workers or a scheduler, not both')
     assert len(err.splitlines()) == 1
+
+
+def test_mm_compares_the_multiple_model_bank_on_the_same_seeds(tmp_path, capsys):
+    """--mm: W(φ) of the bank of KFs over the ModelSet, against the serial bank."""
+    from rs_estimator.multiple_model import MultipleModelFilter
+    from rs_estimator.plant import simulate
+    cfg = tmp_path / 'tune.yaml'
+    cfg.write_text(yaml.safe_dump(SMALL))
+    assert main([str(cfg), '--mm', '--quiet', '--plot', '', '-o', str(tmp_path / 'p.yaml')]) == 0
+    line = [s for s in capsys.readouterr().out.splitlines() if s.startswith('multiple-model')]
+    W = float(re.search(r'W = ([0-9.eE+-]+)', line[0]).group(1))
+    problem = load_problem(str(cfg))
+    per_seed = []
+    for seed in range(*problem.seeds):
+        w = 0.0
+        for _, model, p in problem.models:
+            sim = simulate(model, problem.T + 1, seed=seed, x0=problem.plant_x0)
+            run = MultipleModelFilter(problem.models, x0=problem.filter_x0,
+                                      P0=problem.filter_P0).filter(sim.y)
+            w += p * np.mean(np.sum((sim.x[1:] - run.x[1:]) ** 2, axis=1))
+        per_seed.append(w)
+    assert W == pytest.approx(np.mean(per_seed), rel=1e-5)      # printed to 6 digits

@@ -14,7 +14,13 @@ pre-damage model, which is exact until the damage:
   bound C²/DD' is 100, so θ = 35 is admissible at every step for every Â);
 - adaptive KF / adaptive RS: the same filters with the online estimator (3.3)/(3.6) of A
   (plug-in statistics, forgetting λ = 0.98, about 50 steps of memory, warm-up 20) fed back
-  into their model after every step.
+  into their model after every step;
+- rs_theta_star: the RS filter (nominal model) at the θ of a grid up to 0.98 × the uniform
+  bound with the lowest W^m over the whole run;
+- mm / imm: the Bayesian multiple-model rival over 𝒜 = {nominal, damaged} (priors 0.99 /
+  0.01): a static bank of Kalman filters weighted by the posterior model probabilities, and
+  the IMM with a switching probability of 1/length per step
+  (:mod:`rs_estimator.multiple_model`).
 
 Reported over seeds: the tracking delay (steps after the damage until |Â_k - 0.97| < tol, both
 the first entry and the step after which it stays inside), Â just before the damage and at the
@@ -32,7 +38,8 @@ import numpy as np
 
 from rs_estimator.estimation import batch_adaptive_filter, steps_to_converge, uniform_theta_bound
 from rs_estimator.filters import batch_filter
-from rs_estimator.model import LinearGaussianModel
+from rs_estimator.model import LinearGaussianModel, ModelSet
+from rs_estimator.multiple_model import batch_mm_filter
 from rs_estimator.plant import Schedule, simulate
 
 NOMINAL = LinearGaussianModel(A=0.6, B=0.1, C=1.0, D=0.1)
@@ -90,6 +97,20 @@ def compute(seeds=200, length=2000, damage_step=None, theta=35.0, forgetting=0.9
         'kf': batch_filter(m.A, m.BBt, m.C, m.DDt, Y, theta=0.0, P0=P0m),
         'rs': batch_filter(m.A, m.BBt, m.C, m.DDt, Y, theta=theta, P0=P0m),
     }
+    # RS at θ*: the θ of 0..0.98 × the uniform bound with the lowest W^m over the whole run
+    grid = np.linspace(0.0, 0.98 * uniform_theta_bound(m), 11)[1:]
+    runs = [batch_filter(m.A, m.BBt, m.C, m.DDt, Y, theta=th, P0=P0m) for th in grid]
+    whole = [float(_wm(X, Xh, 1, length).mean()) for Xh in runs]
+    best = int(np.argmin(whole))
+    theta_star = float(grid[best])
+    est['rs_theta_star'] = runs[best]
+    # the Bayesian multiple-model rival over 𝒜 = {nominal, damaged}: a static bank and an
+    # IMM with a switching probability of one per run length
+    bank = ModelSet([m, damaged], probabilities=[0.99, 0.01])
+    p_switch = 1.0 / length
+    Pi = np.array([[1.0 - p_switch, p_switch], [p_switch, 1.0 - p_switch]])
+    est['mm'], _, mu_mm = batch_mm_filter(bank, Y, P0=P0m)
+    est['imm'], _, mu_imm = batch_mm_filter(bank, Y, P0=P0m, switching=Pi)
     adaptive = {}
     for name, th in (('adaptive_kf', 0.0), ('adaptive_rs', theta)):
         adaptive[name] = batch_adaptive_filter(m, Y, theta=th, P0=P0m, estimate='A',
@@ -127,6 +148,14 @@ def compute(seeds=200, length=2000, damage_step=None, theta=35.0, forgetting=0.9
                        'forgetting': forgetting, 'warmup': warmup, 'tol': tol, 'P0': P0,
                        'statistics': 'plugin', 'transient': TRANSIENT},
            'filters': filters, 'tracking': tracking}
+    out['setting']['theta_star'] = theta_star
+    out['setting']['imm_switching_probability'] = p_switch
+    out['mm_detection'] = {}
+    for name, mu in (('mm', mu_mm), ('imm', mu_imm)):
+        hit = mu[:, kd:, 1] > 0.5
+        first = np.where(hit.any(axis=1), np.argmax(hit, axis=1), -1)
+        out['mm_detection'][name] = {'median_steps_to_damaged_model': _med(first),
+                                     'never': int(np.sum(first < 0))}
     out['adaptive_rs_vs_rs_after_fraction'] = float(np.mean(
         _wm(X, est['adaptive_rs'], kd, length) < _wm(X, est['rs'], kd, length)))
     out['elapsed_s'] = round(time.perf_counter() - t0, 2)
@@ -156,6 +185,12 @@ def format_text(out) -> str:
                      f'{t["A_before_damage_std"]:.3f}; final {t["A_final_mean"]:.3f} ± '
                      f'{t["A_final_std"]:.3f}; mean |Â_k - A| after the transient '
                      f'{t["A_after_transient_mean_abs_error"]:.4f}')
+    lines.append(f'rs_theta_star: θ* = {s["theta_star"]:.4g} (lowest W^m over the run); mm: a '
+                 'static bank of KFs over {nominal, damaged}; imm: with switching probability '
+                 f'{s["imm_switching_probability"]:.3g} per step')
+    for name, d in out['mm_detection'].items():
+        lines.append(f'  {name}: μ(damaged) > 0.5 a median {d["median_steps_to_damaged_model"]}'
+                     f' steps after the damage (never {d["never"]})')
     lines.append(f'adaptive RS has lower W^m after the damage than RS in '
                  f'{out["adaptive_rs_vs_rs_after_fraction"]:.1%} of seeds')
     lines.append(f'({out["elapsed_s"]} s)')

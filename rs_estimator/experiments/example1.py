@@ -100,6 +100,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='the paper\'s scaling: T = %d and the costs as Σe²/T² (W^m '
                              'divided by T once more), with z-scores of the paper\'s numbers '
                              'against the spread of one run over seeds' % PAPER_T)
+    parser.add_argument('--mm', action='store_true',
+                        help='also W(φ) of the RS filter at the tuned θ* and of the '
+                             'Bayesian multiple-model bank over the set 𝒜 (with the true '
+                             'D = 1, and with the assumed D̂ = 1.2), on the same seeds')
     parser.add_argument('--theta', type=float, default=THETA,
                         help='risk parameter θ of the RS filter (paper: 0.5)')
     parser.add_argument('--json', action='store_true',
@@ -236,6 +240,54 @@ def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None,
 
 
 # -- output ------------------------------------------------------------------------------------
+
+def compare_mm(seeds: Sequence[int], T: int, executor=None, points: int = 21) -> Dict:
+    """W(φ) (2.5) over Example 1's 𝒜 (equal priors) of: the KF and the RS filter (assumed
+    Â = 0.9, D̂ = 1.2) at θ = 0.5 and at θ* (the minimiser over 0..0.98 × the existence
+    bound, as rs-tune picks it), and the multiple-model bank of KFs over 𝒜 -- with the true
+    D = 1 (the set itself) and with the assumed D̂ = 1.2 -- on the same records."""
+    from rs_estimator.filters import existence_bound
+    from rs_estimator.multiple_model import mm_sweep
+    assumed = LinearGaussianModel(A_ASSUMED_TABLE2, 1.0, 1.0, D_ASSUMED)
+    bound = existence_bound(assumed, np.full((1, 1), Q), np.full((1, 1), P0))
+    thetas = np.linspace(0.0, 0.98 * bound, points)
+    true = ModelSet([LinearGaussianModel(a, 1.0, 1.0, 1.0) for a in A_VALUES])
+    sweep = run_sweep(assumed, true, np.concatenate([thetas, [THETA]]), list(seeds), T,
+                      x0=np.full(1, X0), Q=np.full((1, 1), Q), filter_x0=[X0],
+                      filter_P0=np.full((1, 1), P0), output_error=False, keep_runs=False,
+                      executor=executor, nees=True)
+    W, se = sweep.expected_cost()
+    best = int(np.argmin(W[0, :-1]))
+    an = sweep.anees()[0] @ sweep.probabilities
+    out = {'theta_star': float(thetas[best]), 'existence_bound': float(bound),
+           'kf': {'W': float(W[0, 0]), 'se': float(se[0, 0]), 'anees': float(an[0])},
+           'rs_theta_0.5': {'W': float(W[0, -1]), 'se': float(se[0, -1]),
+                            'anees': float(an[-1])},
+           'rs_theta_star': {'W': float(W[0, best]), 'se': float(se[0, best]),
+                             'anees': float(an[best])}}
+    for key, d in (('mm_true_set', 1.0), ('mm_assumed_noise', D_ASSUMED)):
+        bank = ModelSet([LinearGaussianModel(a, 1.0, 1.0, d) for a in A_VALUES])
+        mm = mm_sweep(bank, true, list(seeds), T, x0=np.full(1, X0), filter_x0=[X0],
+                      filter_P0=np.full((1, 1), P0))
+        w, s = mm.expected_cost()
+        out[key] = {'W': w, 'se': s, 'anees': float(mm.probabilities @ mm.anees),
+                    'final_probability_of_truth': float(np.mean(np.diag(mm.final_mu)))}
+    return out
+
+
+def format_mm(mm: Dict) -> str:
+    lines = [f'W(φ) over 𝒜 (equal priors), same seeds; θ* = {mm["theta_star"]:.4g} '
+             f'(0.98 x bound {mm["existence_bound"]:.4g} is the grid top):',
+             f'{"filter":<44} {"W(φ)":>9} {"± se":>8} {"ANEES":>7}']
+    names = (('kf', 'KF (Â = 0.9, D̂ = 1.2)'), ('rs_theta_0.5', 'RS θ = 0.5'),
+             ('rs_theta_star', f'RS θ* = {mm["theta_star"]:.4g}'),
+             ('mm_true_set', 'MM bank over 𝒜 (D = 1, the set itself)'),
+             ('mm_assumed_noise', 'MM bank, A ∈ 𝒜 with the assumed D̂ = 1.2'))
+    for key, label in names:
+        r = mm[key]
+        lines.append(f'{label:<44} {r["W"]:9.5f} {r["se"]:8.5f} {r["anees"]:7.3f}')
+    return '\n'.join(lines)
+
 
 def _verdict(row: Dict) -> str:
     d = row['rs_minus_kf']
@@ -405,10 +457,14 @@ def run(args: argparse.Namespace, out=None) -> int:
             return 1
     if paper:
         result = paper_scaled(result)
+    if getattr(args, 'mm', False):
+        result['multiple_model'] = compare_mm(seeds, args.steps)
     if args.json:
         out.write(json.dumps(result) + '\n')
     else:
         out.write(format_table(result) + '\n')
+        if 'multiple_model' in result:
+            out.write('\n' + format_mm(result['multiple_model']) + '\n')
         if args.plot:
             out.write(f'\nFigure 1 written to {args.plot}\n')
     return 0

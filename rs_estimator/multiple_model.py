@@ -1,0 +1,298 @@
+"""A Bayesian multiple-model rival over the same set 𝒜 (Section 2.1.1): a bank of Kalman
+filters, one per model of the ModelSet, weighted by the posterior model probabilities.
+
+Each model i's Kalman filter (2.4) runs on the data; after y_k its innovation ν_i,k and
+innovation covariance S_i,k give the likelihood N(ν_i,k; 0, S_i,k), and
+
+    μ_i,k ∝ μ_i,k-1 N(ν_i,k; 0, S_i,k)                     (Bayes; μ_i,-1 = P_𝒜 prior)
+    x̂_k = Σ_i μ_i,k x̂_i,k,   P_k = Σ_i μ_i,k (P_i,k + (x̂_i,k - x̂_k)(x̂_i,k - x̂_k)')
+
+the MMSE estimate when the plant is one (unknown, fixed) model of 𝒜. With a switching matrix
+Π (Π_ij = P(model j at k | model i at k-1), rows sum to 1) it is the IMM filter (Blom &
+Bar-Shalom): before each step the filters restart from the mixed priors
+x̂⁰_j = Σ_i μ_i|j x̂_i, P⁰_j = Σ_i μ_i|j (P_i + (x̂_i - x̂⁰_j)(...)'), μ_i|j = Π_ij μ_i / c_j,
+c_j = Σ_i Π_ij μ_i, which is what a plant whose A can jump (the damage scenario) needs: the
+static bank's probabilities of a model fall to 0 and never come back.
+
+The filter equations are the kernels' (:mod:`rs_estimator.kernels`), not a copy:
+:class:`MultipleModelFilter` holds one :class:`rs_estimator.filters.KalmanFilter` per model;
+:func:`batch_mm_filter` runs the same kernels over runs × models at once (in the contract
+test, test_contract.py). :func:`mm_sweep` scores it on the Monte Carlo engine's records
+(:func:`rs_estimator.montecarlo.simulate_runs`, the records :func:`run_sweep` filters), so
+W(φ) (2.5) of the bank sits beside the KF's and the RS filter's on the same noise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Optional, Sequence
+
+import numpy as np
+
+from rs_estimator import kernels
+from rs_estimator.errors import RsEstimatorError
+from rs_estimator.filters import KalmanFilter
+from rs_estimator.model import LinearGaussianModel, ModelError, ModelSet
+
+_LOG2PI = math.log(2.0 * math.pi)
+
+
+class MultipleModelError(RsEstimatorError, ValueError):
+    """A bad bank: inconsistent models, a switching matrix that is not stochastic."""
+
+
+def check_switching(switching, m: int) -> Optional[np.ndarray]:
+    """Π as an (M, M) row-stochastic matrix, or None (the static bank)."""
+    if switching is None:
+        return None
+    Pi = np.asarray(switching, dtype=float)
+    if Pi.shape != (m, m):
+        raise MultipleModelError(f'switching matrix has shape {Pi.shape}, expected {(m, m)}')
+    if not np.all(np.isfinite(Pi)) or np.any(Pi < 0) or np.any(
+            np.abs(Pi.sum(axis=1) - 1.0) > 1e-9):
+        raise MultipleModelError(f'switching matrix must be non-negative with rows summing to '
+                                 f'1, got {Pi.tolist()}')
+    return Pi
+
+
+def _log_likelihood(nu: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """log N(ν; 0, S) over stacks: -(ν'S^-1ν + log det S + P log 2π) / 2."""
+    _, logdet = np.linalg.slogdet(S)
+    return -0.5 * (kernels.nis(nu, S) + logdet + nu.shape[-1] * _LOG2PI)
+
+
+def _normalise(log_mu: np.ndarray) -> np.ndarray:
+    top = np.max(log_mu, axis=-1, keepdims=True)
+    w = np.exp(log_mu - top)
+    return w / np.sum(w, axis=-1, keepdims=True)
+
+
+def _combine(mu, x, P):
+    """Σ μ_i x̂_i and Σ μ_i (P_i + d_i d_i') over the model axis (-2 of x, -3 of P)."""
+    xc = np.einsum('...i,...in->...n', mu, x)
+    d = x - xc[..., None, :]
+    Pc = np.einsum('...i,...inm->...nm', mu, P + d[..., :, None] * d[..., None, :])
+    return xc, kernels.sym(Pc)
+
+
+def _mix(mu, Pi, x, P):
+    """IMM mixing: (c, mixed x⁰ (.., M, N), P⁰ (.., M, N, N))."""
+    c = mu @ Pi                                              # (..., M) predicted μ
+    with np.errstate(invalid='ignore', divide='ignore'):
+        w = mu[..., :, None] * Pi / c[..., None, :]          # μ_i|j (..., i, j)
+    w = np.where(c[..., None, :] > 0.0, w, 0.0)
+    x0 = np.einsum('...ij,...in->...jn', w, x)
+    d = x[..., :, None, :] - x0[..., None, :, :]              # (..., i, j, N)
+    P0 = np.einsum('...ij,...ijnm->...jnm', w,
+                   P[..., :, None, :, :] + d[..., :, None] * d[..., None, :])
+    return c, x0, kernels.sym(P0)
+
+
+@dataclass(frozen=True)
+class MMRun:
+    """A batch run: combined estimate, its covariance and the model probabilities per step."""
+
+    x: np.ndarray              # (T, N)
+    P: np.ndarray              # (T, N, N)
+    probabilities: np.ndarray  # (T, M)
+
+
+class MultipleModelFilter:
+    """The bank over ``models`` (a ModelSet: models and prior probabilities), optionally IMM
+    with ``switching`` Π. ``x0``/``P0``: every filter's prior. ``step(y, u)`` as the filters'
+    (u = u_k-1; ``step(None, u)`` predicts only and leaves μ unchanged but for the mixing);
+    atomic: a bad y raises ValueError and changes nothing."""
+
+    def __init__(self, models: ModelSet, x0=None, P0=None, switching=None):
+        if isinstance(models, LinearGaussianModel):
+            models = ModelSet([models])
+        if not isinstance(models, ModelSet):
+            raise MultipleModelError(f'models must be a ModelSet, got {type(models).__name__}')
+        self.models = models
+        self.switching = check_switching(switching, len(models))
+        self._filters = [KalmanFilter(m, x0=x0, P0=P0) for m in models.models]
+        self.reset()
+
+    def reset(self):
+        for f in self._filters:
+            f.reset()
+        self._mu = np.array(self.models.probabilities, dtype=float)
+        self._x, self._P = _combine(self._mu, np.stack([f.x for f in self._filters]),
+                                    np.stack([f.P for f in self._filters]))
+
+    @property
+    def filters(self):
+        return tuple(self._filters)
+
+    @property
+    def probabilities(self) -> np.ndarray:
+        """Posterior model probabilities μ_k (the prior before the first step)."""
+        return self._mu.copy()
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._x.copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._P.copy()
+
+    @property
+    def k(self) -> int:
+        return self._filters[0].k
+
+    def step(self, y=None, u=None) -> np.ndarray:
+        filters = self._filters
+        states = [f.state for f in filters]
+        mu = self._mu
+        try:
+            if self.switching is not None and states[0].k >= 0:
+                mu, x0, P0 = _mix(mu, self.switching, np.stack([s.x for s in states]),
+                                  np.stack([s.P for s in states]))
+                for f, s, xj, Pj in zip(filters, states, x0, P0):
+                    f.state = replace(s, x=xj, P=Pj, P_prop=Pj, z=f.model.A @ xj)
+            for f in filters:
+                f.step(y, u)
+        except Exception:
+            for f, s in zip(filters, states):          # atomic: every filter back
+                f.state = s
+            raise
+        if y is not None:
+            ll = np.array([_log_likelihood(f.innovation, f.state.S) for f in filters])
+            with np.errstate(divide='ignore'):
+                mu = _normalise(np.log(mu) + ll)
+        self._mu = mu
+        self._x, self._P = _combine(mu, np.stack([f.x for f in filters]),
+                                    np.stack([f.P for f in filters]))
+        return self.x
+
+    def filter(self, Y, U=None) -> MMRun:
+        """Reset, then :meth:`step` over Y (T, P); U[k] = u_k."""
+        Y = np.asarray(Y, dtype=float)
+        if Y.ndim == 1:
+            Y = Y.reshape(-1, 1)
+        self.reset()
+        T = Y.shape[0]
+        n = self.models.models[0].n_states
+        X, P = np.empty((T, n)), np.empty((T, n, n))
+        MU = np.empty((T, len(self.models)))
+        for k in range(T):
+            X[k] = self.step(Y[k], None if U is None or k == 0 else U[k - 1])
+            P[k], MU[k] = self._P, self._mu
+        return MMRun(x=X, P=P, probabilities=MU)
+
+
+def _stack(models: Sequence[LinearGaussianModel]):
+    G = [m.G for m in models]
+    if any(g is None for g in G) and not all(g is None for g in G):
+        raise ModelError('either every model of the bank has G or none has')
+    return (np.stack([m.A for m in models]), np.stack([m.BBt for m in models]),
+            np.stack([m.C for m in models]), np.stack([m.DDt for m in models]),
+            None if G[0] is None else np.stack(G))
+
+
+def batch_mm_filter(models: ModelSet, Y, U=None, x0=None, P0=None, switching=None):
+    """:class:`MultipleModelFilter` over records Y (R, T, P) at once (the kernels over runs ×
+    models): returns (x̂ (R, T, N), P (R, T, N, N), μ (R, T, M)). U (R, T, n_u) or (T, n_u)."""
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim != 3:
+        raise ValueError(f'Y must be (R, T, P), got shape {Y.shape}')
+    if not np.all(np.isfinite(Y)):
+        raise ValueError('batch_mm_filter: Y has non-finite entries')
+    if isinstance(models, LinearGaussianModel):
+        models = ModelSet([models])
+    Pi = check_switching(switching, len(models))
+    A, BBt, C, DDt, G = _stack(models.models)
+    R, T, _ = Y.shape
+    M, n = A.shape[0], A.shape[-1]
+    x = np.broadcast_to(np.zeros(n) if x0 is None else np.asarray(x0, float).reshape(n),
+                        (R, M, n)).copy()
+    P = np.broadcast_to(np.eye(n) if P0 is None else np.asarray(P0, float).reshape(n, n),
+                        (R, M, n, n)).copy()
+    mu = np.broadcast_to(np.asarray(models.probabilities, float), (R, M)).copy()
+    if U is not None:
+        U = np.asarray(U, dtype=float)
+        U = np.broadcast_to(U, (R,) + U.shape[-2:])
+    X = np.empty((R, T, n))
+    PX = np.empty((R, T, n, n))
+    MU = np.empty((R, T, M))
+    for k in range(T):
+        if k > 0:
+            if Pi is not None:
+                mu, x, P = _mix(mu, Pi, x, P)
+            Gu = None if U is None else (G @ U[:, None, k - 1, :, None])[..., 0]
+            x_pred = kernels.predict_mean(x, A, Gu)
+            P_pred = kernels.time_update(P, A, BBt)
+        else:
+            x_pred, P_pred = x, P
+        K, Sigma, S = kernels.posterior(P_pred, C, DDt)
+        nu = kernels.innovation(Y[:, None, k, :], C, x_pred)
+        x = kernels.update_mean(x_pred, K, nu)
+        P = Sigma
+        with np.errstate(divide='ignore'):
+            mu = _normalise(np.log(mu) + _log_likelihood(nu, S))
+        X[:, k], PX[:, k] = _combine(mu, x, P)
+        MU[:, k] = mu
+    return X, PX, MU
+
+
+@dataclass(frozen=True)
+class MMSweep:
+    """W^m (2.7) of the bank per (true model, seed), W(φ) (2.5) with the set's priors, and the
+    mean final probability of each bank model per true model."""
+
+    wm: np.ndarray                 # (M_true, S)
+    probabilities: np.ndarray      # P_𝒜 of the true set
+    final_mu: np.ndarray           # (M_true, M_bank) mean μ_T over seeds
+    anees: np.ndarray              # (M_true,) NEES with the bank's own P, over k and seeds
+
+    def expected_cost(self):
+        """W(φ) and its standard error over seeds (per seed Σ_α P_α W^m_α)."""
+        w = self.probabilities @ self.wm
+        return float(w.mean()), float(w.std(ddof=1) / math.sqrt(w.size)) if w.size > 1 \
+            else 0.0
+
+
+def mm_sweep(bank: ModelSet, true_models, seeds: Sequence[int], T: int, x0=None,
+             prior=None, filter_x0=None, filter_P0=None, switching=None,
+             chunk_runs: int = 512, schedule=None) -> MMSweep:
+    """The bank on the Monte Carlo engine's records: seeds × true models of ``true_models``
+    (a ModelSet, or a list of plant Schedules with ``schedule=True``), T + 1 samples each, W^m
+    over k = 1..T. For one model, run_sweep's records bit for bit when N = 1 (the same
+    :func:`simulate_runs`), so the numbers pair with run_sweep's seed by seed."""
+    from rs_estimator.montecarlo import simulate_runs
+    from rs_estimator.plant import simulate
+    seeds = list(seeds)
+    truths = true_models if schedule else (
+        true_models if isinstance(true_models, ModelSet) else ModelSet([true_models]))
+    plants = list(truths) if schedule else list(truths.models)
+    probs = (np.full(len(plants), 1.0 / len(plants)) if schedule
+             else np.asarray(truths.probabilities, float))
+    wm = np.empty((len(plants), len(seeds)))
+    mu_T = np.zeros((len(plants), len(bank)))
+    anees = np.zeros(len(plants))
+    for a, plant in enumerate(plants):
+        for lo in range(0, len(seeds), chunk_runs):
+            part = seeds[lo:lo + chunk_runs]
+            if schedule:
+                sims = [simulate(plant, T + 1, seed=s, x0=x0) for s in part]
+                Xt = np.stack([s.x for s in sims])
+                Y = np.stack([s.y for s in sims])
+            else:
+                Xs, Ys = simulate_runs(plant, T + 1, part, x0=x0, prior=prior)
+                Xt, Y = np.swapaxes(Xs, 0, 1), np.swapaxes(Ys, 0, 1)
+            X, P, MU = batch_mm_filter(bank, Y, x0=filter_x0, P0=filter_P0,
+                                       switching=switching)
+            e = Xt[:, 1:] - X[:, 1:]
+            wm[a, lo:lo + len(part)] = np.mean(np.sum(e * e, axis=-1), axis=-1)
+            mu_T[a] += MU[:, -1].sum(axis=0)
+            nees = np.einsum('rkn,rkn->rk', e, np.linalg.solve(P[:, 1:], e[..., None])[..., 0])
+            anees[a] += nees.mean(axis=1).sum()
+        mu_T[a] /= len(seeds)
+        anees[a] /= len(seeds)
+    return MMSweep(wm=wm, probabilities=probs, final_mu=mu_T, anees=anees)
+
+
+__all__ = ['MMRun', 'MMSweep', 'MultipleModelError', 'MultipleModelFilter', 'batch_mm_filter',
+           'check_switching', 'mm_sweep']
