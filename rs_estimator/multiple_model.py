@@ -254,44 +254,82 @@ class MMSweep:
             else 0.0
 
 
+@dataclass(frozen=True)
+class _MMSpec:
+    bank: ModelSet
+    plants: tuple
+    schedule: bool
+    T: int
+    x0: Optional[np.ndarray]
+    prior: Optional[tuple]
+    filter_x0: Optional[np.ndarray]
+    filter_P0: Optional[np.ndarray]
+    switching: Optional[np.ndarray]
+
+
+def _mm_chunk(spec: _MMSpec, item):
+    """One true model × one range of seeds: (W^m per run, Σ μ_T, Σ mean NEES)."""
+    from rs_estimator.montecarlo import simulate_runs
+    from rs_estimator.plant import simulate
+    a, part = item
+    plant, T = spec.plants[a], spec.T
+    if spec.schedule:
+        sims = [simulate(plant, T + 1, seed=s, x0=spec.x0) for s in part]
+        Xt, Y = np.stack([s.x for s in sims]), np.stack([s.y for s in sims])
+    else:
+        Xs, Ys = simulate_runs(plant, T + 1, part, x0=spec.x0, prior=spec.prior)
+        Xt, Y = np.swapaxes(Xs, 0, 1), np.swapaxes(Ys, 0, 1)
+    X, P, MU = batch_mm_filter(spec.bank, Y, x0=spec.filter_x0, P0=spec.filter_P0,
+                               switching=spec.switching)
+    e = Xt[:, 1:] - X[:, 1:]
+    wm = np.mean(np.sum(e * e, axis=-1), axis=-1)
+    nees = np.einsum('rkn,rkn->rk', e, np.linalg.solve(P[:, 1:], e[..., None])[..., 0])
+    return wm, MU[:, -1].sum(axis=0), float(nees.mean(axis=1).sum())
+
+
 def mm_sweep(bank: ModelSet, true_models, seeds: Sequence[int], T: int, x0=None,
              prior=None, filter_x0=None, filter_P0=None, switching=None,
-             chunk_runs: int = 512, schedule=None) -> MMSweep:
+             chunk_runs: int = 512, schedule=None, executor=None) -> MMSweep:
     """The bank on the Monte Carlo engine's records: seeds × true models of ``true_models``
     (a ModelSet, or a list of plant Schedules with ``schedule=True``), T + 1 samples each, W^m
     over k = 1..T. For one model, run_sweep's records bit for bit when N = 1 (the same
-    :func:`simulate_runs`), so the numbers pair with run_sweep's seed by seed."""
-    from rs_estimator.montecarlo import simulate_runs
-    from rs_estimator.plant import simulate
+    :func:`simulate_runs`), so the numbers pair with run_sweep's seed by seed. Chunks of
+    ``chunk_runs`` seeds × one true model run on ``executor`` (default in process,
+    :mod:`rs_estimator.executor`); every operation is per run, so the result does not
+    depend on the chunks or where they ran."""
+    from rs_estimator.executor import ChunkError, InProcessExecutor
     seeds = list(seeds)
     truths = true_models if schedule else (
         true_models if isinstance(true_models, ModelSet) else ModelSet([true_models]))
-    plants = list(truths) if schedule else list(truths.models)
+    plants = tuple(truths) if schedule else tuple(truths.models)
     probs = (np.full(len(plants), 1.0 / len(plants)) if schedule
              else np.asarray(truths.probabilities, float))
+    spec = _MMSpec(bank=bank, plants=plants, schedule=bool(schedule), T=int(T), x0=x0,
+                   prior=prior, filter_x0=filter_x0, filter_P0=filter_P0,
+                   switching=check_switching(switching, len(bank)))
+    items = [(a, seeds[lo:lo + chunk_runs]) for a in range(len(plants))
+             for lo in range(0, len(seeds), chunk_runs)]
+    executor = InProcessExecutor() if executor is None else executor
     wm = np.empty((len(plants), len(seeds)))
     mu_T = np.zeros((len(plants), len(bank)))
     anees = np.zeros(len(plants))
-    for a, plant in enumerate(plants):
-        for lo in range(0, len(seeds), chunk_runs):
-            part = seeds[lo:lo + chunk_runs]
-            if schedule:
-                sims = [simulate(plant, T + 1, seed=s, x0=x0) for s in part]
-                Xt = np.stack([s.x for s in sims])
-                Y = np.stack([s.y for s in sims])
-            else:
-                Xs, Ys = simulate_runs(plant, T + 1, part, x0=x0, prior=prior)
-                Xt, Y = np.swapaxes(Xs, 0, 1), np.swapaxes(Ys, 0, 1)
-            X, P, MU = batch_mm_filter(bank, Y, x0=filter_x0, P0=filter_P0,
-                                       switching=switching)
-            e = Xt[:, 1:] - X[:, 1:]
-            wm[a, lo:lo + len(part)] = np.mean(np.sum(e * e, axis=-1), axis=-1)
-            mu_T[a] += MU[:, -1].sum(axis=0)
-            nees = np.einsum('rkn,rkn->rk', e, np.linalg.solve(P[:, 1:], e[..., None])[..., 0])
-            anees[a] += nees.mean(axis=1).sum()
-        mu_T[a] /= len(seeds)
-        anees[a] /= len(seeds)
-    return MMSweep(wm=wm, probabilities=probs, final_mu=mu_T, anees=anees)
+    parts = {}
+    for i, res, exc in executor.map_unordered(_mm_chunk, items, shared=spec):
+        if exc is not None:
+            a, part = items[i]
+            raise ChunkError(f'mm_sweep: seeds {part[0]}..{part[-1]} of true model {a}: '
+                             f'{exc}') from exc
+        parts[i] = res
+    at = {}
+    for i, (a, part) in enumerate(items):       # in item order: sums independent of timing
+        w, mu, ne = parts[i]
+        lo = at.get(a, 0)
+        wm[a, lo:lo + len(part)] = w
+        at[a] = lo + len(part)
+        mu_T[a] += mu
+        anees[a] += ne
+    return MMSweep(wm=wm, probabilities=probs, final_mu=mu_T / len(seeds),
+                   anees=anees / len(seeds))
 
 
 __all__ = ['MMRun', 'MMSweep', 'MultipleModelError', 'MultipleModelFilter', 'batch_mm_filter',

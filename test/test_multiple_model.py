@@ -110,3 +110,19 @@ def test_mm_sweep_scores_the_bank_on_the_engines_records():
             assert r.wm[a, i] == pytest.approx(wm, rel=1e-10)
     W, se = r.expected_cost()
     assert W == pytest.approx(float(np.mean(BANK.probabilities @ r.wm)), rel=1e-12)
+
+
+def test_mm_sweep_is_the_same_in_any_chunks_and_on_two_dask_workers():
+    from rs_estimator.executor import DaskExecutor
+    two = ModelSet([LinearGaussianModel(A=[[0.9, 0.1], [0.0, 0.8]], B=np.eye(2) * 0.3,
+                                        C=[[1.0, 0.0]], D=[[0.5]]),
+                    LinearGaussianModel(A=[[0.5, 0.1], [0.0, 0.8]], B=np.eye(2) * 0.3,
+                                        C=[[1.0, 0.0]], D=[[0.5]])])
+    for bank in (BANK, two):
+        whole = mm_sweep(bank, bank, range(10), 40, switching=PI, chunk_runs=10)
+        cut = mm_sweep(bank, bank, range(10), 40, switching=PI, chunk_runs=3)
+        np.testing.assert_array_equal(whole.wm, cut.wm)
+    with DaskExecutor(workers=2, timeout=120) as ex:
+        dask = mm_sweep(two, two, range(10), 40, switching=PI, chunk_runs=3, executor=ex)
+    np.testing.assert_array_equal(dask.wm, cut.wm)
+    np.testing.assert_array_equal(dask.anees, cut.anees)
