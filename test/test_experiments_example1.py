@@ -153,3 +153,70 @@ def test_two_dask_workers_print_the_in_process_json(capsys):
     local = json.loads(capsys.readouterr().out)
     assert main(args + ['--workers', '2']) == 0
     assert json.loads(capsys.readouterr().out) == local
+
+
+def test_paper_scaling_is_sum_of_squares_over_T_squared_at_T_250_with_z_scores(capsys):
+    """--paper-scaling: T = 250 and each cost Σ_k=1..T e_k² / T², against the filter objects
+    run one record at a time; z = (paper - mean) / std over seeds."""
+    seeds = range(7, 12)
+    res = json.loads(_run(['--paper-scaling', '--seeds', '5', '--seed-base', '7', '--json'],
+                          capsys))
+    assert res['config']['steps'] == 250
+    m = LinearGaussianModel(A=0.9, B=1, C=1, D=1.2)
+    per_seed = {'kf': [], 'rs': []}
+    for seed in seeds:
+        sim = simulate(LinearGaussianModel(A=0.8, B=1, C=1, D=1), 251, seed=seed, x0=[0.0])
+        for name, filt in (('kf', KalmanFilter(m, x0=[0.0], P0=[[1.0]])),
+                           ('rs', RiskSensitiveFilter(m, theta=0.5, Q=1.0, x0=[0.0],
+                                                      R0=[[1.0]]))):
+            e = sim.x[1:, 0] - filt.filter(sim.y)[1:, 0]
+            per_seed[name].append(np.sum(e ** 2) / 250 ** 2)
+    row = res['table2'][0]                   # assumed Â = 0.9, true A = 0.8
+    for name in ('kf', 'rs'):
+        v = np.array(per_seed[name])
+        assert row[name]['mean'] == pytest.approx(v.mean(), rel=1e-9)
+        assert row[name]['std'] == pytest.approx(v.std(ddof=1), rel=1e-9)
+        assert row['z'][name] == pytest.approx(
+            (row['paper'][name] - v.mean()) / v.std(ddof=1), rel=1e-9)
+    assert [r['true']['A'] for r in res['table1_true_0.9']] == [0.9, 0.9, 0.9]
+    assert 'z' in res['expected_cost']
+
+
+def test_rows_carry_the_anees_of_each_filters_own_covariance(capsys):
+    """The ANEES column: e'P^-1e with the KF's P and the RS filter's Σ, averaged over
+    k = 1..T and the seeds, against the filter objects; the bounds are χ²_{STN}/(ST)."""
+    from scipy import stats
+    res = json.loads(_run(['--seeds', str(SEEDS), '--steps', str(STEPS), '--seed-base',
+                           str(BASE), '--json'], capsys))
+    row = res['table2'][0]                  # assumed Â = 0.9, true A = 0.8
+    m = LinearGaussianModel(A=0.9, B=1, C=1, D=1.2)
+    vals = {'kf': [], 'rs': []}
+    for seed in range(BASE, BASE + SEEDS):
+        sim = simulate(LinearGaussianModel(A=0.8, B=1, C=1, D=1), STEPS + 1, seed=seed,
+                       x0=[0.0])
+        for name, f in (('kf', KalmanFilter(m, x0=[0.0], P0=[[1.0]])),
+                        ('rs', RiskSensitiveFilter(m, theta=0.5, Q=1.0, x0=[0.0],
+                                                   R0=[[1.0]]))):
+            run = f.run_steps(sim.y)
+            e = sim.x[1:, 0] - run.x[1:, 0]
+            vals[name].append(np.mean(e * e / run.P[1:, 0, 0]))
+    for name in ('kf', 'rs'):
+        assert row['anees'][name] == pytest.approx(np.mean(vals[name]), rel=1e-10)
+    dof = SEEDS * STEPS
+    assert row['anees']['bounds'] == pytest.approx(
+        [stats.chi2.ppf(0.025, dof) / dof, stats.chi2.ppf(0.975, dof) / dof], rel=1e-9)
+
+
+def test_mm_reports_w_of_kf_rs_at_theta_star_and_the_bank(capsys):
+    from rs_estimator.model import ModelSet
+    from rs_estimator.multiple_model import mm_sweep
+    res = json.loads(_run(['--seeds', '4', '--steps', '50', '--mm', '--json'], capsys))
+    mm = res['multiple_model']
+    assert set(mm) >= {'theta_star', 'kf', 'rs_theta_0.5', 'rs_theta_star', 'mm_true_set',
+                       'mm_assumed_noise'}
+    assert 0.0 < mm['theta_star'] <= 0.98 * mm['existence_bound']
+    assert mm['rs_theta_0.5']['W'] == pytest.approx(res['expected_cost']['rs'], rel=1e-12)
+    true = ModelSet([LinearGaussianModel(A=a, B=1, C=1, D=1) for a in (0.8, 0.9, 1.0)])
+    direct = mm_sweep(true, true, range(4), 50, x0=np.zeros(1), filter_x0=[0.0],
+                      filter_P0=np.eye(1))
+    assert mm['mm_true_set']['W'] == pytest.approx(direct.expected_cost()[0], rel=1e-12)

@@ -13,8 +13,10 @@ Each row is the measured cost W^m (2.7), averaged over k = 1..T, for every seed:
 spread over seeds, and the fraction of seeds where the RS filter's W^m is below the KF's. Every
 true model is simulated with the same seeds (common random numbers), so the row Â = 0.9 of
 Table 1 and the row A = 1.0 of Table 2 are the same experiment, and differences between the
-filters are measured on identical noise. The paper's numbers come from one unseeded run under
-another scaling; what should reproduce is the comparison, not the absolute values.
+filters are measured on identical noise. The paper's numbers come from one unseeded run, and
+they are Σ_k e_k² / T² at T = 250 (W^m divided by T once more): ``--paper-scaling`` runs
+that and prints z = (paper - mean) / std over seeds beside each of them (README: every
+Table 2 row and W(φ) within |z| <= 0.8; Table 1 likewise on a true A = 0.9).
 """
 
 from __future__ import annotations
@@ -47,6 +49,44 @@ PAPER_TABLE1 = ((0.8, 0.002515, 0.002505), (0.9, 0.002480, 0.002442),
 PAPER_TABLE2 = ((0.8, 0.002550, 0.002531), (0.9, 0.002480, 0.002442),
                 (1.0, 0.004887, 0.003923))
 PAPER_EXPECTED = (0.003306, 0.002965)
+PAPER_T = 250     # the record length under which the paper's numbers are Σe²/T²
+
+
+def paper_scaled(result: Dict) -> Dict:
+    """``result`` with every cost divided by T once more (Σ_k e_k² / T², the paper's
+    scaling) and, per row with a paper value, z = (paper - mean) / std over seeds: where one
+    unseeded run of that length would put the paper's number."""
+    T = result['config']['steps']
+    out = json.loads(json.dumps(result))
+
+    def scale(row):
+        for f in ('kf', 'rs'):
+            row[f] = {'mean': row[f]['mean'] / T, 'std': row[f]['std'] / T}
+        row['rs_minus_kf'] = {k: v / T for k, v in row['rs_minus_kf'].items()}
+        if 'paper' in row:
+            row['z'] = {f: (row['paper'][f] - row[f]['mean']) / row[f]['std']
+                        for f in ('kf', 'rs')}
+
+    # The paper's Table 1 Â = 0.9 row equals its Table 2 A = 0.9 row: as if run on A = 0.9.
+    by_pair = {(r['assumed']['A'], r['true']['A']): r for r in out['grid']}
+    out['table1_true_0.9'] = []
+    for a_hat, p_kf, p_rs in PAPER_TABLE1:
+        row = json.loads(json.dumps(by_pair[(a_hat, 0.9)]))
+        row['paper'] = {'kf': p_kf, 'rs': p_rs}
+        out['table1_true_0.9'].append(row)
+    for key in ('table1', 'table2', 'grid', 'table1_true_0.9'):
+        for row in out[key]:
+            scale(row)
+    e = out['expected_cost']
+    n = out['config']['seeds']
+    for f in ('kf', 'rs'):
+        e[f] /= T
+        e[f + '_std_error'] /= T
+        std = e[f + '_std_error'] * np.sqrt(n)
+        e.setdefault('z', {})[f] = (e['paper'][f] - e[f]) / std if std > 0 else float('nan')
+    e['rs_minus_kf'] = {k: v / T for k, v in e['rs_minus_kf'].items()}
+    out['config']['scaling'] = 'paper: Σ_k=1..T e_k² / T²'
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,6 +96,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='T, steps per record; W^m averages k = 1..T (default 1000)')
     parser.add_argument('--seed-base', type=int, default=0,
                         help='first seed; records use seeds seed_base .. seed_base+N-1')
+    parser.add_argument('--paper-scaling', action='store_true',
+                        help='the paper\'s scaling: T = %d and the costs as Σe²/T² (W^m '
+                             'divided by T once more), with z-scores of the paper\'s numbers '
+                             'against the spread of one run over seeds' % PAPER_T)
+    parser.add_argument('--mm', action='store_true',
+                        help='also W(φ) of the RS filter at the tuned θ* and of the '
+                             'Bayesian multiple-model bank over the set 𝒜 (with the true '
+                             'D = 1, and with the assumed D̂ = 1.2), on the same seeds')
     parser.add_argument('--theta', type=float, default=THETA,
                         help='risk parameter θ of the RS filter (paper: 0.5)')
     parser.add_argument('--json', action='store_true',
@@ -104,12 +152,16 @@ def measured_costs(a_assumed: Sequence[float], a_true: Sequence[float], thetas: 
     all records advanced at once, chunked over runs; the chunks run on ``executor``
     (default in process), with the same result on any.
     """
+    return _sweep(a_assumed, a_true, thetas, seeds, T, progress, executor).wm.transpose(
+        1, 0, 2, 3)
+
+
+def _sweep(a_assumed, a_true, thetas, seeds, T, progress=None, executor=None):
     assumed = [LinearGaussianModel(a, 1.0, 1.0, D_ASSUMED) for a in a_assumed]
     true = ModelSet([LinearGaussianModel(a, 1.0, 1.0, 1.0) for a in a_true])
-    sweep = run_sweep(assumed, true, thetas, list(seeds), T, x0=np.full(1, X0),
-                      Q=np.full((1, 1), Q), filter_x0=[X0], filter_P0=np.full((1, 1), P0),
-                      output_error=False, progress=progress, executor=executor)
-    return sweep.wm.transpose(1, 0, 2, 3)
+    return run_sweep(assumed, true, thetas, list(seeds), T, x0=np.full(1, X0),
+                     Q=np.full((1, 1), Q), filter_x0=[X0], filter_P0=np.full((1, 1), P0),
+                     output_error=False, progress=progress, executor=executor, nees=True)
 
 
 def _summary(kf: np.ndarray, rs: np.ndarray) -> Dict:
@@ -132,9 +184,19 @@ def _model(a: float, d: float) -> Dict:
 def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None,
             executor=None) -> Dict:
     """Tables 1 and 2 and the expected cost W, as the JSON object ``--json`` prints."""
-    costs = measured_costs(A_VALUES, A_VALUES, (0.0, theta), seeds, T, progress=progress,
-                           executor=executor)
+    sweep = _sweep(A_VALUES, A_VALUES, (0.0, theta), seeds, T, progress=progress,
+                   executor=executor)
+    costs = sweep.wm.transpose(1, 0, 2, 3)
     kf, rs = costs[0], costs[1]
+    anees = sweep.anees()                       # (Â, θ, A)
+    lo, hi = sweep.anees_bounds()
+    inside = sweep.nees_in_fraction()
+
+    def consistency(i, j):
+        # NEES (2-sided χ² bounds): is the filter's own P / Σ the size of its actual errors?
+        return {'kf': float(anees[i, 0, j]), 'rs': float(anees[i, 1, j]),
+                'bounds': [float(lo[i, 0, j]), float(hi[i, 0, j])],
+                'runs_inside': {'kf': float(inside[i, 0, j]), 'rs': float(inside[i, 1, j])}}
     i_true1 = A_VALUES.index(A_TRUE_TABLE1)
     i_hat2 = A_VALUES.index(A_ASSUMED_TABLE2)
     table1, table2 = [], []
@@ -142,11 +204,13 @@ def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None,
         row = {'assumed': _model(a_hat, D_ASSUMED), 'true': _model(A_TRUE_TABLE1, 1.0)}
         row.update(_summary(kf[i, i_true1], rs[i, i_true1]))
         row['paper'] = {'kf': p_kf, 'rs': p_rs}
+        row['anees'] = consistency(i, i_true1)
         table1.append(row)
     for j, (a_true, p_kf, p_rs) in enumerate(PAPER_TABLE2):
         row = {'assumed': _model(A_ASSUMED_TABLE2, D_ASSUMED), 'true': _model(a_true, 1.0)}
         row.update(_summary(kf[i_hat2, j], rs[i_hat2, j]))
         row['paper'] = {'kf': p_kf, 'rs': p_rs}
+        row['anees'] = consistency(i_hat2, j)
         table2.append(row)
     # W (2.5): equal priors over the three true models; per seed, then over seeds.
     p = np.full(len(A_VALUES), 1.0 / len(A_VALUES))
@@ -166,6 +230,7 @@ def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None,
         for j, a_true in enumerate(A_VALUES):
             row = {'assumed': _model(a_hat, D_ASSUMED), 'true': _model(a_true, 1.0)}
             row.update(_summary(kf[i, j], rs[i, j]))
+            row['anees'] = consistency(i, j)
             grid.append(row)
     config = {'seeds': len(seeds), 'seed_base': int(seeds[0]) if len(seeds) else 0,
               'steps': T, 'theta': theta, 'Q': Q, 'x0': X0, 'P0': P0, 'R0': P0,
@@ -175,6 +240,54 @@ def compute(seeds: Sequence[int], T: int, theta: float = THETA, progress=None,
 
 
 # -- output ------------------------------------------------------------------------------------
+
+def compare_mm(seeds: Sequence[int], T: int, executor=None, points: int = 21) -> Dict:
+    """W(φ) (2.5) over Example 1's 𝒜 (equal priors) of: the KF and the RS filter (assumed
+    Â = 0.9, D̂ = 1.2) at θ = 0.5 and at θ* (the minimiser over 0..0.98 × the existence
+    bound, as rs-tune picks it), and the multiple-model bank of KFs over 𝒜 -- with the true
+    D = 1 (the set itself) and with the assumed D̂ = 1.2 -- on the same records."""
+    from rs_estimator.filters import existence_bound
+    from rs_estimator.multiple_model import mm_sweep
+    assumed = LinearGaussianModel(A_ASSUMED_TABLE2, 1.0, 1.0, D_ASSUMED)
+    bound = existence_bound(assumed, np.full((1, 1), Q), np.full((1, 1), P0))
+    thetas = np.linspace(0.0, 0.98 * bound, points)
+    true = ModelSet([LinearGaussianModel(a, 1.0, 1.0, 1.0) for a in A_VALUES])
+    sweep = run_sweep(assumed, true, np.concatenate([thetas, [THETA]]), list(seeds), T,
+                      x0=np.full(1, X0), Q=np.full((1, 1), Q), filter_x0=[X0],
+                      filter_P0=np.full((1, 1), P0), output_error=False, keep_runs=False,
+                      executor=executor, nees=True)
+    W, se = sweep.expected_cost()
+    best = int(np.argmin(W[0, :-1]))
+    an = sweep.anees()[0] @ sweep.probabilities
+    out = {'theta_star': float(thetas[best]), 'existence_bound': float(bound),
+           'kf': {'W': float(W[0, 0]), 'se': float(se[0, 0]), 'anees': float(an[0])},
+           'rs_theta_0.5': {'W': float(W[0, -1]), 'se': float(se[0, -1]),
+                            'anees': float(an[-1])},
+           'rs_theta_star': {'W': float(W[0, best]), 'se': float(se[0, best]),
+                             'anees': float(an[best])}}
+    for key, d in (('mm_true_set', 1.0), ('mm_assumed_noise', D_ASSUMED)):
+        bank = ModelSet([LinearGaussianModel(a, 1.0, 1.0, d) for a in A_VALUES])
+        mm = mm_sweep(bank, true, list(seeds), T, x0=np.full(1, X0), filter_x0=[X0],
+                      filter_P0=np.full((1, 1), P0))
+        w, s = mm.expected_cost()
+        out[key] = {'W': w, 'se': s, 'anees': float(mm.probabilities @ mm.anees),
+                    'final_probability_of_truth': float(np.mean(np.diag(mm.final_mu)))}
+    return out
+
+
+def format_mm(mm: Dict) -> str:
+    lines = [f'W(φ) over 𝒜 (equal priors), same seeds; θ* = {mm["theta_star"]:.4g} '
+             f'(0.98 x bound {mm["existence_bound"]:.4g} is the grid top):',
+             f'{"filter":<44} {"W(φ)":>9} {"± se":>8} {"ANEES":>7}']
+    names = (('kf', 'KF (Â = 0.9, D̂ = 1.2)'), ('rs_theta_0.5', 'RS θ = 0.5'),
+             ('rs_theta_star', f'RS θ* = {mm["theta_star"]:.4g}'),
+             ('mm_true_set', 'MM bank over 𝒜 (D = 1, the set itself)'),
+             ('mm_assumed_noise', 'MM bank, A ∈ 𝒜 with the assumed D̂ = 1.2'))
+    for key, label in names:
+        r = mm[key]
+        lines.append(f'{label:<44} {r["W"]:9.5f} {r["se"]:8.5f} {r["anees"]:7.3f}')
+    return '\n'.join(lines)
+
 
 def _verdict(row: Dict) -> str:
     d = row['rs_minus_kf']
@@ -187,6 +300,7 @@ def _verdict(row: Dict) -> str:
 
 def format_table(result: Dict) -> str:
     cfg = result['config']
+    scaled = 'scaling' in cfg
     lines = [
         'Example 1 (Ford, DSTO-TR-0764, Section 2): Kalman filter vs risk-sensitive filter '
         f'(θ = {cfg["theta"]:g}, Q = {cfg["Q"]:g})',
@@ -194,8 +308,11 @@ def format_table(result: Dict) -> str:
         f'start at x̂ = {cfg["x0"]:g}, P0 = R0 = {cfg["P0"]:g}; W^m averages k = 1..T (2.7).',
         'Columns: W^m mean ± std over seeds; "RS<KF" = fraction of seeds where RS has the '
         'lower W^m;',
-        'RS-KF = mean paired difference ± 2 standard errors. Paper: one run, another '
-        'scaling (compare the ordering).',
+        'RS-KF = mean paired difference ± 2 standard errors. Paper: one run. ANEES KF RS '
+        '[two-sided 95 % χ² bounds]: NEES e\'P^-1e with each filter\'s own P (RS: Σ).',
+        ('Scaling: the paper\'s, Σ e_k² / T² (W^m / T); z = (paper - mean) / std over seeds '
+         '(KF, RS).' if scaled else 'Scaling: W^m (2.7); the paper\'s numbers are Σe²/T² at '
+         f'T = {PAPER_T} (--paper-scaling).'),
         '',
     ]
     head = (f'{"":16s} {"W^m(KF)":>18s} {"W^m(RS)":>18s} {"RS<KF":>6s} '
@@ -205,10 +322,22 @@ def format_table(result: Dict) -> str:
         d = row['rs_minus_kf']
         paper = row.get('paper')
         paper = (f'{paper["kf"]:8.6f} {paper["rs"]:8.6f}' if paper else f'{"":17s}')
+        z = row.get('z')
+        z = f'  z {z["kf"]:+5.2f} {z["rs"]:+5.2f}' if z else ''
+        an = row.get('anees')
+        if an:
+            z += (f'  ANEES {an["kf"]:.2f} {an["rs"]:.2f} '
+                  f'[{an["bounds"][0]:.3f}, {an["bounds"][1]:.3f}]')
+        if scaled:
+            return (f'{label:16s} {row["kf"]["mean"]:9.6f} ± {row["kf"]["std"]:8.6f} '
+                    f'{row["rs"]["mean"]:9.6f} ± {row["rs"]["std"]:8.6f} '
+                    f'{row["rs_better_fraction"]:6.3f} '
+                    f'{d["mean"]:+10.7f} ± {2 * d["std_error"]:9.7f}  {paper}{z}  '
+                    f'{_verdict(row)}')
         return (f'{label:16s} {row["kf"]["mean"]:9.5f} ± {row["kf"]["std"]:7.4f} '
                 f'{row["rs"]["mean"]:9.5f} ± {row["rs"]["std"]:7.4f} '
                 f'{row["rs_better_fraction"]:6.3f} '
-                f'{d["mean"]:+10.6f} ± {2 * d["std_error"]:8.6f}  {paper}  {_verdict(row)}')
+                f'{d["mean"]:+10.6f} ± {2 * d["std_error"]:8.6f}  {paper}  {_verdict(row)}{z}')
 
     lines.append('Table 1: true A = B = C = D = 1; assumed B̂ = Ĉ = 1, D̂ = 1.2')
     lines.append(head)
@@ -223,8 +352,15 @@ def format_table(result: Dict) -> str:
     w_row = {'kf': {'mean': e['kf'], 'std': e['kf_std_error']},
              'rs': {'mean': e['rs'], 'std': e['rs_std_error']},
              'rs_better_fraction': e['rs_better_fraction'], 'rs_minus_kf': e['rs_minus_kf'],
-             'paper': e['paper']}
+             'paper': e['paper'], 'z': e.get('z')}
     lines.append(row_line('W(φ) (± s.e.)', w_row))
+    if scaled:
+        lines.append('')
+        lines.append('Table 1 on a true A = 0.9 (B = C = D = 1; the paper\'s Table 1 Â = 0.9 '
+                     'row is its Table 2 A = 0.9 row):')
+        lines.append(head)
+        for row in result['table1_true_0.9']:
+            lines.append(row_line(f'Â = {row["assumed"]["A"]:.1f}', row))
     lines.append('')
     lines.append('All pairs (assumed Â, D̂ = 1.2; true A, B = C = D = 1):')
     lines.append(head)
@@ -298,6 +434,9 @@ def run(args: argparse.Namespace, out=None) -> int:
         sys.stderr.write(f'example1: --theta must be finite and >= 0, got {args.theta}\n')
         return 2
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
+    paper = getattr(args, 'paper_scaling', False)
+    if paper:
+        args.steps = PAPER_T
     try:
         with executors.make_executor(getattr(args, 'workers', None),
                                      getattr(args, 'scheduler', None)) as ex:
@@ -316,10 +455,16 @@ def run(args: argparse.Namespace, out=None) -> int:
             sys.stderr.write(f'example1: --plot needs matplotlib '
                              f'(pip install "rs_estimator[plot]"): {exc}\n')
             return 1
+    if paper:
+        result = paper_scaled(result)
+    if getattr(args, 'mm', False):
+        result['multiple_model'] = compare_mm(seeds, args.steps)
     if args.json:
         out.write(json.dumps(result) + '\n')
     else:
         out.write(format_table(result) + '\n')
+        if 'multiple_model' in result:
+            out.write('\n' + format_mm(result['multiple_model']) + '\n')
         if args.plot:
             out.write(f'\nFigure 1 written to {args.plot}\n')
     return 0
