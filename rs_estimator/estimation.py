@@ -539,7 +539,7 @@ class AdaptiveEstimator:
         A = m.A if A_filter is None else _square('A_filter', A_filter, n, where)
         x_pred = A @ xp if x_pred is None else _vector('x_pred', x_pred, n, where)
         if P_pred is None:
-            R = _sym(A @ Pp @ A.T + m.BBt)
+            R = kernels.time_update(Pp, A, m.BBt)
         else:
             R = _square('P_pred', P_pred, n, where)
         return xp, x, y, Pp, P, x_pred, A, R
