@@ -4,6 +4,7 @@
 # the risk-sensitive filter (θ = 35, Q = 1; C²/DD' = 100 keeps θ admissible for every Â).
 gauss_markov_simulator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [0.6]
     model.B: [0.1]
     model.C: [1.0]
@@ -23,6 +24,7 @@ gauss_markov_simulator:
 
 rs_estimator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [0.6]
     model.B: [0.1]
     model.C: [1.0]

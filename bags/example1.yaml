@@ -3,6 +3,7 @@
 # D = 1.2 (Table 1, row Â = 0.9). 1000 samples at 100 Hz.
 gauss_markov_simulator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [1.0]
     model.B: [1.0]
     model.C: [1.0]
@@ -20,6 +21,7 @@ gauss_markov_simulator:
 
 rs_estimator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [0.9]
     model.B: [1.0]
     model.C: [1.0]

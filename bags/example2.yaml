@@ -3,6 +3,7 @@
 # risk-sensitive filter's states (3.6), θ = 35, Q = 1 (admissible: θ < C²/DD' = 36).
 gauss_markov_simulator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [0.9]
     model.B: [0.1]
     model.C: [1.0]
@@ -20,6 +21,7 @@ gauss_markov_simulator:
 
 rs_estimator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [0.6]
     model.B: [0.1]
     model.C: [0.6]

@@ -33,7 +33,7 @@ from rs_estimator.bag.bag import BagWriter                     # noqa: E402
 from rs_estimator.bag.record import stamp_columns              # noqa: E402
 from rs_estimator.bag.replay import replay, variants           # noqa: E402
 
-CONFIG = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
+CONFIG = {'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
           'filter.mode': 'rs', 'filter.theta': 0.5,
           'measurements.names': ['y'], 'measurements.y.topic': '/measurement',
           'measurements.y.type': 'geometry_msgs/msg/Vector3Stamped',

@@ -5,6 +5,7 @@
 # Sensor: sensor_msgs/Imu linear_acceleration.x (an accelerometer-like channel).
 gauss_markov_simulator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [0.95]
     model.B: [0.3]
     model.C: [1.0]
@@ -20,6 +21,7 @@ gauss_markov_simulator:
 
 rs_estimator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [0.95]
     model.B: [0.3]
     model.C: [1.0]

@@ -13,6 +13,7 @@
 # of the paper, in a guidance-like model.
 gauss_markov_simulator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [1.0, 0.01, 0.0, 0.995]
     model.B: [0.0005, 0.0, 0.0, 0.2]
     model.C: [1.0, 0.0]
@@ -35,6 +36,7 @@ gauss_markov_simulator:
 
 rs_estimator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [1.0, 0.01, 0.0, 1.0]
     model.B: [0.0005, 0.0, 0.0, 0.05]
     model.C: [1.0, 0.0]

@@ -4,6 +4,7 @@
 #   filter.mode: kf   (a parameter set; the state carries over).
 gauss_markov_simulator:
   ros__parameters:
+    model.dt: 0.02
     model.A: [1.0]
     model.B: [1.0]
     model.C: [1.0]
@@ -17,6 +18,7 @@ gauss_markov_simulator:
 
 rs_estimator:
   ros__parameters:
+    model.dt: 0.02
     model.A: [0.9]
     model.B: [1.0]
     model.C: [1.0]

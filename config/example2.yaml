@@ -5,6 +5,7 @@
 # Sensor: std_msgs/Float64MultiArray data[0:1] (no header: stamped with the receive time).
 gauss_markov_simulator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [0.9]
     model.B: [0.1]
     model.C: [1.0]
@@ -19,6 +20,7 @@ gauss_markov_simulator:
 
 rs_estimator:
   ros__parameters:
+    model.dt: 0.01
     model.A: [0.6]
     model.B: [0.1]
     model.C: [0.6]

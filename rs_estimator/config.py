@@ -85,6 +85,8 @@ MODEL_PARAMS = (
               dynamic=True),
     ParamSpec('model.G', 'double_array', [],
               'known-input matrix G (N x U), row-major; empty: no known input', dynamic=True),
+    ParamSpec('model.dt', 'double', 0.0, 'sample period Δt of the model (2.1); required by '
+              'the estimator (0: not set); the simulator\'s period', 0.0, 1e6, unit='s'),
     ParamSpec('model.state_names', 'string_array', [],
               'names of the states in the outputs; empty: x0, x1, ...'),
     ParamSpec('model.state_units', 'string_array', [],
@@ -132,15 +134,22 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
               'Remark 3); covariance: x̂x̂\' + P', choices=('plugin', 'covariance')),
     ParamSpec('adaptation.feedback', 'bool', False,
               'feed Â, Ĉ back into the filter model (adaptive filtering)'),
-    ParamSpec('step.mode', 'string', 'primary', 'primary: each message of the primary sensor '
-              'closes a step with the latest value of every other sensor',
-              choices=('primary',)),
-    ParamSpec('step.primary', 'string', '', 'the sensor whose messages close a step; empty: '
-              'the first of measurements.names'),
     ParamSpec('time.use_header_stamp', 'bool', True, 'stamp steps with the message header '
               '(types that have one); else with the receive time'),
-    ParamSpec('time.jump_threshold', 'double', 1.0, 'a step stamp going back by more than '
-              'this resets filter and estimator (a looping bag)', 0.0, 1e9, unit='s'),
+    ParamSpec('time.jump_threshold', 'double', 1.0, 'a stamp going back by more than this '
+              'and the history resets filter and estimator (a looping bag)', 0.0, 1e9,
+              unit='s'),
+    ParamSpec('time.grid_tolerance', 'double', 0.5, 'a stamp farther than this many Δt from '
+              'the step grid is off_grid (not used)', 1e-6, 0.5),
+    ParamSpec('time.history', 'double', 1.0, 'a late sample up to this old is re-filtered '
+              'exactly from the stored state of its step; older: too_late', 0.0, 3600.0,
+              unit='s'),
+    ParamSpec('time.max_future', 'double', 0.5, 'a stamp more than this ahead of the clock '
+              'is rejected (future_stamp)', 0.0, 1e9, unit='s'),
+    ParamSpec('time.min_stamp', 'double', 0.0, 'stamps below this (and zero) are rejected, '
+              'never a reset', 0.0, 1e10, unit='s'),
+    ParamSpec('time.max_gap', 'double', 10.0, 'a forward gap longer than this resets (reason '
+              'time_gap) instead of predicting through it', 0.0, 1e9, unit='s'),
     ParamSpec('gating.enabled', 'bool', False,
               'reject a measurement whose NIS exceeds the chi-square quantile'),
     ParamSpec('gating.probability', 'double', 0.9999,
@@ -158,6 +167,9 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('output.depth', 'integer', 100, 'queue depth of the outputs', 1, 100000),
     ParamSpec('output.prediction', 'bool', True, 'publish ~/prediction'),
     ParamSpec('output.model', 'bool', True, 'publish ~/model'),
+    ParamSpec('output.rate', 'double', 0.0, 'publish ~/state predicted to the grid time '
+              'at this rate (Hz, on the node clock); 0: one estimate per update', 0.0, 1e4,
+              unit='Hz'),
     ParamSpec('output.decimation', 'integer', 1, 'publish the estimate of every n-th step '
               '(steps n, 2n, ...) on ~/state and ~/prediction, and ~/model while adapting; '
               'every measurement is still filtered', 1, 1000000),
@@ -205,6 +217,12 @@ def measurement_params(name: str) -> Tuple[ParamSpec, ...]:
         ParamSpec(p + 'qos', 'string', 'sensor_data', f'QoS of sensor {name!r}',
                   choices=('sensor_data', 'reliable', 'best_effort')),
         ParamSpec(p + 'depth', 'integer', 10, f'queue depth of sensor {name!r}', 1, 100000),
+        ParamSpec(p + 'latency', 'double', 0.0, f'delay of sensor {name!r}: a message without '
+                  'a header stamp is stamped receive time - latency', 0.0, 1e6, unit='s'),
+        ParamSpec(p + 'timeout', 'double', 0.0, f'sensor {name!r} silent longer than this '
+                  'turns the diagnostics WARN; 0: never', 0.0, 1e6, unit='s'),
+        ParamSpec(p + 'divisor', 'integer', 1, f'sensor {name!r} samples every n-th step '
+                  '(counts missed_steps)', 1, 1000000),
     )
 
 
@@ -272,6 +290,9 @@ class MeasurementConfig:
     fields: Tuple[str, ...]
     qos: QosConfig
     rows: Tuple[int, int]             # [start, stop) of this sensor's part of y
+    latency_ns: int = 0
+    timeout_ns: int = 0
+    divisor: int = 1
 
 
 @dataclass(frozen=True)
@@ -308,15 +329,19 @@ class AdaptationConfig:
 
 
 @dataclass(frozen=True)
-class StepConfig:
-    mode: str
-    primary: str
-
-
-@dataclass(frozen=True)
 class TimeConfig:
     use_header_stamp: bool
     jump_threshold_ns: int
+    dt: float = 0.01                  # model.dt (s)
+    grid_tolerance: float = 0.5
+    history_ns: int = 10 ** 9
+    max_future_ns: int = 5 * 10 ** 8
+    min_stamp_ns: int = 0
+    max_gap_ns: int = 10 ** 10
+
+    @property
+    def dt_ns(self) -> int:
+        return int(round(self.dt * 1e9))
 
 
 @dataclass(frozen=True)
@@ -340,6 +365,7 @@ class OutputConfig:
     model: bool
     diagnostics_period_ns: int
     decimation: int = 1
+    rate: float = 0.0                 # output.rate (Hz); 0: one estimate per update
     typed: Optional['TypedOutputConfig'] = None     # None: no typed outputs, no markers
 
 
@@ -369,17 +395,12 @@ class EstimatorConfig:
     measurements: Tuple[MeasurementConfig, ...]
     control: ControlConfig
     adaptation: AdaptationConfig
-    step: StepConfig
     time: TimeConfig
     gating: GatingConfig
     consistency: ConsistencyConfig
     output: OutputConfig
     params: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
     state_units: Tuple[str, ...] = ()
-
-    @property
-    def primary(self) -> MeasurementConfig:
-        return next(m for m in self.measurements if m.name == self.step.primary)
 
 
 @dataclass(frozen=True)
@@ -850,7 +871,10 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
         measurements.append(MeasurementConfig(
             name=name, topic=topic, type=values[p_ + 'type'], fields=tuple(values[p_ + 'fields']),
             qos=_qos(p_ + 'qos', values[p_ + 'qos'], values[p_ + 'depth']),
-            rows=(start, start + size)))
+            rows=(start, start + size),
+            latency_ns=int(round(values[p_ + 'latency'] * 1e9)),
+            timeout_ns=int(round(values[p_ + 'timeout'] * 1e9)),
+            divisor=values[p_ + 'divisor']))
         start += size
 
     control = ControlConfig(
@@ -872,10 +896,10 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
         if control.topic in topics:
             raise ConfigError(f'parameter control.topic={control.topic!r} is also a sensor')
 
-    primary = values['step.primary'] or names[0]
-    if primary not in names:
-        raise ConfigError(f'parameter step.primary={primary!r} is not one of '
-                          f'measurements.names {names!r}')
+    dt = values['model.dt']
+    if not dt > 0.0:
+        raise ConfigError(f'parameter model.dt={dt!r} is required: the sample period Δt (s, '
+                          f'> 0) of the model (2.1), which places every measurement on a step')
     return EstimatorConfig(
         model=model, state_names=_state_names(values, n), state_units=_state_units(values, n),
         filter=FilterConfig(mode=mode, theta=theta, Q=Q, x0=x0, P0=P0),
@@ -886,9 +910,13 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
             forgetting=values['adaptation.forgetting'], warmup=values['adaptation.warmup'],
             statistics=values['adaptation.statistics'],
             feedback=values['adaptation.feedback']),
-        step=StepConfig(mode=values['step.mode'], primary=primary),
         time=TimeConfig(use_header_stamp=values['time.use_header_stamp'],
-                        jump_threshold_ns=int(round(values['time.jump_threshold'] * 1e9))),
+                        jump_threshold_ns=int(round(values['time.jump_threshold'] * 1e9)),
+                        dt=dt, grid_tolerance=values['time.grid_tolerance'],
+                        history_ns=int(round(values['time.history'] * 1e9)),
+                        max_future_ns=int(round(values['time.max_future'] * 1e9)),
+                        min_stamp_ns=int(round(values['time.min_stamp'] * 1e9)),
+                        max_gap_ns=int(round(values['time.max_gap'] * 1e9))),
         gating=GatingConfig(enabled=values['gating.enabled'],
                             probability=values['gating.probability']),
         consistency=ConsistencyConfig(window=values['consistency.window'],
@@ -899,7 +927,8 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
             qos=_qos('output.qos', values['output.qos'], values['output.depth']),
             prediction=values['output.prediction'], model=values['output.model'],
             diagnostics_period_ns=int(round(values['diagnostics.period'] * 1e9)),
-            decimation=values['output.decimation'], typed=typed_output_config(values, n)),
+            decimation=values['output.decimation'], rate=values['output.rate'],
+            typed=typed_output_config(values, n)),
         params=values)
 
 
@@ -987,9 +1016,16 @@ def load_simulator_config(path_or_mapping,
                            values['simulator.control.topic'])
         except FieldSpecError as exc:
             raise ConfigError(f'simulator.control: {exc}') from exc
+    rate = values['simulator.rate']
+    dt = values['model.dt']
+    if dt > 0.0:
+        if 'simulator.rate' in raw and abs(rate * dt - 1.0) > 1e-9:
+            raise ConfigError(f'parameter simulator.rate={rate!r} disagrees with model.dt={dt!r} '
+                              f'(the rate must be 1/model.dt = {1.0 / dt:.12g})')
+        rate = 1.0 / dt
     return SimulatorConfig(
         schedule=Schedule(tuple(segments)), state_names=_state_names(values, n),
-        seed=values['simulator.seed'], rate=values['simulator.rate'],
+        seed=values['simulator.seed'], rate=rate,
         rate_factor=values['simulator.rate_factor'], steps=values['simulator.steps'],
         x0=x0, start_time_ns=int(round(values['simulator.start_time'] * 1e9)),
         publish_clock=values['simulator.publish_clock'],

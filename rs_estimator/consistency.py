@@ -119,6 +119,13 @@ class NisWatch:
         self.status = 'filling'
         self.total: Optional[float] = None
 
+    def copy(self) -> 'NisWatch':
+        """An independent copy (the pipeline's history stores one per step)."""
+        new = object.__new__(NisWatch)
+        new.__dict__.update(self.__dict__)
+        new._win = self._win.copy()
+        return new
+
     def clear(self):
         """Start a new window (after an action changed the filter); the verdict is kept."""
         self._win.clear()

@@ -684,9 +684,13 @@ class FastStepper:
         return self._ref
 
     # -- the step ---------------------------------------------------------------------
-    def step(self, y=None, u=None) -> np.ndarray:
-        """Incorporate y_k after u_k-1 (as ``KalmanFilter.step``); return x̂_k (N,)."""
-        if self._fast and y is not None:
+    def step(self, y=None, u=None, rows=None) -> np.ndarray:
+        """Incorporate y_k after u_k-1 (as ``KalmanFilter.step``); return x̂_k (N,).
+
+        A partial step (``rows`` not None: only those rows of y_k) or a predict-only step
+        (y None) changes the Riccati, so it is the reference's step, and the fixed gain is
+        entered again only after two full updates in a row with equal R_k."""
+        if self._fast and y is not None and rows is None:
             if self._scalar:
                 return np.array((self._kernel(y, u),))
             return self._step_vector(y, u)
@@ -694,8 +698,8 @@ class FastStepper:
         updates = self._updates
         self._leave_fast()
         before = ref.state.P_pred
-        x = ref.step(y, u)
-        if y is None:
+        x = ref.step(y, u, rows)
+        if y is None or ref._rows(rows) is not None:
             return x
         self._updates = updates + 1
         s = ref.state

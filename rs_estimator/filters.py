@@ -194,13 +194,16 @@ class KalmanFilter:
         """The covariance (2.15) carries forward; the KF propagates Σ itself."""
         return Sigma
 
-    def _predictor(self, x: np.ndarray, xp: np.ndarray, y, M, ok: bool) -> np.ndarray:
+    def _predictor(self, x: np.ndarray, xp: np.ndarray, y, M, ok: bool, C=None) -> np.ndarray:
         """z_k, the next prediction before G u_k; for the KF simply A x̂_k."""
         return self._model.A @ x
 
-    def step(self, y=None, u=None) -> np.ndarray:
+    def step(self, y=None, u=None, rows=None) -> np.ndarray:
         """Incorporate y_k (None: predict only) after applying u_k-1; return x̂_k.
 
+        ``rows`` (a tuple of output indices, None = all): y holds only those rows of y_k, and
+        the update is (2.14) with C[rows] and DD'[rows][:, rows] -- the exact missing-data
+        step of a sensor set that delivered only those rows (time-varying C_k, D_k).
         Atomic: if the step raises (bad y, :class:`ExistenceError`) the state is unchanged.
         """
         m = self._model
@@ -218,30 +221,46 @@ class KalmanFilter:
         if y is None:
             P_pred, Sigma, P_prop, extra = self._covariances(s, k, measured=False)
             x, nu, S = x_pred, None, None
+            C = m.C
         else:
+            rows = self._rows(rows)
+            C = m.C if rows is None else m.C[list(rows)]
             y = np.asarray(y, dtype=float).reshape(-1)
-            if y.shape[0] != m.n_outputs:
-                raise ValueError(f'y has length {y.shape[0]}, the model has P={m.n_outputs}')
+            if y.shape[0] != C.shape[0]:
+                raise ValueError(f'y has length {y.shape[0]}, the model has P={m.n_outputs}'
+                                 + ('' if rows is None else f' and rows={rows}'))
             if not np.all(np.isfinite(y)):
                 raise ValueError(f'y has non-finite entries: {y.tolist()}')
-            P_pred, Sigma, P_prop, (K, S, M, prediction_ok) = self._covariances(s, k)
-            nu = kernels.innovation(y, m.C, x_pred)
+            P_pred, Sigma, P_prop, (K, S, M, prediction_ok) = self._covariances(
+                s, k, measured=True if rows is None else rows)
+            nu = kernels.innovation(y, C, x_pred)
             x = kernels.update_mean(x_pred, K, nu)
         if y is None:
             M, prediction_ok = extra[2], extra[3]
-        z = self._predictor(x, xp, y, M, prediction_ok)
+        z = self._predictor(x, xp, y, M, prediction_ok, C)
         self._state = FilterState(k=k, x=x, P=Sigma, P_prop=P_prop, z=z,
                                   x_pred=x_pred, P_pred=P_pred, innovation=nu, S=S,
                                   prediction_ok=prediction_ok)
         return x
 
-    def _covariances(self, s: FilterState, k: int, measured: bool = True):
+    def _rows(self, rows):
+        """``rows`` as a sorted tuple of distinct output indices, None for all of them."""
+        if rows is None:
+            return None
+        rows = tuple(int(r) for r in rows)
+        p = self._model.n_outputs
+        if not rows or len(set(rows)) != len(rows) or min(rows) < 0 or max(rows) >= p:
+            raise ValueError(f'rows={rows} must be distinct output indices in [0, {p})')
+        return None if rows == tuple(range(p)) else rows
+
+    def _covariances(self, s: FilterState, k: int, measured=True):
         """(P_pred, Σ, P̃, (K, S, M, prediction_ok)) of step k: the data-independent half.
 
+        ``measured``: False (predict only), True (every row) or the tuple of rows updated.
         The Riccati recursion does not depend on y, so once (2.15) reaches its fixed point the
-        transition repeats bit for bit; the last one is memoised (keyed on the incoming P̃ by
-        value, cleared when the model, θ or Q change) and reused, which makes the steady-state
-        step cheap while its results stay identical to a recomputation.
+        transition repeats bit for bit; the last one is memoised (keyed on the rows and the
+        incoming P̃ by value, cleared when the model, θ or Q change) and reused, which makes
+        the steady-state step cheap while its results stay identical to a recomputation.
         """
         m = self._model
         memo = self._memo
@@ -249,12 +268,16 @@ class KalmanFilter:
                 memo[1] is s.P_prop or np.array_equal(memo[1], s.P_prop)):
             return memo[2]
         P_pred = s.P_pred if k == 0 else kernels.time_update(s.P_prop, m.A, m.BBt)
-        if measured:
-            K, Sigma, S = posterior(P_pred, m.C, m.DDt)
+        C, DDt = m.C, m.DDt
+        if measured is not True and measured is not False:
+            idx = list(measured)
+            C, DDt = m.C[idx], m.DDt[np.ix_(idx, idx)]
+        if measured is not False:
+            K, Sigma, S = posterior(P_pred, C, DDt)
         else:
             K, Sigma, S = None, P_pred, None
         P_prop = self._propagation_cov(Sigma, k)
-        M, prediction_ok = self._predictor_gain(P_prop)
+        M, prediction_ok = self._predictor_gain(P_prop, C, DDt)
         if np.array_equal(P_prop, s.P_prop):
             P_prop = s.P_prop        # the fixed point: the next step's key matches by identity
         for arr in (P_pred, Sigma, P_prop, K, S, M):
@@ -265,7 +288,7 @@ class KalmanFilter:
             self._memo = (measured, s.P_prop, result)
         return result
 
-    def _predictor_gain(self, P_prop: np.ndarray):
+    def _predictor_gain(self, P_prop: np.ndarray, C=None, DDt=None):
         """(M, ok) of the predictor recursion; the KF's prediction is A x̂_k (no gain)."""
         return None, True
 
@@ -396,15 +419,17 @@ class RiskSensitiveFilter(KalmanFilter):
     def _propagation_cov(self, Sigma, k):
         return risk_sensitive_cov(Sigma, self._theta, self._Q_chol, k)
 
-    def _predictor_gain(self, P_prop):
+    def _predictor_gain(self, P_prop, C=None, DDt=None):
         if self._theta == 0.0:
             return None, True
         m = self._model
         if not predictor_admissible(P_prop, m.A, m.BBt, self._theta, self._Q_chol):
             return None, False
-        return kernels.predictor_gain(P_prop, m.C, m.DDt), True
+        # the rows this step measured (C[rows], DD'[rows][:, rows]), all of them by default
+        return kernels.predictor_gain(P_prop, m.C if C is None else C,
+                                      m.DDt if DDt is None else DDt), True
 
-    def _predictor(self, x, xp, y, M, ok):
+    def _predictor(self, x, xp, y, M, ok, C=None):
         # At θ = 0 the predictor is A x̂_k exactly (bit-equal to the KF's). Where R_k+1^-1 - θQ
         # is not >= 0 its cost is infinite and its recursion unstable (it diverged within ~100
         # steps), so it restarts from A x̂_k, flagged in prediction_ok.
@@ -413,7 +438,7 @@ class RiskSensitiveFilter(KalmanFilter):
             return m.A @ x
         if y is None:
             return m.A @ xp
-        return m.A @ (xp + M @ (y - m.C @ xp))
+        return m.A @ (xp + M @ (y - (m.C if C is None else C) @ xp))
 
     def _margins(self):
         # Σ_k is the same object on every steady-state step, so eigen-solves are done once.

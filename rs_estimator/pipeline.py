@@ -30,6 +30,7 @@ switching, the estimates and the diagnostics.
 
 from __future__ import annotations
 
+import copy
 from typing import Dict, List, NamedTuple, Optional
 
 import numpy as np
@@ -41,7 +42,7 @@ from rs_estimator.fast import FastStepper
 from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
                                   RiskSensitiveFilter)
 from rs_estimator.model import LinearGaussianModel
-from rs_estimator.steps import MAX_ABS, Step, StepAssembler
+from rs_estimator.steps import MAX_ABS, Step, StepAssembler, StepPlan
 from rs_estimator.tuning import ThetaBound, parse_changes
 
 MODES = ('kf', 'rs')
@@ -66,6 +67,8 @@ class Estimate(NamedTuple):
     ``max_theta_step``: the one-step bound 1/λ_max(L'Σ_k L) of this Σ_k alone (RS; the bound
     along the path, which parameter sets are checked against, is :meth:`Pipeline.max_theta`).
     ``gated``: the measurement failed the NIS gate and only the prediction was used.
+    ``rows``: the rows of y_k this step was updated with (``y`` and ``innovation`` hold
+    those), None for all of them.
     """
 
     stamp_ns: int
@@ -85,6 +88,7 @@ class Estimate(NamedTuple):
     existence_margin: Optional[float]
     max_theta_step: Optional[float]
     gated: bool = False
+    rows: Optional[tuple] = None
 
 
 class Pipeline:
@@ -122,6 +126,7 @@ class Pipeline:
         self._p = config.model.n_outputs
         self._gate = gate_threshold(config.gating.probability, self._p) \
             if config.gating.enabled else None
+        self._gates = {self._p: self._gate}       # the gate of a partial step, per dof
         self._watch = NisWatch(config.consistency.window, self._p,
                                config.consistency.probability)
         self._action = config.consistency.action
@@ -136,6 +141,8 @@ class Pipeline:
     # -- state of one run (since start or the last reset) ------------------------------------
     def _init_run(self):
         self._steps.reset_run()
+        self._snapshots: Dict[int, tuple] = {}    # step k -> the state before step k
+        self._gated_steps: Dict[int, int] = {}    # step k -> samples its gate refused
         self._last_step_ns: Optional[int] = None
         self._watch.reset()
         self._last_nis: Optional[float] = None
@@ -215,8 +222,88 @@ class Pipeline:
 
     # -- input --------------------------------------------------------------------------------
     def on_measurement(self, topic: str, msg, stamp_ns: Optional[int] = None) -> List[Estimate]:
-        """Take one sensor message (``stamp_ns``: receive or log time); return new estimates."""
-        return [self._step(s) for s in self._steps.on_measurement(topic, msg, stamp_ns)]
+        """Take one sensor message (``stamp_ns``: receive or log time); return the estimate
+        of the latest step after it (none when the message is refused)."""
+        plan = self._steps.on_measurement(topic, msg, stamp_ns)
+        if plan is None:
+            return []
+        return self._run_plan(plan)
+
+    def _run_plan(self, plan: StepPlan) -> List[Estimate]:
+        """Restore the state before ``plan.rewind`` (a late sample), then run the steps,
+        storing the state before each (the history a later late sample re-runs from)."""
+        if plan.rewind is not None:
+            self._restore(self._snapshots[plan.rewind])
+        steps = plan.steps
+        last = len(steps) - 1
+        est = None
+        keep = self._steps.oldest_k
+        for i, step in enumerate(steps):
+            if keep is not None and step.k >= keep:
+                self._snapshots[step.k] = self._snapshot()
+            est = self._step(step, i == last)
+        if keep is not None:
+            for k in [k for k in self._snapshots if k < keep]:
+                del self._snapshots[k]
+                self._gated_steps.pop(k, None)
+        return [] if est is None else [est]
+
+    def predict_to(self, now_ns: int) -> Optional[Estimate]:
+        """The estimate predicted from the latest step to the grid time t_k + m Δt,
+        m = floor((now - t_k)/Δt), for the fixed-rate output (``output.rate``): x̂ by the model
+        with the known input held, the covariance by m predict-only steps of the filter
+        ((2.15) for the RS filter, with its existence check: a prediction Theorem 1 refuses
+        stops at the last admissible step). Pure: the pipeline's state does not change.
+        None before the first step."""
+        est = self._last_estimate
+        if est is None:
+            return None
+        dt_ns = self.config.time.dt_ns
+        m = (now_ns - est.stamp_ns) // dt_ns
+        m = min(m, self.config.time.max_gap_ns // dt_ns)
+        if m <= 0:
+            return est
+        filt = copy.copy(self._filters[self._mode].reference)   # the reference step, a copy
+        filt.state = self._filters[self._mode].state
+        u = self._steps.input_at(now_ns, count=False)
+        done = 0
+        for _ in range(m):
+            try:
+                filt.step(None, u)
+            except ExistenceError:
+                break
+            done += 1
+        if done == 0:
+            return est
+        s = filt.state
+        return est._replace(stamp_ns=est.stamp_ns + done * dt_ns, k=s.k, x=s.x, P=s.P,
+                            x_pred=filt.prediction(u), P_pred=filt.prediction_cov(),
+                            nis=None, innovation=None, y=None, u=u, rows=None)
+
+    def _snapshot(self) -> tuple:
+        """Everything a step changes: filter states of the stepped modes, mode, θ, model,
+        estimator statistics, the consistency window, the counters."""
+        return ({m: self._filters[m].state for m in self._stepped_modes()}, self._mode,
+                self._rs.theta, self._model, None if self._loop is None else
+                copy.deepcopy(self._loop), self._watch.copy(), dict(self._counters),
+                self._refusing, self._last_nis, self._adaptation_error)
+
+    def _restore(self, snap: tuple):
+        states, mode, theta, model, loop, watch, counters, refusing, last_nis, err = snap
+        if model is not self._model:
+            for f in self._filters.values():
+                f.set_model(model)
+            self._model = model
+        if theta != self._rs.theta:
+            self._rs.set_risk(theta)
+        self._mode = mode
+        for m, st in states.items():
+            self._filters[m].state = st
+        if loop is not None:
+            self._loop = copy.deepcopy(loop)
+        self._watch = watch.copy()
+        self._counters = dict(counters)
+        self._refusing, self._last_nis, self._adaptation_error = refusing, last_nis, err
 
     def on_control(self, topic: str, msg, stamp_ns: Optional[int] = None):
         """Take one known-input message: u for the steps after its stamp (via G)."""
@@ -228,41 +315,62 @@ class Pipeline:
             return (self._mode,)
         return (self._mode, self._driver)
 
-    def _step(self, step: Step) -> Estimate:
-        stamp_ns, y, u = step
+    def _gate_for(self, dof: int) -> float:
+        gate = self._gates.get(dof)
+        if gate is None:
+            gate = self._gates[dof] = gate_threshold(self.config.gating.probability, dof)
+        return gate
+
+    def _step(self, step: Step, final: bool = True) -> Optional[Estimate]:
+        stamp_ns, y, u, k, rows, n_samples = step
         filt = self._filters[self._mode]
         # The state before the step, to undo a gated update or feed the estimator (a steady
         # stepper builds it from its last product only when asked, i.e. only here).
         before = {m: self._filters[m].state for m in self._stepped_modes()} \
             if self._gate is not None or self._loop is not None else {}
         gated = False
+        refused = self._gated_steps.pop(k, 0)
+        if refused:
+            self._steps.unreject_used('gated', refused)     # a re-run decides again
         for m in self._stepped_modes():
-            self._filter_step(m, y, u)
-        nis = filt.nis
-        if self._gate is not None and nis is not None and nis > self._gate:
-            # Undo the update of every stepped filter and predict only: the time still advanced.
-            for m, state in before.items():
-                self._filters[m].state = state
-                self._filter_step(m, None, u)
-            self._steps.reject_used('gated', f'NIS {nis:.6g} > χ²_{self._p} quantile '
-                                    f'{self._gate:.6g}')
-            gated = True
+            self._filter_step(m, y, u, rows)
+        nis = filt.nis if y is not None else None
+        if self._gate is not None and nis is not None:
+            dof = self._p if rows is None else len(rows)
+            gate = self._gate_for(dof)
+            if nis > gate:
+                # Undo the update of every stepped filter and predict only: the time still
+                # advanced.
+                for m, state in before.items():
+                    self._filters[m].state = state
+                    self._filter_step(m, None, u)
+                self._steps.reject_used('gated', f'NIS {nis:.6g} > χ²_{dof} quantile '
+                                        f'{gate:.6g}', n_samples)
+                self._gated_steps[k] = n_samples
+                gated = True
         self._counters['steps'] += 1
         self._last_step_ns = stamp_ns
         if self._loop is not None:
-            self._adapt(before, None if gated else y)
-        est = self._estimate(stamp_ns, y, u, nis, gated)
-        if nis is not None and not gated:
+            # Rule 1 for a predict-only, gated or partial step (the statistics need every
+            # row of y_k: rs_estimator.estimation).
+            self._adapt(before, None if gated or rows is not None else y,
+                        'gated: estimator not updated' if gated else
+                        'no measurement: estimator not updated' if y is None else
+                        'partial step: estimator not updated')
+        if nis is not None and not gated and rows is None:
+            # the windowed test is over full steps (P degrees of freedom each)
             self._consistency_watch(nis)
-        return est
+        if not final:
+            return None
+        return self._estimate(stamp_ns, y, u, nis, gated, rows)
 
-    def _filter_step(self, mode: str, y, u):
+    def _filter_step(self, mode: str, y, u, rows=None):
         """One filter's step, with rule 2's recovery when Theorem 1 fails on it: redo the
         step under the user's model if the filters run another (fed back, or set on the
         filter directly); under the user's model itself, the last resort: clamp θ."""
         filt = self._filters[mode]
         try:
-            filt.step(y, u)
+            filt.step(y, u, rows)
             return
         except ExistenceError as exc:
             if mode != 'rs':
@@ -277,7 +385,7 @@ class Pipeline:
                                f'{error.k} under the fed-back model; reverted to the initial '
                                f'model')
             try:
-                filt.step(y, u)
+                filt.step(y, u, rows)
                 return
             except ExistenceError as exc:
                 error = exc
@@ -292,18 +400,19 @@ class Pipeline:
                                f'{new_theta:.6g}')
             try:
                 filt.set_risk(new_theta)
-                filt.step(y, u)
+                filt.step(y, u, rows)
                 return
             except ExistenceError as exc:
                 error = exc
         filt.set_risk(0.0)
-        filt.step(y, u)
+        filt.step(y, u, rows)
 
-    def _adapt(self, before: Dict[str, FilterState], y: Optional[np.ndarray]):
+    def _adapt(self, before: Dict[str, FilterState], y: Optional[np.ndarray],
+               why: str = 'gated: estimator not updated'):
         """The adaptation loop after the filter step (y None: no measurement update)."""
         loop = self._loop
         if y is None:
-            loop.skip('gated: estimator not updated')       # rule 1
+            loop.skip(why)       # rule 1
             return
         driver = self._filters[self._driver]
         try:
@@ -326,7 +435,7 @@ class Pipeline:
             f.set_model(new)
         self._model = new
 
-    def _estimate(self, stamp_ns, y, u, nis, gated) -> Estimate:
+    def _estimate(self, stamp_ns, y, u, nis, gated, rows=None) -> Estimate:
         filt = self._filters[self._mode]
         u_next = self._steps.input_at(stamp_ns, count=False)
         margin = max_theta_step = None
@@ -345,7 +454,7 @@ class Pipeline:
                        C_hat=C_hat, mode=self._mode, theta=filt.theta,
                        nis=None if gated else nis, innovation=filt.innovation, y=y, u=u,
                        existence_margin=margin,
-                       max_theta_step=max_theta_step, gated=gated)
+                       max_theta_step=max_theta_step, gated=gated, rows=rows)
         self._last_estimate = est
         self._last_nis = est.nis
         return est
@@ -500,6 +609,19 @@ class Pipeline:
             return bound.value, bound.k
         return bound(self._model, self._Q, R, Sigma, k, steps), k
 
+    def _time_diagnostics(self, now_ns: Optional[int]) -> Dict[str, object]:
+        """The grid's drift and, per sensor, samples, rate, missed steps and age."""
+        grid = self._steps.grid
+        d: Dict[str, object] = {'grid_drift_ppm': grid.drift_ppm if grid.started else 0.0}
+        for s in self._steps.sensors:
+            p = f'sensors.{s.name}.'
+            d[p + 'samples'] = s.samples
+            d[p + 'rate'] = s.rate
+            d[p + 'missed_steps'] = s.missed
+            if now_ns is not None and s.last_ns is not None:
+                d[p + 'age'] = (now_ns - s.last_ns) / 1e9
+        return d
+
     def diagnostics(self, now_ns: Optional[int] = None) -> Dict[str, object]:
         """Everything /diagnostics reports, as plain values; ``level`` is OK/WARN/ERROR."""
         filt = self._filters[self._mode]
@@ -530,6 +652,7 @@ class Pipeline:
         d['last_reset_reason'] = self.last_reset_reason
         d['last_event'] = self.last_event
         d['last_stamp_ns'] = self._last_step_ns
+        d.update(self._time_diagnostics(now_ns))
         if now_ns is not None and self._last_step_ns is not None:
             d['time_since_last_update'] = (now_ns - self._last_step_ns) / 1e9
         if self._loop is not None:

@@ -125,6 +125,7 @@ class TuneProblem:
     points: int
     theta_max: Optional[float]
     margin: float
+    dt: float = 0.01              # the sample period model.dt of the node it configures (s)
 
 
 def load_problem(path_or_mapping) -> TuneProblem:
@@ -196,9 +197,12 @@ def load_problem(path_or_mapping) -> TuneProblem:
     margin = float(th.get('margin', 0.98))
     if not 0 < margin <= 1:
         raise TuneError(f'theta.margin must be in (0, 1], got {margin}')
+    dt = doc.get('dt', 0.01)
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not dt > 0:
+        raise TuneError(f'dt must be a sample period > 0 (s), got {dt!r}')
     return TuneProblem(assumed=assumed, models=mset, Q=Q, filter_x0=fx0, filter_P0=fP0,
                        plant_x0=px0, plant_prior=pprior, T=T, seeds=tuple(seeds),
-                       points=points, theta_max=tmax, margin=margin)
+                       points=points, theta_max=tmax, margin=margin, dt=float(dt))
 
 
 def theta_grid(problem: TuneProblem) -> np.ndarray:
@@ -262,6 +266,7 @@ def node_parameters(problem: TuneProblem, theta: float, node_name: str = 'rs_est
         return [float(v) for v in np.asarray(a, dtype=float).ravel()]
 
     params = {
+        'model.dt': problem.dt,
         'model.A': flat(m.A), 'model.B': flat(m.B), 'model.C': flat(m.C),
         'model.D': flat(m.D),
         'filter.mode': 'rs', 'filter.theta': float(theta), 'filter.Q': flat(problem.Q),

@@ -68,3 +68,49 @@ def is_spd(M) -> bool:
     except np.linalg.LinAlgError:
         return False
     return True
+
+
+# -- messages and the independent missing-data filter of the time tests ----------------------
+
+def stamped_vector(stamp_ns: int, *values):
+    """A geometry_msgs/Vector3Stamped look-alike (plain attribute access, as readers use)."""
+    from types import SimpleNamespace as NS
+    v = list(values) + [0.0] * (3 - len(values))
+    return NS(header=NS(stamp=NS(sec=stamp_ns // 10 ** 9, nanosec=stamp_ns % 10 ** 9)),
+              vector=NS(x=v[0], y=v[1], z=v[2]))
+
+
+def missing_data_filter(A, BBt, C, DDt, x0, P0, samples, theta=0.0, Q=None):
+    """A plain missing-data KF/RS loop in the information form of (2.14)-(2.15), written
+    apart from rs_estimator.kernels (which uses the gain and Joseph forms).
+
+    ``samples[k]``: None (no measurement at step k) or (rows, y_rows). Returns the filtered
+    x̂_k (T, N) and Σ_k (T, N, N); raises AssertionError if Theorem 1 fails.
+    """
+    A, BBt, C, DDt = (np.asarray(M, dtype=float) for M in (A, BBt, C, DDt))
+    n = A.shape[0]
+    Q = np.eye(n) if Q is None else np.asarray(Q, dtype=float)
+    x = np.asarray(x0, dtype=float).copy()
+    Pt = np.asarray(P0, dtype=float).copy()
+    xs, Ps = [], []
+    for k, sample in enumerate(samples):
+        if k == 0:
+            R = Pt
+        else:
+            x = A @ x
+            R = A @ Pt @ A.T + BBt
+        if sample is None:
+            Sigma = R
+        else:
+            rows, y = sample
+            idx = list(rows)
+            Cr, Dr = C[idx], DDt[np.ix_(idx, idx)]
+            info = np.linalg.inv(R) + Cr.T @ np.linalg.solve(Dr, Cr)
+            Sigma = np.linalg.inv(info)
+            x = x + Sigma @ Cr.T @ np.linalg.solve(Dr, np.asarray(y) - Cr @ x)
+        xs.append(x.copy())
+        Ps.append(Sigma)
+        M = np.linalg.inv(Sigma) - theta * Q
+        assert np.min(np.linalg.eigvalsh(0.5 * (M + M.T))) > 0, f'Theorem 1 fails at k={k}'
+        Pt = np.linalg.inv(M)
+    return np.array(xs), np.array(Ps)

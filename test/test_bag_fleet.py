@@ -16,9 +16,9 @@ from rs_estimator.config import load_simulator_config
 from rs_estimator.filters import batch_filter
 from rs_estimator.plant import PlantSimulator
 
-PLANT = {'model.A': [1.0], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.0],
+PLANT = {'model.dt': 0.01, 'model.A': [1.0], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.0],
          'simulator.rate': 100.0, 'simulator.start_time': 10.0}
-FILTER = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
+FILTER = {'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
           'filter.mode': 'rs', 'filter.theta': 0.5, 'filter.P0': [2.0], 'filter.x0': [0.3],
           'measurements.names': ['y'], 'measurements.y.topic': '/measurement',
           'measurements.y.type': 'geometry_msgs/msg/Vector3Stamped',

@@ -26,7 +26,7 @@ HERE = Path(__file__).resolve().parent
 FIXTURE = HERE.parent.parent / 'shared' / 'fixtures' / 'rosbag2' / 'talker'
 RS_BAG = [sys.executable, '-m', 'rs_estimator.bag.cli']
 V3S = 'geometry_msgs/msg/Vector3Stamped'
-FILTER = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
+FILTER = {'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
           'filter.mode': 'kf', 'filter.P0': [2.0], 'filter.x0': [0.3],
           'measurements.names': ['y'], 'measurements.y.topic': '/measurement',
           'measurements.y.type': V3S, 'measurements.y.fields': ['vector.x']}

@@ -22,7 +22,7 @@ from rs_estimator.plant import PlantSimulator, Schedule
 REPO = Path(__file__).resolve().parents[1]
 RS_BAG = [sys.executable, '-m', 'rs_estimator.bag.cli']
 
-SIM = {'model.A': [1.0, 0.01, 0.0, 0.98], 'model.B': [0.0, 0.0, 0.0, 0.1],
+SIM = {'model.dt': 0.02, 'model.A': [1.0, 0.01, 0.0, 0.98], 'model.B': [0.0, 0.0, 0.0, 0.1],
        'model.C': [1.0, 0.0], 'model.D': [0.5], 'model.G': [0.0, 0.01],
        'model.state_names': ['pos', 'vel'], 'simulator.seed': 11, 'simulator.rate': 50.0,
        'simulator.start_time': 20.0, 'simulator.x0': [1.0, -1.0],
@@ -180,7 +180,8 @@ def test_replay_reproduces_live_tuning(tmp_path, ros_domain):
     from conftest import ros_environment
     from rs_estimator.bag.replay import replay, variants
     exe = shutil.which('estimator_node') or str(Path(sys.executable).parent / 'estimator_node')
-    params = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
+    params = {'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0],
+              'model.D': [1.2],
               'filter.mode': 'rs', 'filter.theta': 0.5, 'filter.P0': [2.0],
               'measurements.names': ['imu'], 'measurements.imu.topic': '/measurement',
               'measurements.imu.type': 'geometry_msgs/msg/Vector3Stamped',

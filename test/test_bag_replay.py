@@ -23,9 +23,9 @@ from rs_estimator.plant import PlantSimulator
 REPO = Path(__file__).resolve().parents[1]
 RS_BAG = [sys.executable, '-m', 'rs_estimator.bag.cli']
 
-PLANT = {'model.A': [1.0], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.0],
+PLANT = {'model.dt': 0.01, 'model.A': [1.0], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.0],
          'simulator.seed': 5, 'simulator.rate': 100.0, 'simulator.start_time': 10.0}
-FILTER = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
+FILTER = {'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
           'filter.mode': 'rs', 'filter.theta': 0.5, 'filter.P0': [2.0], 'filter.x0': [0.3],
           'measurements.names': ['y'], 'measurements.y.topic': '/measurement',
           'measurements.y.type': 'geometry_msgs/msg/Vector3Stamped',
@@ -110,7 +110,7 @@ def test_batch_engine_matches_step_engine(sim_bag):
 
 
 def test_two_state_model_with_control(tmp_path):
-    plant = {'model.A': [1.0, 0.02, 0.0, 0.95], 'model.B': [0.0, 0.0, 0.0, 0.2],
+    plant = {'model.dt': 0.02, 'model.A': [1.0, 0.02, 0.0, 0.95], 'model.B': [0.0, 0.0, 0.0, 0.2],
              'model.C': [1.0, 0.0], 'model.D': [0.3], 'model.G': [0.0, 0.02],
              'simulator.seed': 9, 'simulator.rate': 50.0, 'simulator.start_time': 5.0,
              'simulator.control.topic': '/cmd', 'simulator.control.profile': 'square',

@@ -15,7 +15,7 @@ from rs_estimator.model import LinearGaussianModel
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 BASE = {
-    'model.A': [1.0, 0.1, 0.0, 1.0], 'model.B': [0.1, 0.0, 0.0, 0.1],
+    'model.dt': 0.01, 'model.A': [1.0, 0.1, 0.0, 1.0], 'model.B': [0.1, 0.0, 0.0, 0.1],
     'model.C': [1.0, 0.0], 'model.D': [0.5],
     'measurements.names': ['pos'], 'measurements.pos.topic': '/pos',
     'measurements.pos.type': 'geometry_msgs/msg/Vector3Stamped',
@@ -31,7 +31,7 @@ def test_shipped_configs_load_for_both_nodes():
         cfg = load_config(path)
         sim = load_simulator_config(path)
         assert cfg.model.n_outputs == sim.model.n_outputs
-        assert cfg.primary.topic == sim.measurement.topic, path
+        assert cfg.measurements[0].topic == sim.measurement.topic, path
 
 
 def test_example_configs_hold_the_papers_numbers():
@@ -54,6 +54,7 @@ def test_yaml_sections_and_flat_parameters_give_the_same_config(tmp_path):
     filter.mode: kf
     model:
       A: [1.0, 0.1, 0.0, 1.0]
+      dt: 0.01
 rs_estimator:
   ros__parameters:
     model:
@@ -85,7 +86,7 @@ def test_defaults_shapes_and_rows():
     np.testing.assert_array_equal(cfg.filter.Q, np.eye(2))
     np.testing.assert_array_equal(cfg.filter.P0, np.eye(2))
     np.testing.assert_array_equal(cfg.filter.x0, np.zeros(2))
-    assert cfg.state_names == ('x0', 'x1') and cfg.step.primary == 'pos'
+    assert cfg.state_names == ('x0', 'x1') and cfg.time.dt == 0.01
     assert cfg.model.G is None and not cfg.control.enabled
     # n_states given explicitly, B with one noise input (N x 1), an unbounded array sensor.
     cfg = load_config(dict(BASE, **{
@@ -110,7 +111,8 @@ def test_defaults_shapes_and_rows():
     ({'measurements.pos.fields': ['vector.w']}, "has no field 'w'"),
     ({'measurements.pos.fields': ['vector.x', 'vector.y']}, 'P=1'),
     ({'measurements.pos.type': 'geometry_msgs/msg/PointStamped'}, "no field 'vector'"),
-    ({'step.primary': 'imu'}, "step.primary='imu'"),
+    ({'step.primary': 'imu'}, "unknown estimator parameter 'step.primary'"),
+    ({'model.dt': -0.01}, 'model.dt=-0.01 is below its minimum'),
     ({'control.topic': '/u'}, 'model.G is empty'),
     ({'filtr.mode': 'kf'}, "unknown estimator parameter 'filtr.mode'"),
     ({'adaptation.forgetting': 0.0}, 'adaptation.forgetting=0.0 is below its minimum'),

@@ -10,7 +10,14 @@ policy for a NaN sample and for a θ that becomes inadmissible along the path:
 
 * NaN: refused, never filtered. A step-at-a-time path raises ValueError and keeps its state
   (so the run continues as if the sample had never come); the pipeline counts it
-  ``non_finite`` and goes on the same way; a whole-record path raises ValueError.
+  ``non_finite`` and, its step having no sample, predicts through it (the reference's
+  ``step(None)``); a whole-record path raises ValueError.
+* Missing rows: a step without a sample (``step(None, u)``) and a partial step (only some
+  rows of y_k: ``step(y[rows], u, rows=rows)``, the update with C[rows], DD'[rows][:, rows])
+  give the reference step's numbers on every stepwise path (the stepper hands them to the
+  reference; the pipeline forms them from lost samples and sensors that did not deliver);
+  the whole-record paths take full records only and the replay's batch engine refuses such
+  data with its reason (the step engine replays it).
 * θ inadmissible at step k* (Theorem 1 fails along (2.15)): every library path raises
   ExistenceError at that same k*; the pipeline refuses the configuration up front with the
   path bound (it never reaches k*).
@@ -233,7 +240,7 @@ class Msg:
 def config(m, theta, Q):
     x0, P0 = prior(m)
     params = {
-        'model.A': m.A.ravel().tolist(), 'model.B': m.B.ravel().tolist(),
+        'model.dt': DT_NS / 1e9, 'model.A': m.A.ravel().tolist(), 'model.B': m.B.ravel().tolist(),
         'model.C': m.C.ravel().tolist(), 'model.D': m.D.ravel().tolist(),
         'model.G': [] if m.G is None else m.G.ravel().tolist(),
         'filter.mode': 'rs' if theta else 'kf', 'filter.theta': float(theta),
@@ -293,6 +300,8 @@ def nan_case():
 @pytest.mark.parametrize('name', list(IMPLEMENTATIONS))
 def test_a_nan_sample_is_refused_by_every_implementation(name):
     m, theta, Q, Y, U = nan_case()
+    if name == 'Pipeline':
+        pytest.skip('on the grid: test_a_nan_sample_in_the_pipeline_is_a_predict_only_step')
     if name in STEPWISE:
         # refused and skipped: the run goes on as if the sample had never arrived
         keep = np.isfinite(Y[:, 0])
@@ -328,16 +337,168 @@ def _stepwise_with_refusal(name, m, theta, Q, Y, U):
                 continue
             u_prev = U[k]
         return dict(x=np.array(xs))
-    pipe = Pipeline(config(m, theta, Q))
+    raise AssertionError(name)
+
+
+def test_a_nan_sample_in_the_pipeline_is_a_predict_only_step():
+    """On the model's grid the refused sample leaves its step without a measurement: the
+    pipeline's estimates after it equal the reference with ``step(None, u)`` there."""
+    m, theta, Q, Y, U = nan_case()
+    masks = [None if k == 40 else () for k in range(T)]
+    ref = missing_reference(m, theta, Q, Y, U, masks)
+    got = missing_pipeline(m, theta, Q, Y, U, masks, nan_at=40)
+    keep = [k for k in range(T) if k != 40]
+    np.testing.assert_allclose(got['x'], ref['x'][keep], rtol=0, atol=TOL)
+
+
+# -- missing rows ----------------------------------------------------------------------------
+
+def masks_for(m, seed=11):
+    """Per step: None (no sample: predict only), () (every row) or the rows delivered."""
+    rng = np.random.default_rng(seed)
+    P = m.n_outputs
+    out = []
+    for k in range(T):
+        r = rng.uniform()
+        if k > 0 and r < 0.3:
+            out.append(None)
+        elif P > 1 and r < 0.65:
+            rows = tuple(sorted(rng.choice(P, size=int(rng.integers(1, P)), replace=False)))
+            out.append(tuple(int(i) for i in rows))
+        else:
+            out.append(())
+    return out
+
+
+def missing_reference(m, theta, Q, Y, U, masks):
+    """The reference step with missing rows: ``step(None)`` / ``step(y[rows], rows=rows)``."""
+    f = make(m, theta, Q)
+    out = {k: [] for k in ('x', 'P', 'nis', 'P_next')}
+    for k in range(T):
+        u = None if U is None or k == 0 else U[k - 1]
+        rows = masks[k]
+        if rows is None:
+            f.step(None, u)
+        elif rows == ():
+            f.step(Y[k], u)
+        else:
+            f.step(Y[k][list(rows)], u, rows=rows)
+        out['x'].append(f.x)
+        out['P'].append(f.P)
+        out['nis'].append(np.nan if f.nis is None else f.nis)
+        out['P_next'].append(f.prediction_cov())
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def missing_stepper(m, theta, Q, Y, U, masks):
+    s = FastStepper(make(m, theta, Q))
+    out = {k: [] for k in ('x', 'P', 'nis', 'P_next')}
+    for k in range(T):
+        u = None if U is None or k == 0 else U[k - 1]
+        rows = masks[k]
+        if rows is None:
+            s.step(None, u)
+        elif rows == ():
+            s.step(Y[k], u)
+        else:
+            s.step(Y[k][list(rows)], u, rows=rows)
+        out['x'].append(s.x)
+        out['P'].append(s.P)
+        out['nis'].append(np.nan if s.nis is None else s.nis)
+        out['P_next'].append(s.prediction_cov())
+    return {k: np.array(v) for k, v in out.items()}
+
+
+@cached
+def rows_config(m, theta, Q):
+    """The case's configuration with one sensor per output row (topics /s0, /s1, ...)."""
+    params = dict(config(m, theta, Q).params)
+    names = [f's{i}' for i in range(m.n_outputs)]
+    for key in [k for k in params if k.startswith('measurements.')]:
+        del params[key]
+    params['measurements.names'] = names
+    for i, name in enumerate(names):
+        params.update({f'measurements.{name}.topic': f'/{name}',
+                       f'measurements.{name}.type': 'std_msgs/msg/Float64MultiArray',
+                       f'measurements.{name}.fields': ['data[0:1]']})
+    return load_config(params)
+
+
+def missing_pipeline(m, theta, Q, Y, U, masks, nan_at=None):
+    """The pipeline fed one message per delivered row (a lost step: no message at all)."""
+    pipe = Pipeline(rows_config(m, theta, Q) if m.n_outputs > 1 else config(m, theta, Q))
+    out = {k: [] for k in ('x', 'P', 'nis', 'P_next')}
     for k in range(T):
         stamp = 10 ** 9 + k * DT_NS
-        ests = pipe.on_measurement('/sens', Msg(Y[k]), stamp)
-        if not ests:
-            assert pipe.rejected == {'non_finite': 1}
+        rows = masks[k]
+        ests = []
+        if k == nan_at:
+            assert pipe.on_measurement('/sens', Msg([np.nan] * m.n_outputs), stamp) == []
+        elif rows is not None and m.n_outputs == 1:
+            ests = pipe.on_measurement('/sens', Msg(Y[k]), stamp)
+        elif rows is not None:
+            for i in (rows or range(m.n_outputs)):
+                ests = pipe.on_measurement(f'/s{i}', Msg(Y[k][i]), stamp)
+        if U is not None:
+            pipe.on_control('/u', Msg(U[k]), stamp)
+        if rows is None or k == nan_at:
             continue
-        xs.append(ests[0].x)
-        pipe.on_control('/u', Msg(U[k]), stamp)
-    return dict(x=np.array(xs))
+        (est,) = ests
+        assert est.k == k
+        out['x'].append(est.x)
+        out['P'].append(est.P)
+        out['nis'].append(np.nan if est.nis is None else est.nis)
+        out['P_next'].append(est.P_pred)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+@pytest.mark.parametrize('name', ['FastStepper', 'Pipeline'])
+@pytest.mark.parametrize('m,frac', cases())
+def test_missing_rows_every_stepwise_implementation_equals_the_reference(
+        m, frac, name, request):
+    marker = request.node.get_closest_marker('tolerance')
+    tol = TOL if marker is None else marker.args[0]
+    # Predict-only and partial steps raise R_k above the full-data path: θ is halved from
+    # frac x that path's bound until the masked path admits it (Theorem 1 at every step).
+    theta, Q = risk(m, frac)
+    Y, U = data(m)
+    masks = masks_for(m)
+    for _ in range(30):
+        try:
+            ref = missing_reference(m, theta, Q, Y, U, masks)
+            break
+        except ExistenceError:
+            theta *= 0.5
+    assert any(r is None for r in masks)
+    if m.n_outputs > 1:
+        assert any(r not in (None, ()) for r in masks)
+    if name == 'FastStepper':
+        got = missing_stepper(m, theta, Q, Y, U, masks)
+    else:
+        got = missing_pipeline(m, theta, Q, Y, U, masks)
+        # the pipeline reports the steps that had a sample (a lost step has no estimate)
+        have = [k for k in range(T) if masks[k] is not None]
+        ref = {k: v[have] for k, v in ref.items()}
+    for key, value in got.items():
+        want = ref[key]
+        ok = np.isfinite(want)
+        assert np.array_equal(ok, np.isfinite(value)), f'{name}: {key} defined elsewhere'
+        scale = max(1.0, float(np.max(np.abs(want[ok]))))
+        err = float(np.max(np.abs(value[ok] - want[ok]))) / scale
+        assert err <= tol, f'{name}: {key} differs from the reference step by {err:.3g}'
+
+
+def test_the_replay_batch_engine_refuses_lost_samples_with_its_reason():
+    from rs_estimator.bag.replay import _data_eligible, batch_eligible
+    m = random_model(2, 3, 0, seed=1)
+    theta, Q = risk(m, 0.0)
+    assert batch_eligible(rows_config(m, theta, Q)) == 'more than one sensor'
+    cfg = config(random_model(2, 1, 0, seed=1), 0.0, Q)
+    stamps = 10 ** 9 + DT_NS * np.arange(10, dtype=np.int64)
+    Y = np.zeros((10, 1))
+    assert _data_eligible(cfg, stamps, Y) is None
+    lost = np.delete(stamps, 4)
+    assert 'not exactly one model.dt apart' in _data_eligible(cfg, lost, Y[:9])
 
 
 def late_failure():

@@ -169,7 +169,8 @@ def test_monitor_matches_by_stamp_in_any_order_and_computes_w_m():
 def test_units_must_match_the_states():
     from rs_estimator.config import ConfigError, load_config
     with pytest.raises(ConfigError, match='model.state_units'):
-        load_config({'model.A': [1.0, 0.1, 0.0, 1.0], 'model.B': [1.0, 0.0, 0.0, 1.0],
+        load_config({'model.dt': 0.01, 'model.A': [1.0, 0.1, 0.0, 1.0],
+                     'model.B': [1.0, 0.0, 0.0, 1.0],
                      'model.C': [1.0, 0.0], 'model.D': [1.0], 'model.state_units': ['m']})
 
 

@@ -17,7 +17,7 @@ N_STEPS = 150
 THETA = 0.5
 
 ESTIMATOR = {
-    'model.A': [1.0, 0.05, 0.0, 0.95],
+    'model.dt': 0.005, 'model.A': [1.0, 0.05, 0.0, 0.95],
     'model.B': [0.05, 0.0, 0.0, 0.2],
     'model.C': [1.0, 0.0],
     'model.D': [0.4],
@@ -47,7 +47,7 @@ def _dump(doc):
 def _config(tmp_path):
     doc = {
         'gauss_markov_simulator': {'ros__parameters': {
-            'model.A': [1.0, 0.05, 0.0, 0.9], 'model.B': [0.05, 0.0, 0.0, 0.3],
+            'model.dt': 0.005, 'model.A': [1.0, 0.05, 0.0, 0.9], 'model.B': [0.05, 0.0, 0.0, 0.3],
             'model.C': [1.0, 0.0], 'model.D': [0.4],
             'simulator.seed': 7, 'simulator.rate': 200.0, 'simulator.steps': N_STEPS,
             'simulator.measurement.topic': '/test/pos',
@@ -292,13 +292,15 @@ def test_sim_time_from_clock_and_a_jump_back_resets(ros_domain, tmp_path):
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    sim = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.0],
+    sim = {'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0],
+           'model.D': [1.0],
            'simulator.rate': 100.0, 'simulator.steps': 60, 'simulator.start_time': 1000.0,
            'simulator.publish_clock': True, 'simulator.measurement.topic': '/st/y',
            'simulator.measurement.type': 'std_msgs/msg/Float64',
            'simulator.measurement.fields': ['data'], 'simulator.measurement.qos': 'reliable',
            'simulator.wait_for_subscribers': 1}
-    est = {'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.0],
+    est = {'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0],
+           'model.D': [1.0],
            'filter.mode': 'kf', 'measurements.names': ['sensor'],
            'measurements.sensor.topic': '/st/y',
            'measurements.sensor.type': 'std_msgs/msg/Float64',

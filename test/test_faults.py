@@ -25,7 +25,7 @@ SEC = 1_000_000_000
 THETA = 0.5
 
 ESTIMATOR = {
-    'model.A': [0.95], 'model.B': [0.3], 'model.C': [1.0], 'model.D': [0.4],
+    'model.dt': 1 / 300, 'model.A': [0.95], 'model.B': [0.3], 'model.C': [1.0], 'model.D': [0.4],
     'filter.mode': 'rs', 'filter.theta': THETA,
     'measurements.names': ['pos'], 'measurements.pos.topic': '/fault/y',
     'measurements.pos.type': 'geometry_msgs/msg/Vector3Stamped',
@@ -35,7 +35,7 @@ ESTIMATOR = {
     'diagnostics.period': 0.1,
 }
 SIMULATOR = {
-    'model.A': [0.95], 'model.B': [0.3], 'model.C': [1.0], 'model.D': [0.4],
+    'model.dt': 1 / 300, 'model.A': [0.95], 'model.B': [0.3], 'model.C': [1.0], 'model.D': [0.4],
     'simulator.seed': 3, 'simulator.rate': 300.0, 'simulator.steps': 300,
     'simulator.measurement.topic': '/fault/y',
     'simulator.measurement.type': 'geometry_msgs/msg/Vector3Stamped',

@@ -23,7 +23,7 @@ from conftest import ros_environment
 BIN = os.path.dirname(sys.executable)
 
 GOOD = {
-    'model.A': [1.0, 0.01, 0.0, 1.0], 'model.B': [0.0005, 0.0, 0.0, 0.05],
+    'model.dt': 0.01, 'model.A': [1.0, 0.01, 0.0, 1.0], 'model.B': [0.0005, 0.0, 0.0, 0.05],
     'model.C': [1.0, 0.0], 'model.D': [0.5],
     # θ = 0 keeps loading fast (no existence-bound bisection); tests of θ set it.
     'filter.mode': 'rs', 'filter.theta': 0.0, 'filter.Q': [1.0, 0.0, 0.0, 0.01],
@@ -231,7 +231,8 @@ BAD_FILES = {
             r'filter\.mode'),
 }
 
-MODEL_YAML = ('rs_estimator:\n  ros__parameters:\n    model.A: [1.0, 0.01, 0.0, 1.0]\n'
+MODEL_YAML = ('rs_estimator:\n  ros__parameters:\n    model.dt: 0.01\n'
+              '    model.A: [1.0, 0.01, 0.0, 1.0]\n'
               '    model.B: [0.0005, 0.0, 0.0, 0.05]\n    model.C: [1.0, 0.0]\n'
               '    model.D: [0.5]\n    filter.Q: [1.0, 0.0, 0.0, 0.01]\n')
 
@@ -425,7 +426,9 @@ def test_defaults_flag_and_wildcard_sections_start_the_nodes(tmp_path, ros_domai
     from ros_helpers import NodeProcess
     wild = write(tmp_path, MODEL_YAML.replace('rs_estimator:', '/**/rs_estimator:'),
                  'wild.yaml')
-    procs = [NodeProcess('estimator_node', ros_domain, ['-p', 'filter.theta:=0.1'],
+    # model.dt has no default (the estimator requires it): given by -p
+    procs = [NodeProcess('estimator_node', ros_domain, ['-p', 'filter.theta:=0.1',
+                                                        '-p', 'model.dt:=0.01'],
                          args=['--defaults']),
              NodeProcess('simulator_node', ros_domain, [], args=['--defaults']),
              NodeProcess('estimator_node', ros_domain, ['-r', '__ns:=/robot',

@@ -30,7 +30,7 @@ DT = 10_000_000
 MODEL = LinearGaussianModel(A=0.9, B=1.0, C=1.0, D=0.5)
 
 BASE = {
-    'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [0.5],
+    'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [0.5],
     'filter.mode': 'kf', 'filter.theta': 0.0,
     'measurements.names': ['y'], 'measurements.y.topic': '/y',
     'measurements.y.type': 'geometry_msgs/msg/Vector3Stamped',

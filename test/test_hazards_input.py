@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 
 from msg_adapters import FieldSpecError, compile_reader
 from rs_estimator.config import load_config
-from rs_estimator.filters import RiskSensitiveFilter
+from rs_estimator.filters import KalmanFilter
 from rs_estimator.pipeline import MAX_ABS, Pipeline
 
 SEC = 1_000_000_000
@@ -29,7 +29,7 @@ T0 = 100 * SEC
 DT = 10_000_000          # 100 Hz
 
 BASE = {
-    'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [0.5],
+    'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [0.5],
     'filter.mode': 'rs', 'filter.theta': 0.2,
     'measurements.names': ['y'],
     'measurements.y.topic': '/y',
@@ -71,8 +71,7 @@ def arr(values):
 
 def accounting(p: Pipeline):
     d = p.diagnostics()
-    used = d['steps'] - p.rejected.get('gated', 0)
-    return used, d['rejected_total'], d['received']
+    return d['used'], d['rejected_total'], d['received']
 
 
 def assert_accounting(p: Pipeline):
@@ -235,7 +234,7 @@ def test_zero_and_negative_header_stamps_are_rejected():
     assert_accounting(p)
 
 
-def test_duplicated_and_backward_stamps_are_stale():
+def test_duplicated_and_backward_stamps_are_duplicates():
     p, ref = Pipeline(config()), Pipeline(config())
     stream = good_stream(10)
     feed(p, stream[:6])
@@ -243,7 +242,7 @@ def test_duplicated_and_backward_stamps_are_stale():
     last = stream[5][0]
     assert p.on_measurement('/y', v3(last, 7.0)) == []              # duplicate
     assert p.on_measurement('/y', v3(last - 3 * DT, 7.0)) == []     # a little back
-    assert p.rejected == {'stale_stamp': 2}
+    assert p.rejected == {'duplicate': 2}        # each step already has this sensor's sample
     assert p.diagnostics()['resets'] == 0
     feed(p, stream[6:])
     feed(ref, stream[6:])
@@ -257,7 +256,7 @@ def test_stamp_jump_back_resets_and_restarts_cleanly():
     p = Pipeline(config(time__jump_threshold=1.0))
     feed(p, good_stream(50, seed=1))
     second = good_stream(20, seed=2)              # starts again at T0: 0.5 s back
-    p2 = Pipeline(config(time__jump_threshold=0.1))
+    p2 = Pipeline(config(time__jump_threshold=0.1, time__history=0.1))
     feed(p2, good_stream(50, seed=1))
     feed(p2, second)
     assert p2.diagnostics()['resets'] == 1
@@ -266,27 +265,36 @@ def test_stamp_jump_back_resets_and_restarts_cleanly():
     feed(fresh, second)
     assert_same_state(p2, fresh)
     assert_accounting(p2)
-    # Under the threshold the same messages are stale, not a reset.
+    # Within the history (1 s) the same messages are duplicates of their steps, not a reset.
     feed(p, second)
-    assert p.diagnostics()['resets'] == 0 and p.rejected['stale_stamp'] == 20
+    assert p.diagnostics()['resets'] == 0 and p.rejected['duplicate'] == 20
     assert_accounting(p)
 
 
 def test_burst_after_silence_equals_the_core_filter():
-    """10 s of silence then 200 messages at once: all used, in order, estimates equal to the
-    core filter on the same y (the step is per message, not per wall-clock period)."""
-    cfg = config()
+    """5 s of silence then 200 messages at once: all used, in order; the silence is 500
+    predict-only steps (the model's Δt, not one step per message), so the estimates equal
+    the core filter's step loop with step(None) there. (A Kalman filter: 5 s of prediction
+    takes R_k past what the configured θ admits, where the pipeline would clamp θ.)"""
+    cfg = config(filter__mode='kf', filter__theta=0.0)
     p = Pipeline(cfg)
     first = good_stream(20, seed=3)
-    burst = good_stream(200, seed=4, t0=first[-1][0] + 10 * SEC)
+    burst = good_stream(200, seed=4, t0=first[-1][0] + 5 * SEC)
     ests = feed(p, first) + feed(p, burst)
     assert len(ests) == 220 and p.rejected_total == 0
-    Y = np.array([[x] for _, x in first + burst])
     fc = cfg.filter
-    ref = RiskSensitiveFilter(cfg.model, theta=fc.theta, Q=fc.Q, x0=fc.x0, R0=fc.P0).run(Y)
-    # (the pipeline's fixed steady gain agrees with the reference step to ~1e-13)
-    np.testing.assert_allclose(np.array([e.x for e in ests]), ref.x, rtol=1e-12, atol=1e-12)
+    ref = KalmanFilter(cfg.model, x0=fc.x0, P0=fc.P0)
+    X = []
+    for y in [x for _, x in first]:
+        X.append(ref.step([y]).copy())
+    for _ in range(499):
+        ref.step(None)
+    for y in [x for _, x in burst]:
+        X.append(ref.step([y]).copy())
+    np.testing.assert_allclose(np.array([e.x for e in ests]), np.array(X), rtol=1e-12,
+                               atol=1e-12)
     assert [e.stamp_ns for e in ests] == [s for s, _ in first + burst]
+    assert ests[-1].k == 20 + 499 + 199
     assert_accounting(p)
 
 
@@ -297,7 +305,9 @@ def test_stale_control_after_silence_counts_as_zero():
     feed(p, good_stream(3))                              # u fresh for steps within 50 ms
     stale_before = p.diagnostics()['control_stale']
     feed(p, good_stream(3, t0=T0 + 5 * SEC))             # silence: u is 5 s old
-    assert p.diagnostics()['control_stale'] == stale_before + 3
+    # steps 3..502 are formed now (497 predict-only); those after t_0 + 50 ms (k >= 6) are
+    # stale
+    assert p.diagnostics()['control_stale'] == stale_before + 497
     np.testing.assert_array_equal(p.last_estimate.u, [0.0])
     assert_accounting(p)
 
@@ -371,18 +381,20 @@ def test_reader_spec_for_the_wrong_type_fails_at_start_up():
         compile_reader('sensor_msgs/msg/Imu', ['vector.x'], '/imu')
 
 
-def test_multi_sensor_incomplete_step_is_counted():
+def test_multi_sensor_steps_use_each_sample_once():
     cfg = config(model__A=[0.9, 0.0, 0.0, 0.8], model__B=[1.0, 0.0, 0.0, 1.0],
                  model__C=[1.0, 0.0, 0.0, 1.0], model__D=[0.5, 0.0, 0.0, 0.5],
                  measurements__names=['a', 'b'],
                  measurements__a__topic='/a', measurements__a__fields=['vector.x'],
                  measurements__b__topic='/b', measurements__b__fields=['vector.x'])
     p = Pipeline(cfg)
-    assert p.on_measurement('/a', v3(T0, 1.0)) == []
-    assert p.rejected == {'incomplete_step': 1}
-    assert p.on_measurement('/b', v3(T0 + 1, 2.0)) == []
+    assert p.on_measurement('/a', v3(T0, 1.0))[0].rows == (0,)
+    (both,) = p.on_measurement('/b', v3(T0 + 1, 2.0))
+    assert both.rows is None and both.k == 0
+    np.testing.assert_array_equal(both.y, [1.0, 2.0])
     assert p.on_measurement('/a', v3(T0 + DT, 1.5))
-    np.testing.assert_array_equal(p.last_estimate.y, [1.5, 2.0])
+    np.testing.assert_array_equal(p.last_estimate.y, [1.5])       # b's value is not held
+    assert p.last_estimate.rows == (0,) and p.rejected == {}
 
 
 def test_accounting_identity_is_reported_with_several_sensors():
@@ -460,7 +472,7 @@ def test_fuzz_fake_messages(messages):
         assert ref.on_measurement('/y', m)
     assert_same_state(p, ref)
     assert set(p.rejected) <= {'malformed', 'non_finite', 'out_of_range', 'zero_stamp',
-                               'stale_stamp', 'wrong_length'}
+                               'duplicate', 'too_late', 'below_min_stamp', 'wrong_length'}
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -19,7 +19,7 @@ pytestmark = pytest.mark.ros
 
 LIVE = ('filter.theta', 'filter.mode', 'filter.Q', 'consistency.action')
 CONFIG = {
-    'model.A': [1.0, 0.01, 0.0, 1.0], 'model.B': [0.0005, 0.0, 0.0, 0.05],
+    'model.dt': 0.01, 'model.A': [1.0, 0.01, 0.0, 1.0], 'model.B': [0.0005, 0.0, 0.0, 0.05],
     'model.C': [1.0, 0.0], 'model.D': [0.5], 'model.state_names': ['position', 'velocity'],
     'filter.theta': 2.0, 'filter.Q': [1.0, 0.0, 0.0, 0.01],
     'measurements.names': ['position'],

@@ -23,7 +23,7 @@ T0_NS = 5 * 10 ** 9
 Q = np.diag([1.0, 0.1])
 
 BASE = {
-    'model.A': [1.0, 0.1, 0.0, 0.95], 'model.B': [0.1, 0.0, 0.0, 0.2],
+    'model.dt': 0.01, 'model.A': [1.0, 0.1, 0.0, 0.95], 'model.B': [0.1, 0.0, 0.0, 0.2],
     'model.C': [1.0, 0.0], 'model.D': [0.5], 'model.G': [0.005, 0.1],
     'filter.Q': [1.0, 0.0, 0.0, 0.1],
     'measurements.names': ['pos'], 'measurements.pos.topic': '/pos',
@@ -105,25 +105,30 @@ def test_stale_control_counts_as_zero(data):
     assert pipe.diagnostics()['control_stale'] == 9
 
 
-def test_two_sensors_form_a_step_on_the_primary(data):
+def test_two_sensors_update_the_rows_they_have_each_sample_once(data):
+    """No held value: a step is updated with the rows of the sensors that have a sample
+    for it, jointly when both have one (the second re-runs the step with both rows)."""
     model, Y, _ = data
     cfg, pipe = make(**{'measurements.names': ['pos', 'vel'], 'model.C': [1.0, 0.0, 0.0, 1.0],
                         'model.D': [0.5, 0.0, 0.0, 0.3], 'measurements.vel.topic': '/vel',
                         'measurements.vel.type': 'std_msgs/msg/Float64MultiArray',
                         'measurements.vel.fields': ['data[1]'], 'filter.mode': 'kf'})
     kf = KalmanFilter(cfg.model)
-    # A primary message before any velocity: skipped and counted; the filter has not started.
-    assert pipe.on_measurement('/pos', vec_msg(T0_NS, 1.0)) == []
-    assert pipe.rejected == {'incomplete_step': 1} and pipe.filter.k == -1
-    vel = NS(layout=None, data=[9.0, 0.25])
-    assert pipe.on_measurement('/vel', vel, T0_NS + 1) == []        # held, no step
-    e0 = pipe.on_measurement('/pos', vec_msg(T0_NS + DT_NS, 1.5))[0]
-    np.testing.assert_array_equal(e0.y, [1.5, 0.25])
-    np.testing.assert_array_equal(e0.x, kf.step([1.5, 0.25]))
-    # No new velocity: the latest one is held for the next step.
-    e1 = pipe.on_measurement('/pos', vec_msg(T0_NS + 2 * DT_NS, 1.7))[0]
-    np.testing.assert_array_equal(e1.x, kf.step([1.7, 0.25]))
-    assert e1.stamp_ns == T0_NS + 2 * DT_NS
+    e0 = pipe.on_measurement('/pos', vec_msg(T0_NS, 1.0))[0]
+    assert e0.rows == (0,) and e0.k == 0
+    np.testing.assert_array_equal(e0.x, kf.step([1.0], rows=(0,)))
+    vel = NS(layout=None, data=[9.0, 0.25])         # unstamped: its receive time
+    e0b = pipe.on_measurement('/vel', vel, T0_NS + 1)[0]
+    kf.reset()
+    np.testing.assert_array_equal(e0b.y, [1.0, 0.25])
+    assert e0b.rows is None and e0b.k == 0
+    np.testing.assert_array_equal(e0b.x, kf.step([1.0, 0.25]))
+    # No new velocity: step 1 has the position row only, never the old velocity again.
+    e1 = pipe.on_measurement('/pos', vec_msg(T0_NS + DT_NS, 1.7))[0]
+    np.testing.assert_array_equal(e1.x, kf.step([1.7], rows=(0,)))
+    assert e1.stamp_ns == T0_NS + DT_NS and e1.rows == (0,)
+    d = pipe.diagnostics()
+    assert d['used'] == 3 and d['rejected_total'] == 0 and d['late_refiltered'] == 0
 
 
 @pytest.mark.parametrize('bad, reason', [
@@ -131,8 +136,8 @@ def test_two_sensors_form_a_step_on_the_primary(data):
     (lambda s: vec_msg(s, math.inf), 'non_finite'),
     (lambda s: vec_msg(s, -1e300), 'out_of_range'),
     (lambda s: vec_msg(0, 1.0), 'zero_stamp'),
-    (lambda s: vec_msg(s - 2 * DT_NS, 1.0), 'stale_stamp'),
-    (lambda s: vec_msg(s - DT_NS, 1.0), 'stale_stamp'),        # a duplicated stamp
+    (lambda s: vec_msg(s - 2 * DT_NS, 1.0), 'duplicate'),      # step 8 has its sample
+    (lambda s: vec_msg(s - DT_NS, 1.0), 'duplicate'),          # a duplicated stamp
     (lambda s: NS(header=NS(stamp=NS(sec=1, nanosec=0)), point=NS(x=1.0)), 'malformed'),
 ])
 def test_bad_input_is_counted_and_skipped(data, bad, reason):
@@ -161,11 +166,12 @@ def test_wrong_length_array_is_rejected():
 
 def test_time_jump_resets_and_restarts_from_the_prior(data):
     model, Y, _ = data
-    _, pipe = make(filter__mode='kf', time__jump_threshold=0.3)
+    _, pipe = make(filter__mode='kf', time__jump_threshold=0.3, time__history=0.1)
     feed(pipe, Y[:50])
-    # 0.2 s back is a stale message; a looping bag (back to T0, 0.49 s) is a time jump.
+    # 0.2 s back is older than the history (too late); a looping bag (back to T0, 0.49 s,
+    # beyond the history and the threshold) is a time jump.
     assert pipe.on_measurement('/pos', vec_msg(T0_NS + 49 * DT_NS - 200_000_000, 1.0)) == []
-    assert pipe.rejected == {'stale_stamp': 1}
+    assert pipe.rejected == {'too_late': 1}
     ests = feed(pipe, Y[:30])
     assert pipe.last_reset_reason.startswith('time_jump: /pos stamp went back 0.49 s')
     assert pipe.diagnostics()['resets'] == 1
@@ -333,20 +339,21 @@ def test_covariance_statistics_use_the_steps_own_prediction_and_smoother_gain(da
     assert not np.allclose(naive.A_hat, est.A_hat, rtol=0, atol=1e-9)
 
 
-def test_unstamped_messages_within_one_clock_tick_are_both_used():
+def test_unstamped_messages_within_one_clock_tick_share_one_step():
     """A std_msgs/Float64 sensor is stamped by its receive time; under use_sim_time two
-    messages can arrive before the next /clock message. Both are new data: both are used
-    (stamped 1 ns apart), where a header-stamped duplicate is rejected as stale."""
+    messages can arrive before the next /clock message. On the model's grid both belong to
+    the same step: the second is a duplicate (each step has one sample per sensor), as a
+    header-stamped duplicate is."""
     _, pipe = make(measurements__pos__type='std_msgs/msg/Float64',
                    measurements__pos__fields=['data'])
     t = T0_NS
     out = pipe.on_measurement('/pos', NS(data=0.5), t)
     out += pipe.on_measurement('/pos', NS(data=0.7), t)
     out += pipe.on_measurement('/pos', NS(data=0.9), t + DT_NS)
-    assert [e.stamp_ns for e in out] == [t, t + 1, t + DT_NS]
+    assert [e.stamp_ns for e in out] == [t, t + DT_NS]
     d = pipe.diagnostics()
-    assert d['used'] == 3 and d['rejected_total'] == 0
+    assert d['used'] == 2 and d['rejected.duplicate'] == 1
     _, stamped = make()
     stamped.on_measurement('/pos', vec_msg(t, 0.5))
     assert stamped.on_measurement('/pos', vec_msg(t, 0.7)) == []
-    assert stamped.diagnostics()['rejected.stale_stamp'] == 1
+    assert stamped.diagnostics()['rejected.duplicate'] == 1

@@ -15,7 +15,7 @@ DAMAGE_STEP = 25
 
 def _params(topic, truth, seed):
     return {
-        'model.A': [0.9, 0.1, 0.0, 0.8], 'model.B': [0.3, 0.0, 0.1, 0.2],
+        'model.dt': 0.01, 'model.A': [0.9, 0.1, 0.0, 0.8], 'model.B': [0.3, 0.0, 0.1, 0.2],
         'model.C': [1.0, 0.0, 0.0, 1.0], 'model.D': [0.5, 0.0, 0.0, 0.25],
         'model.G': [0.0, 1.0],
         'simulator.seed': seed, 'simulator.rate': 100.0, 'simulator.rate_factor': 4.0,

@@ -19,6 +19,7 @@ DT = 0.05
 # A 2-D constant-velocity model, states [px, vx, py, vy]; the first sensor sees px + 0.5 py,
 # so the position block of P is correlated and its ellipsoid is tilted.
 MODEL = {
+    'model.dt': 0.005,
     'model.A': [1.0, DT, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, DT, 0.0, 0.0, 0.0, 1.0],
     'model.B': [0.01, 0.0, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.01, 0.0,
                 0.0, 0.0, 0.0, 0.1],

@@ -7,7 +7,9 @@ Two engines give the same estimates:
   publishes for the same messages (bit for bit against the core filters, see the tests).
 * ``batch`` is for the long bags of θ tuning: when the configuration is a plain filter (no
   adaptation, gating or consistency action, one sensor, no control) and every measurement
-  is one the pipeline accepts (finite, in range, header stamps > 0 and increasing), the
+  is one the pipeline accepts (finite, in range, header stamps > 0 and exactly one
+  ``model.dt`` apart: no lost, late, off-grid or jittered samples -- else ``auto`` runs
+  the step engine and ``--engine batch`` refuses, saying which), the
   Riccati recursion (2.15) does not depend on the data, so the gain sequence is computed once
   (:func:`rs_estimator.fast.gain_sequence`) and the state recursion (2.14) -- and for the
   risk-sensitive filter Banavar-Speyer's predictor (Remark 3) -- run as linear recursions
@@ -16,9 +18,11 @@ Two engines give the same estimates:
 
 The output bag holds every input message unchanged plus, per filter, ``/<label>/state``,
 ``/<label>/prediction`` and ``/<label>/model`` (``sensor_msgs/JointState``, the layouts of
-:mod:`msg_adapters.outputs`), stamped -- and logged -- at the stamp of the measurement each
-estimate incorporates. With ground truth in the bag (the simulator's ``/ground_truth``), the
-measured cost W^m (2.7) and the output error are reported per filter.
+:mod:`msg_adapters.outputs`), stamped -- and logged -- at the grid time of the step each
+estimate is of. Header stamps, not the bag's order, decide the step (the pipeline's grid);
+a late message re-filters as it does in the node. With ground truth in the bag (the
+simulator's ``/ground_truth``), the measured cost W^m (2.7) and the output error are reported
+per filter.
 """
 
 from __future__ import annotations
@@ -185,6 +189,14 @@ def _data_eligible(config, stamps: np.ndarray, Y: np.ndarray) -> Optional[str]:
         return 'zero stamps'
     if Y.shape[0] > 1 and np.any(np.diff(stamps) <= 0):
         return 'stamps do not increase'
+    # The batch engine filters one full step per message; the pipeline places messages on
+    # the model.dt grid. They agree only when every stamp is exactly the next grid time.
+    dt_ns = config.time.dt_ns
+    if np.any(stamps != stamps[0] + dt_ns * np.arange(stamps.shape[0], dtype=np.int64)):
+        return ('stamps are not exactly one model.dt apart (lost, late, off-grid or jittered '
+                'samples)')
+    if np.any(stamps < config.time.min_stamp_ns):
+        return 'stamps below time.min_stamp'
     return None
 
 
@@ -360,7 +372,9 @@ def replay(bag_path: str, variants_: List[Variant], output: Optional[str] = None
         if want_engine == 'batch':
             result = _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth,
                                 total, progress)
-            if result is None:        # the data disqualified it: the step engine is exact
+            if isinstance(result, str):   # the data disqualified it: the step engine is exact
+                if engine == 'batch':
+                    raise ValueError(f'the batch engine does not apply: {result}')
                 if writer is not None:
                     writer.discard()
                     writer, topic_ids = _open_output(reader, topics_info, variants_, output,
@@ -421,7 +435,7 @@ def _truth_from(names, types, blk, truth_topic, store):
 
 def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, total, progress):
     cfg0 = variants_[0].config
-    mc = cfg0.primary
+    mc = cfg0.measurements[0]
     cc = cfg0.control
     Ys, Ss, Qs, truth_parts = [], [], [], []
     Us, USs, UQs = [], [], []
@@ -440,7 +454,8 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
                     text = texts.get(normalize_type(t))
                     if text is not None and not schema_matches(t, text.decode('utf-8',
                                                                               'replace')):
-                        return None  # the bag's definition differs: decode it generically
+                        # the bag's definition differs: decode it generically
+                        return f'the bag\'s definition of {t} differs from ours'
                 checked = True
             # the bag order of every message, to find the input each step holds
             order = n_in - len(blk) + np.arange(len(blk))
@@ -450,7 +465,8 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
             for spec, outs in topics:
                 part = _decode_topic(blk, names, spec, order, cfg0)
                 if part is None:
-                    return None  # a type the array codec cannot take: decode generically
+                    # a type the array codec cannot take: decode generically
+                    return f'the array codec cannot decode {spec.type}'
                 for out, value in zip(outs, part):
                     out.append(value)
             if has_truth:
@@ -460,14 +476,18 @@ def _run_batch(reader, variants_, writer, topic_ids, truth_topic, has_truth, tot
         error = exc
     stamps = np.concatenate(Ss) if Ss else np.zeros(0, np.int64)
     Y = np.concatenate(Ys) if Ys else np.zeros((0, cfg0.model.n_outputs))
-    if Y.shape[1:] != (cfg0.model.n_outputs,) or _data_eligible(cfg0, stamps, Y) is not None:
-        return None
+    if Y.shape[1:] != (cfg0.model.n_outputs,):
+        return f'the measurements give {Y.shape[1:]} values, the model has P=' \
+            f'{cfg0.model.n_outputs}'
+    why = _data_eligible(cfg0, stamps, Y)
+    if why is not None:
+        return why
     U_step = None
     if cc.enabled:
         U_step = _inputs_at_steps(cfg0, np.concatenate(Qs) if Qs else np.zeros(0, np.int64),
                                   stamps, Us, USs, UQs)
         if U_step is None:
-            return None
+            return 'a control message the pipeline would reject'
     results = []
     for v in variants_:
         c = v.config
@@ -625,6 +645,15 @@ def _stack(ests, name, shape):
     return np.stack([getattr(e, name) for e in ests])
 
 
+def _full_y(ests, p: int) -> np.ndarray:
+    """y_k of every estimate, NaN in the rows its step had no sample for."""
+    Y = np.full((len(ests), p), np.nan)
+    for i, e in enumerate(ests):
+        if e.y is not None:
+            Y[i, slice(None) if e.rows is None else list(e.rows)] = e.y
+    return Y
+
+
 def _result_from_estimates(v: Variant, ests, diag) -> FilterResult:
     c = v.config
     n, p = c.model.n_states, c.model.n_outputs
@@ -633,7 +662,7 @@ def _result_from_estimates(v: Variant, ests, diag) -> FilterResult:
         np.array([e.stamp_ns for e in ests], dtype=np.int64),
         _stack(ests, 'x', (n,)), _stack(ests, 'P', (n, n)), _stack(ests, 'x_pred', (n,)),
         _stack(ests, 'P_pred', (n, n)), _stack(ests, 'A_hat', (n, n)),
-        _stack(ests, 'C_hat', (p, n)), _stack(ests, 'y', (p,)), diagnostics=dict(diag))
+        _stack(ests, 'C_hat', (p, n)), _full_y(ests, p), diagnostics=dict(diag))
     r.diagnostics['state_names'] = list(c.state_names)
     r.diagnostics['frame_id'] = c.output.frame_id
     return r

@@ -7,7 +7,11 @@ No filter mathematics here.
 Topics: the configured sensors (``measurements.<name>.topic``) and optional control topic in;
 ``~/state``, ``~/prediction``, ``~/model`` (sensor_msgs/JointState, layouts in
 :mod:`msg_adapters.outputs`; each published while it has a subscriber, for every
-``output.decimation``-th step) and ``/diagnostics`` out. Service ``~/reset`` (std_srvs/Trigger).
+``output.decimation``-th step; with ``output.rate`` > 0, ``~/state`` instead at that rate on
+the node clock, predicted to the grid time t_k + m Δt by :meth:`Pipeline.predict_to`) and
+``/diagnostics`` out (on wall time while ``use_sim_time`` waits for /clock). Service
+``~/reset`` (std_srvs/Trigger). A jump back of the node's clock (rclpy's jump callback)
+beyond ``time.history`` and ``time.jump_threshold`` resets the pipeline (``time_jump``).
 Run-time parameters: ``filter.mode``, ``filter.theta``, ``filter.Q``, ``model.A/B/C/D/G``,
 ``consistency.action``; an inadmissible change is rejected with its reason, nothing changes.
 """
@@ -15,10 +19,13 @@ Run-time parameters: ``filter.mode``, ``filter.theta``, ``filter.Q``, ``model.A/
 from __future__ import annotations
 
 import sys
+import time
 from typing import Optional, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType, JumpThreshold
+from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
@@ -139,6 +146,22 @@ class _EstimatorMixin:
         self._reset_srv = self.create_service(Trigger, '~/reset', self._on_reset)
         self._diag_timer = self.create_timer(cfg.output.diagnostics_period_ns / 1e9,
                                              self._publish_diagnostics)
+        # Under use_sim_time without /clock the node clock stands at zero and its timers
+        # never fire: a wall-clock timer says on /diagnostics that the node waits for /clock.
+        self._wall_timer = self.create_timer(
+            cfg.output.diagnostics_period_ns / 1e9, self._diagnostics_without_clock,
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._rate = cfg.output.rate
+        self._rate_timer = self.create_timer(1.0 / self._rate, self._publish_fixed_rate) \
+            if self._rate > 0 else None
+        self._fixed_published = 0
+        self._rate_mark = (time.monotonic(), 0)
+        self._achieved_rate = None
+        # A clock going back (a restarted /clock, a looping bag under use_sim_time).
+        jump_ns = max(cfg.time.jump_threshold_ns, cfg.time.history_ns)
+        self._jump_handle = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-jump_ns),
+                          on_clock_change=True), post_callback=self._on_clock_jump)
         self._adapting = self.pipeline.estimator is not None
         self._decimation = cfg.output.decimation
         self._unpublished = 0           # estimates since the last one published (decimation)
@@ -180,6 +203,10 @@ class _EstimatorMixin:
         if self._typed is not None:
             self._typed.destroy()
         self.destroy_timer(self._diag_timer)
+        self.destroy_timer(self._wall_timer)
+        if self._rate_timer is not None:
+            self.destroy_timer(self._rate_timer)
+        self._jump_handle = None
         self._subs = []
         self.pipeline = None
 
@@ -202,7 +229,8 @@ class _EstimatorMixin:
                 if not self._active:
                     self._dropped_inactive += 1
                     return
-                for est in on_measurement(topic, msg, None):
+                # the header stamps the sample; the receive time bounds it (future_stamp)
+                for est in on_measurement(topic, msg, clock.now().nanoseconds):
                     publish(est)
                 self._after_input()
         return callback
@@ -244,11 +272,12 @@ class _EstimatorMixin:
         # Lazy publishing: an output nobody subscribes to is not filled or serialised (~8 µs).
         # Outputs are volatile, so no subscriber misses anything it could have received; the
         # model is sent once one appears.
-        if self._state_subs.n:
-            self._state_pub.publish(self._vector_out(self._state_msg, est.stamp_ns, est.x,
-                                                     est.P))
-        if self._typed is not None:
-            self._typed.publish(est)
+        if self._rate <= 0:
+            if self._state_subs.n:
+                self._state_pub.publish(self._vector_out(self._state_msg, est.stamp_ns, est.x,
+                                                         est.P))
+            if self._typed is not None:
+                self._typed.publish(est)
         pred = self._pred_pub
         if pred is not None and self._pred_subs.n:
             pred.publish(self._vector_out(self._pred_msg, est.stamp_ns, est.x_pred,
@@ -258,6 +287,40 @@ class _EstimatorMixin:
             # are published when they change (a parameter set) and with the diagnostics.
             if self._adapting or self._model_dirty:
                 self._publish_model(est.stamp_ns, est.A_hat, est.C_hat)
+
+    def _publish_fixed_rate(self):
+        """``output.rate``: ~/state (and the typed outputs) predicted to the grid time of the
+        latest step + m Δt, m = floor((now - t_k)/Δt), header.stamp = that time."""
+        if not self._active or self.pipeline is None:
+            return
+        est = self.pipeline.predict_to(self.get_clock().now().nanoseconds)
+        if est is None:
+            return
+        if self._state_subs.n:
+            self._state_pub.publish(self._vector_out(self._state_msg, est.stamp_ns, est.x,
+                                                     est.P))
+        if self._typed is not None:
+            self._typed.publish(est)
+        self._fixed_published += 1
+
+    def _on_clock_jump(self, info):
+        """rclpy's jump callback: the node clock went back (beyond the history and the
+        threshold) or changed source -- the steps of the old time line are void."""
+        if self.pipeline is not None and info.delta.nanoseconds < 0 and \
+                self.pipeline.last_estimate is not None:
+            self.pipeline.reset(f'time_jump: the node clock went back '
+                                f'{-info.delta.nanoseconds / 1e9:.6g} s')
+            self.get_logger().warn(self.pipeline.last_event)
+
+    def _diagnostics_without_clock(self):
+        if self.pipeline is None or self.get_clock().now().nanoseconds > 0:
+            return
+        now = time.time_ns()
+        msg = fill_diagnostics(DiagnosticArray(), DiagnosticStatus, KeyValue, now,
+                               f'{self.get_name()}: estimator', self.get_fully_qualified_name(),
+                               'WARN', 'use_sim_time: waiting for /clock',
+                               {'waiting_for_clock': True, 'active': self._active})
+        self._diag_pub.publish(msg)
 
     def _vector_out(self, msg, stamp_ns, x, P):
         if self._state_wire is not None:
@@ -277,6 +340,12 @@ class _EstimatorMixin:
         level, message = d.pop('level'), d.pop('message')
         d['active'] = self._active
         d['dropped_inactive'] = self._dropped_inactive
+        if self._rate > 0:
+            t, n = time.monotonic(), self._fixed_published
+            t0, n0 = self._rate_mark
+            if t > t0:
+                d['output_rate'] = (n - n0) / (t - t0)
+            self._rate_mark = (t, n)
         d['tuning_locked'] = self._locked
         d['refused_locked'] = self._refused_locked
         if hasattr(self, 'refused_transitions'):
