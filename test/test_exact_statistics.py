@@ -174,7 +174,8 @@ def test_config_accepts_exact_and_the_pipeline_runs_the_librarys_loop():
     from types import SimpleNamespace as NS
     from rs_estimator.config import ConfigError, load_config
     from rs_estimator.pipeline import Pipeline
-    params = {'model.A': [0.9], 'model.B': [0.3], 'model.C': [1.0], 'model.D': [0.5],
+    params = {'model.dt': 0.01, 'model.A': [0.9], 'model.B': [0.3], 'model.C': [1.0],
+              'model.D': [0.5],
               'measurements.names': ['pos'], 'measurements.pos.topic': '/pos',
               'measurements.pos.type': 'geometry_msgs/msg/Vector3Stamped',
               'measurements.pos.fields': ['vector.x'], 'filter.mode': 'rs',

@@ -9,7 +9,7 @@ import pytest
 from rs_estimator.config import ConfigError, load_config
 from rs_estimator.experiments import joint
 
-BASE = {'model.A': [0.6], 'model.B': [0.1], 'model.C': [0.8], 'model.D': [0.1],
+BASE = {'model.dt': 0.01, 'model.A': [0.6], 'model.B': [0.1], 'model.C': [0.8], 'model.D': [0.1],
         'measurements.names': ['pos'], 'measurements.pos.topic': '/pos',
         'measurements.pos.type': 'geometry_msgs/msg/Vector3Stamped',
         'measurements.pos.fields': ['vector.x'], 'adaptation.enabled': True,
