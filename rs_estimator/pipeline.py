@@ -622,6 +622,26 @@ class Pipeline:
                 d[p + 'age'] = (now_ns - s.last_ns) / 1e9
         return d
 
+    def _health(self, now_ns: int, level: str, messages: List[str]) -> str:
+        """Sensor health: a sensor silent past ``measurements.<n>.timeout`` -> WARN, every
+        sensor silent -> ERROR; a stale control input (older than control.timeout) -> WARN.
+        Silent means no accepted sample stamped within the timeout of ``now_ns``."""
+        sensors = self._steps.sensors
+        silent = []
+        for s in sensors:
+            if s.timeout_ns and (s.last_ns is None or now_ns - s.last_ns > s.timeout_ns):
+                silent.append(s.name)
+        if silent:
+            every = len(silent) == len(sensors)
+            level = 'ERROR' if every else ('WARN' if level == 'OK' else level)
+            messages.append(f'sensor{"s" if len(silent) > 1 else ""} silent past '
+                            f'{"their" if len(silent) > 1 else "its"} timeout: '
+                            f'{", ".join(silent)}')
+        if self._steps.control_stale_at(now_ns):
+            level = 'WARN' if level == 'OK' else level
+            messages.append('control input stale (older than control.timeout)')
+        return level
+
     def diagnostics(self, now_ns: Optional[int] = None) -> Dict[str, object]:
         """Everything /diagnostics reports, as plain values; ``level`` is OK/WARN/ERROR."""
         filt = self._filters[self._mode]
@@ -652,6 +672,8 @@ class Pipeline:
         d['last_reset_reason'] = self.last_reset_reason
         d['last_event'] = self.last_event
         d['last_stamp_ns'] = self._last_step_ns
+        if now_ns is not None and est is not None:
+            d['estimate_age'] = (now_ns - est.stamp_ns) / 1e9     # newest sample in it
         d.update(self._time_diagnostics(now_ns))
         if now_ns is not None and self._last_step_ns is not None:
             d['time_since_last_update'] = (now_ns - self._last_step_ns) / 1e9
@@ -685,6 +707,8 @@ class Pipeline:
         if self._adaptation_error:
             level = 'WARN' if level == 'OK' else level
             messages.append(f'adaptation: {self._adaptation_error}')
+        if now_ns is not None:
+            level = self._health(now_ns, level, messages)
         if filt.k < 0:
             messages.append('waiting for measurements')
         d['level'] = level

@@ -433,6 +433,14 @@ class StepAssembler:
         self._controls.append((stamp, u))
         self.counters['control_used'] += 1
 
+    def control_stale_at(self, now_ns: int) -> bool:
+        """Whether a configured control stream has gone stale: its latest input is older
+        than control.timeout at ``now_ns`` (after the first one; before it: not yet)."""
+        timeout = self.config.control.timeout_ns
+        if self._control_read is None or not timeout or self._control is None:
+            return False
+        return now_ns - self._control[0] > timeout
+
     def input_at(self, stamp_ns: int, count: bool = True) -> Optional[np.ndarray]:
         """u_k-1 of the step at ``stamp_ns``: the latest input stamped before it, or zero
         (counted) if that is older than control.timeout. (By stamp, not arrival: a step

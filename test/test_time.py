@@ -350,3 +350,87 @@ def test_a_gap_below_max_gap_predicts_through():
     pipe = _started(time__max_gap=2.0)
     (est,) = pipe.on_measurement('/pos', stamped_vector(T0_NS + 60 * DT_NS + 10 ** 9, 1.0))
     assert est.k == 160 and pipe.diagnostics()['resets'] == 0
+
+
+# -- the adaptive estimator under lost samples and re-filtering ------------------------------
+
+@pytest.mark.parametrize('mode, theta, feedback', [('kf', 0.0, False), ('rs', 0.02, True)])
+def test_adaptive_estimator_with_loss_and_late_samples_equals_the_library(mode, theta,
+                                                                          feedback):
+    """Â of the node's pipeline (30 % loss, a fifth of the samples 1..10 steps late) equals
+    the library's AdaptiveFilter run on the same data with None at the missing steps."""
+    from rs_estimator.estimation import AdaptiveEstimator, AdaptiveFilter
+    from rs_estimator.filters import KalmanFilter, RiskSensitiveFilter
+    params = dict(ONE, **{'filter.mode': mode, 'filter.theta': theta,
+                          'adaptation.enabled': True, 'adaptation.driver': mode,
+                          'adaptation.estimate': 'A', 'adaptation.warmup': 20,
+                          'adaptation.feedback': feedback, 'model.A': [1.0, DT, 0.0, 0.98]})
+    cfg, pipe = pipeline(params)
+    T = 400
+    sim = simulate(cfg.model, T, seed=12)
+    msgs = schedule(sim.y, loss=0.3, seed=7)
+    rng = np.random.default_rng(8)
+    due = sorted((m[0] + (int(rng.integers(1, 11)) if rng.uniform() < 0.2 else 0), i)
+                 for i, m in enumerate(msgs))
+    feed(pipe, [msgs[i] for _, i in due], ('/pos',))
+    assert pipe.diagnostics()['late_refiltered'] > 10
+    fc, ac = cfg.filter, cfg.adaptation
+    filt = KalmanFilter(cfg.model, x0=fc.x0, P0=fc.P0) if mode == 'kf' else \
+        RiskSensitiveFilter(cfg.model, theta=theta, Q=fc.Q, x0=fc.x0, R0=fc.P0)
+    af = AdaptiveFilter(filt, AdaptiveEstimator(cfg.model, estimate='A',
+                                                statistics=ac.statistics,
+                                                forgetting=ac.forgetting, warmup=20),
+                        feedback=feedback)
+    have = {k: v for k, _, v in msgs}
+    for k in range(T):
+        af.step(np.array([have[k]]) if k in have else None)
+    np.testing.assert_allclose(pipe.estimator.A_hat, af.estimator.A_hat, rtol=0, atol=1e-12)
+    assert pipe.estimator.pairs == af.estimator.pairs
+    if feedback:
+        np.testing.assert_allclose(pipe.model.A, af.filter.model.A, rtol=0, atol=1e-12)
+
+
+# -- fixed-rate output and sensor health --------------------------------------------------------
+
+def test_predict_to_is_the_filter_predicted_through_m_steps_and_changes_nothing():
+    from rs_estimator.filters import RiskSensitiveFilter
+    cfg, pipe = pipeline(ONE, filter__mode='rs', filter__theta=0.03)
+    sim = simulate(cfg.model, 50, seed=2)
+    feed(pipe, schedule(sim.y), ('/pos',))
+    state = pipe.filter.state
+    t_k = T0_NS + 49 * DT_NS
+    assert pipe.predict_to(t_k + DT_NS - 1).stamp_ns == t_k        # m = 0: the latest
+    est = pipe.predict_to(t_k + 3 * DT_NS + 4_000_000)              # m = 3
+    assert est.stamp_ns == t_k + 3 * DT_NS and est.k == 52
+    fc = cfg.filter
+    ref = RiskSensitiveFilter(cfg.model, theta=0.03, Q=fc.Q, x0=fc.x0, R0=fc.P0)
+    for k in range(50):
+        ref.step(sim.y[k])
+    for _ in range(3):
+        ref.step(None)
+    np.testing.assert_allclose(est.x, ref.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(est.P, ref.P, rtol=0, atol=1e-12)
+    assert pipe.filter.state is state and pipe.filter.k == 49
+
+
+def test_a_silent_sensor_warns_and_every_silent_sensor_is_an_error():
+    cfg, pipe = pipeline(TWO, **{'measurements.pos.timeout': 0.1,
+                                 'measurements.vel.timeout': 0.5})
+    sim = simulate(cfg.model, 100, seed=3)
+    feed(pipe, schedule(sim.y))
+    t = T0_NS + 99 * DT_NS
+    assert pipe.diagnostics(now_ns=t + 50_000_000)['level'] == 'OK'
+    d = pipe.diagnostics(now_ns=t + 200_000_000)
+    assert d['level'] == 'WARN' and 'sensor silent past its timeout: pos' in d['message']
+    d = pipe.diagnostics(now_ns=t + 600_000_000)
+    assert d['level'] == 'ERROR' and 'pos, vel' in d['message']
+
+
+def test_a_stale_control_input_warns():
+    cfg, pipe = pipeline(ONE, **{'model.G': [0.0, 0.01], 'control.topic': '/u',
+                                 'control.timeout': 0.1})
+    pipe.on_control('/u', stamped_vector(T0_NS, 1.0))
+    feed(pipe, [(0, 0, 0.0), (1, 0, 0.0)], ('/pos',))
+    assert pipe.diagnostics(now_ns=T0_NS + 50_000_000)['level'] == 'OK'
+    d = pipe.diagnostics(now_ns=T0_NS + 300_000_000)
+    assert d['level'] == 'WARN' and 'control input stale' in d['message']
