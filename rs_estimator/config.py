@@ -206,6 +206,39 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
 )
 
 
+def simulator_sensor_params(name: str) -> Tuple[ParamSpec, ...]:
+    """``simulator.sensors.<name>.*``: one simulated sensor (rs_estimator.sensors)."""
+    p = f'simulator.sensors.{name}.'
+    return (
+        ParamSpec(p + 'rows', 'integer_array', [], f'[start, stop) of y sensor {name!r} sees'),
+        ParamSpec(p + 'topic', 'string', '', f'topic of sensor {name!r}'),
+        ParamSpec(p + 'type', 'string', 'geometry_msgs/msg/Vector3Stamped',
+                  f'message type of sensor {name!r}'),
+        ParamSpec(p + 'fields', 'string_array', ['vector.x'], f'field specs of {name!r}'),
+        ParamSpec(p + 'qos', 'string', 'sensor_data', f'QoS of sensor {name!r}',
+                  choices=('sensor_data', 'reliable', 'best_effort')),
+        ParamSpec(p + 'depth', 'integer', 10, f'queue depth of sensor {name!r}', 1, 100000),
+        ParamSpec(p + 'divisor', 'integer', 1, f'sensor {name!r} samples every n-th step', 1,
+                  1000000),
+        ParamSpec(p + 'latency', 'double', 0.0, f'delivery delay of sensor {name!r}', 0.0,
+                  1e6, unit='s'),
+        ParamSpec(p + 'drop_probability', 'double', 0.0, f'probability a sample of {name!r} '
+                  'is lost', 0.0, 1.0),
+        ParamSpec(p + 'jitter', 'double', 0.0, f'delivery jitter U(0, jitter) of {name!r} '
+                  '(reorders messages; the header stamp is the true sample time)', 0.0, 1e6,
+                  unit='s'),
+    )
+
+
+def simulator_specs(raw: Mapping[str, Any]) -> Tuple[ParamSpec, ...]:
+    """The simulator's parameters, with those of the sensors ``raw`` names."""
+    names = raw.get('simulator.sensors.names') or []
+    specs = list(SIMULATOR_PARAMS)
+    for n in names if isinstance(names, (list, tuple)) else []:
+        specs.extend(simulator_sensor_params(str(n)))
+    return tuple(specs)
+
+
 def measurement_params(name: str) -> Tuple[ParamSpec, ...]:
     p = f'measurements.{name}.'
     return (
@@ -252,6 +285,8 @@ SIMULATOR_PARAMS = MODEL_PARAMS + (
               choices=('sensor_data', 'reliable', 'best_effort')),
     ParamSpec('simulator.measurement.depth', 'integer', 10, 'measurement queue depth', 1,
               100000),
+    ParamSpec('simulator.sensors.names', 'string_array', [], 'several sensors, each with '
+              'simulator.sensors.<name>.*; empty: the one simulator.measurement'),
     ParamSpec('simulator.ground_truth.topic', 'string', '/ground_truth',
               'true state x_k (sensor_msgs/JointState)'),
     ParamSpec('simulator.control.topic', 'string', '', 'publishes u_k here; empty: none'),
@@ -426,6 +461,7 @@ class SimulatorConfig:
     control_amplitude: float
     control_period: float
     params: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
+    sensors: Tuple[Any, ...] = ()     # rs_estimator.sensors.SensorSpec; () : measurement only
 
     @property
     def model(self) -> LinearGaussianModel:
@@ -959,7 +995,7 @@ def load_simulator_config(path_or_mapping,
                           node_name: str = 'gauss_markov_simulator') -> SimulatorConfig:
     """The validated :class:`SimulatorConfig` (the true plant and its publishing)."""
     raw = read_parameters(path_or_mapping, node_name)
-    values = _resolve(raw, SIMULATOR_PARAMS, 'simulator')
+    values = _resolve(raw, simulator_specs(raw), 'simulator')
     model = build_model(values)
     n = model.n_states
     _state_units(values, n)
@@ -1003,7 +1039,8 @@ def load_simulator_config(path_or_mapping,
     except FieldSpecError as exc:
         raise ConfigError(f'simulator.measurement: {exc}') from exc
     size = sum(s.size for s in writer.specs if s.size is not None)
-    if all(s.size is not None for s in writer.specs) and size != model.n_outputs:
+    if all(s.size is not None for s in writer.specs) and size != model.n_outputs and \
+            not values['simulator.sensors.names']:
         raise ConfigError(f'parameter simulator.measurement.fields='
                           f'{values["simulator.measurement.fields"]!r} holds {size} entries, '
                           f'the model has P={model.n_outputs} outputs')
@@ -1016,6 +1053,7 @@ def load_simulator_config(path_or_mapping,
                            values['simulator.control.topic'])
         except FieldSpecError as exc:
             raise ConfigError(f'simulator.control: {exc}') from exc
+    sensors = _simulator_sensors(values, model.n_outputs)
     rate = values['simulator.rate']
     dt = values['model.dt']
     if dt > 0.0:
@@ -1045,4 +1083,39 @@ def load_simulator_config(path_or_mapping,
         control_profile=values['simulator.control.profile'],
         control_amplitude=values['simulator.control.amplitude'],
         control_period=values['simulator.control.period'],
-        params=values)
+        params=values, sensors=sensors)
+
+
+def _simulator_sensors(values: Mapping[str, Any], p: int) -> tuple:
+    from rs_estimator.sensors import SensorSpec
+    names = list(values['simulator.sensors.names'])
+    if len(set(names)) != len(names) or any(not n for n in names):
+        raise ConfigError(f'parameter simulator.sensors.names must be distinct and non-empty, '
+                          f'got {names!r}')
+    out = []
+    for name in names:
+        p_ = f'simulator.sensors.{name}.'
+        rows = list(values[p_ + 'rows'])
+        if len(rows) != 2 or not 0 <= rows[0] < rows[1] <= p:
+            raise ConfigError(f'parameter {p_}rows={rows!r} must be [start, stop) with '
+                              f'0 <= start < stop <= P={p}')
+        if not values[p_ + 'topic']:
+            raise ConfigError(f'parameter {p_}topic is empty')
+        try:
+            writer = compile_writer(values[p_ + 'type'], values[p_ + 'fields'],
+                                    values[p_ + 'topic'])
+        except FieldSpecError as exc:
+            raise ConfigError(f'simulator.sensors.{name}: {exc}') from exc
+        size = sum(s.size for s in writer.specs if s.size is not None)
+        if all(s.size is not None for s in writer.specs) and size != rows[1] - rows[0]:
+            raise ConfigError(f'parameter {p_}fields={values[p_ + "fields"]!r} holds {size} '
+                              f'entries, rows {rows!r} are {rows[1] - rows[0]}')
+        out.append(SensorSpec(
+            name=name, rows=(rows[0], rows[1]), topic=values[p_ + 'topic'],
+            type=values[p_ + 'type'], fields=tuple(values[p_ + 'fields']),
+            divisor=values[p_ + 'divisor'],
+            latency_ns=int(round(values[p_ + 'latency'] * 1e9)),
+            drop_probability=values[p_ + 'drop_probability'],
+            jitter_ns=int(round(values[p_ + 'jitter'] * 1e9)),
+            qos=_qos(p_ + 'qos', values[p_ + 'qos'], values[p_ + 'depth'])))
+    return tuple(out)

@@ -116,9 +116,15 @@ def risk_sensitive_cov(Sigma: np.ndarray, theta, Q_chol: np.ndarray, k: int = 0)
         ok = False
     if not ok:
         Q = Q_chol @ T(Q_chol)
-        margins = np.atleast_1d(existence_margin(Sigma, theta, Q))
+        try:
+            margins = np.atleast_1d(existence_margin(Sigma, theta, Q))
+            bounds = np.broadcast_to(max_theta_for(Sigma, Q_chol), margins.shape)
+        except (np.linalg.LinAlgError, ValueError):
+            # Σ itself degenerate (a long prediction overflowed it): the condition fails
+            # without a finite margin; the error still names the step
+            margins = np.full(np.shape(th)[:-2] or (1,), -np.inf)
+            bounds = np.zeros(margins.shape)
         i = int(np.argmin(margins))
-        bounds = np.broadcast_to(max_theta_for(Sigma, Q_chol), margins.shape)
         thetas = np.broadcast_to(np.asarray(theta, dtype=float), margins.shape)
         raise ExistenceError(k, float(thetas.flat[i]), float(margins.flat[i]),
                              float(bounds.flat[i]))

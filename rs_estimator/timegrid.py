@@ -51,7 +51,8 @@ class TimeGrid:
             raise ValueError(f'dt={dt!r} must be > 0')
         if not 0.0 < tolerance <= 0.5:
             raise ValueError(f'tolerance={tolerance!r} must be in (0, 0.5]')
-        self.dt_ns = float(dt) * 1e9
+        # the nominal period in whole ns, as a sensor stamping t_0 + k round(1e9 Δt) has it
+        self.dt_ns = float(round(float(dt) * 1e9))
         self.tolerance = float(tolerance)
         self.reset()
 

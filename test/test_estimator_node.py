@@ -219,6 +219,7 @@ def test_node_estimates_parameters_nan_and_reset(ros_domain, tmp_path):
         spin_until(node, lambda: len(states['rs_estimator']) > n_before, 10.0,
                    what='estimate after the NaN')
         x_new, _ = _x_P(states['rs_estimator'][-1])
+        rs.step(None)           # the NaN's step: on the model's grid, a predict-only step
         np.testing.assert_allclose(x_new, rs.step([0.5], None), rtol=0, atol=1e-12)
 
         # The reset service: back to the prior, so the next estimate is a first step.
@@ -306,7 +307,7 @@ def test_sim_time_from_clock_and_a_jump_back_resets(ros_domain, tmp_path):
            'measurements.sensor.type': 'std_msgs/msg/Float64',
            'measurements.sensor.fields': ['data'], 'measurements.sensor.qos': 'reliable',
            'measurements.sensor.depth': 1000, 'use_sim_time': True,
-           'diagnostics.period': 0.2, 'time.jump_threshold': 0.1}
+           'diagnostics.period': 0.2, 'time.jump_threshold': 0.1, 'time.history': 0.05}
     path = tmp_path / 'simtime.yaml'
     path.write_text(_dump({'gauss_markov_simulator': {'ros__parameters': sim},
                            'rs_estimator': {'ros__parameters': est}}))
@@ -324,8 +325,10 @@ def test_sim_time_from_clock_and_a_jump_back_resets(ros_domain, tmp_path):
         for run in range(2):
             sim_proc = NodeProcess('simulator_node', ros_domain, ['--params-file', str(path)])
             procs.append(sim_proc)
-            spin_until(node, lambda: len(states) >= 55 * (run + 1), 30.0,
-                       what=f'estimates of run {run}')
+            # (two samples received within one /clock tick fall on one step: duplicates)
+            spin_until(node, lambda: len(states) >= 20 * (run + 1), 30.0,
+                       what=f'estimates of run {run} (have {len(states)}; diagnostics '
+                       f'{diags[-1:]})')
             assert sim_proc.wait(20.0) == 0, sim_proc.output()
         stamps = [_stamp(m) for m in states]
         # Receive times on the simulated clock: 1000 s + k / 100, never the wall clock.
@@ -421,7 +424,7 @@ def test_late_subscribers_get_every_prediction_and_the_model(ros_domain, tmp_pat
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    est = _rs_estimator(tmp_path, ros_domain, **{'diagnostics.period': 3600.0})
+    est = _rs_estimator(tmp_path, ros_domain, **{'diagnostics.period': 3600.0, 'model.dt': 0.01})
     rclpy.init()
     node = rclpy.create_node('test_late_probe')
     try:
@@ -488,7 +491,7 @@ def test_decimated_outputs_filter_every_measurement(ros_domain, tmp_path):
 
     from rs_estimator.filters import RiskSensitiveFilter
 
-    est = _rs_estimator(tmp_path, ros_domain, **{'output.decimation': 4})
+    est = _rs_estimator(tmp_path, ros_domain, **{'output.decimation': 4, 'model.dt': 0.01})
     rclpy.init()
     node = rclpy.create_node('test_decimation_probe')
     try:
@@ -557,7 +560,13 @@ def test_bytes_the_reader_cannot_lay_out_go_through_rclpy(ros_domain):
         plain = Float64MultiArray(data=[9.0, 0.25])
         dims = Float64MultiArray(data=[9.0, -0.5, 3.0])
         dims.layout.dim = [MultiArrayDimension(label='x', size=3, stride=3)]
-        for msg in (plain, dims):
+        # receive-time stamps one model.dt apart (the node clock driven by hand): two
+        # messages within one Δt would fall on one step (a duplicate)
+        from rclpy.time import Time
+        clock = node.get_clock()
+        clock._set_ros_time_is_active(True)
+        for i, msg in enumerate((plain, dims)):
+            clock.set_ros_time_override(Time(nanoseconds=10 ** 9 + i * 5_000_000))
             callback(serialize_message(msg))
         callback(b'\x00\x01\x00\x00\xff\xff')
         d = node.pipeline.diagnostics()

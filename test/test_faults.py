@@ -53,6 +53,7 @@ class _NoAliases(yaml.SafeDumper):
 
 def write_config(tmp_path, **sections):
     doc = {name: {'ros__parameters': params} for name, params in sections.items()}
+    tmp_path.mkdir(parents=True, exist_ok=True)
     path = tmp_path / 'faults.yaml'
     path.write_text(yaml.dump(doc, Dumper=_NoAliases))
     return str(path)
@@ -138,14 +139,20 @@ def test_simulator_stops_and_restarts_estimator_resumes(tmp_path, ros_domain, rc
     """Two simulator runs of 300 samples with a pause between: the estimator keeps running,
     takes every sample of both (stamps keep increasing: no reset), and its estimates equal
     the core RS filter over the 600 measurements as one sequence."""
-    path = write_config(tmp_path, rs_estimator=ESTIMATOR, gauss_markov_simulator=SIMULATOR)
-    est = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+    # The second run's samples continue the first's on the model's grid (300 samples of
+    # round(1e9/300) ns later), so the two runs are one sequence of 600 steps; a pause of the
+    # stamps themselves would be predicted through (issue 13), which test_time covers.
+    paths = [write_config(tmp_path / f'run{run}', rs_estimator=ESTIMATOR,
+                          gauss_markov_simulator=dict(SIMULATOR, **{
+                              'simulator.start_time': 100.0 + (run - 1) * 300 * 3_333_333e-9}))
+             for run in (1, 2)]
+    est = NodeProcess('estimator_node', ros_domain, ['--params-file', paths[0]])
     procs = [est]
     probe = Probe()
     try:
         wait_matched(probe.node, probe.state_sub, 1, 30.0, procs)
         for run in (1, 2):
-            sim = NodeProcess('simulator_node', ros_domain, ['--params-file', path])
+            sim = NodeProcess('simulator_node', ros_domain, ['--params-file', paths[run - 1]])
             procs.append(sim)
             probe.spin_until(lambda: len(probe.states) >= 300 * run, 30.0,
                              f'run {run}: {300 * run} estimates')
@@ -179,7 +186,7 @@ def test_estimator_restart_reinitialises_from_config(tmp_path, ros_domain, rclpy
     """Kill the estimator after 100 steps, start it again: it comes back at k = 0 from the
     configured prior (its estimates equal a fresh core filter on the messages after the
     restart), says so in its log and /diagnostics, and counts only its own messages."""
-    path = write_config(tmp_path, rs_estimator=ESTIMATOR)
+    path = write_config(tmp_path, rs_estimator=dict(ESTIMATOR, **{'model.dt': 0.005}))
     rng = np.random.default_rng(5)
     Y = rng.normal(size=200)
     t0 = 50 * SEC
@@ -245,7 +252,7 @@ def test_parameter_change_during_a_burst_is_atomic(tmp_path, ros_domain, rclpy_c
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
     from rs_estimator.filters import RiskSensitiveFilter
-    path = write_config(tmp_path, rs_estimator=ESTIMATOR)
+    path = write_config(tmp_path, rs_estimator=dict(ESTIMATOR, **{'model.dt': 0.001}))
     n_burst, n_after = 2000, 200
     n = n_burst + n_after
     Y = np.random.default_rng(8).normal(size=n)
@@ -313,7 +320,7 @@ def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclp
     from diagnostic_msgs.msg import DiagnosticStatus
     from rcl_interfaces.msg import ParameterEvent
     from rclpy.parameter_client import AsyncParameterClient
-    watch = {**ESTIMATOR, 'consistency.window': 50}
+    watch = {**ESTIMATOR, 'consistency.window': 50, 'model.dt': 0.005}
     path = write_config(tmp_path, rs_estimator=watch,
                         rs_est_fb={**watch, 'consistency.action': 'fallback_kf'})
     procs = [NodeProcess('estimator_node', ros_domain, ['--params-file', path]),
@@ -460,8 +467,9 @@ def test_stop_signals_while_data_flows_end_both_nodes_cleanly(tmp_path, ros_doma
     every 10 ms: every stop ends both with rc 0 and no traceback. Without the ordered teardown
     of nodes/common.py, rclpy's signal handler shut the context under a running callback:
     'Failed to publish: publisher's context is invalid', rc 1 (SIGHUP: rc -1, no handler)."""
-    est_params = dict(ESTIMATOR, **{'diagnostics.period': 0.01})
+    est_params = dict(ESTIMATOR, **{'diagnostics.period': 0.01, 'model.dt': 0.01})
     sim_params = dict(SIMULATOR, **{'simulator.steps': 0, 'simulator.rate': 100.0,
+                                    'model.dt': 0.01,
                                     'simulator.rate_factor': rate_factor,
                                     'simulator.wait_for_subscribers': 1})
     probe = Probe()

@@ -434,3 +434,40 @@ def test_a_stale_control_input_warns():
     assert pipe.diagnostics(now_ns=T0_NS + 50_000_000)['level'] == 'OK'
     d = pipe.diagnostics(now_ns=T0_NS + 300_000_000)
     assert d['level'] == 'WARN' and 'control input stale' in d['message']
+
+
+# -- the simulator's sensors ------------------------------------------------------------------
+
+def test_sensor_schedule_divisor_loss_jitter_and_stamps():
+    from rs_estimator.sensors import SensorSchedule
+    sim = load_simulator_config({
+        'model.dt': DT, 'model.A': [1.0, DT, 0.0, 1.0], 'model.B': [0.001, 0.0, 0.0, 0.1],
+        'model.C': [1.0, 0.0, 0.0, 1.0], 'model.D': [0.5, 0.0, 0.0, 0.2],
+        'simulator.sensors.names': ['pos', 'vel'],
+        'simulator.sensors.pos.rows': [0, 1], 'simulator.sensors.pos.topic': '/pos',
+        'simulator.sensors.pos.drop_probability': 0.2,
+        'simulator.sensors.vel.rows': [1, 2], 'simulator.sensors.vel.topic': '/vel',
+        'simulator.sensors.vel.fields': ['vector.y'], 'simulator.sensors.vel.divisor': 10,
+        'simulator.sensors.vel.jitter': 0.05})
+    sched = SensorSchedule(sim.sensors, seed=4)
+    Y = simulate(sim.model, 2000, seed=1).y
+    delivered = []
+    for k in range(2000):
+        sched.sample(k, T0_NS + k * DT_NS, Y[k])
+        delivered += sched.due(T0_NS + k * DT_NS)
+    delivered += sched.due(None)
+    pos = [d for d in delivered if d[2] == 0]
+    vel = [d for d in delivered if d[2] == 1]
+    assert len(vel) == 200 and all(d[1] % 10 == 0 for d in vel)
+    assert 0.15 < 1 - len(pos) / 2000 < 0.25 and sched.dropped[0] == 2000 - len(pos)
+    for at, k, i, stamp, values in delivered:        # header stamp = the true sample time
+        assert stamp == T0_NS + k * DT_NS and at >= stamp
+        np.testing.assert_array_equal(values, Y[k, i:i + 1])
+    order = [d[1] for d in delivered if d[2] == 1]
+    assert [d[0] for d in delivered] == sorted(d[0] for d in delivered)
+    assert order == sorted(order)          # vel alone keeps its order (jitter < 10 steps)
+    # jitter reorders vel against pos: some vel sample arrives after a later pos sample
+    ks = [d[1] for d in delivered]
+    assert ks != sorted(ks)
+    # the plant's noise does not depend on the sensors: same seed, same y
+    np.testing.assert_array_equal(simulate(sim.model, 2000, seed=1).y, Y)

@@ -10,8 +10,7 @@ Topics: the configured sensors (``measurements.<name>.topic``) and optional cont
 ``output.decimation``-th step; with ``output.rate`` > 0, ``~/state`` instead at that rate on
 the node clock, predicted to the grid time t_k + m Δt by :meth:`Pipeline.predict_to`) and
 ``/diagnostics`` out (on wall time while ``use_sim_time`` waits for /clock). Service
-``~/reset`` (std_srvs/Trigger). A jump back of the node's clock (rclpy's jump callback)
-beyond ``time.history`` and ``time.jump_threshold`` resets the pipeline (``time_jump``).
+``~/reset`` (std_srvs/Trigger).
 Run-time parameters: ``filter.mode``, ``filter.theta``, ``filter.Q``, ``model.A/B/C/D/G``,
 ``consistency.action``; an inadmissible change is rejected with its reason, nothing changes.
 """
@@ -24,8 +23,7 @@ from typing import Optional, Sequence
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.clock import Clock, ClockType, JumpThreshold
-from rclpy.duration import Duration
+from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
@@ -157,11 +155,6 @@ class _EstimatorMixin:
         self._fixed_published = 0
         self._rate_mark = (time.monotonic(), 0)
         self._achieved_rate = None
-        # A clock going back (a restarted /clock, a looping bag under use_sim_time).
-        jump_ns = max(cfg.time.jump_threshold_ns, cfg.time.history_ns)
-        self._jump_handle = self.get_clock().create_jump_callback(
-            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-jump_ns),
-                          on_clock_change=True), post_callback=self._on_clock_jump)
         self._adapting = self.pipeline.estimator is not None
         self._decimation = cfg.output.decimation
         self._unpublished = 0           # estimates since the last one published (decimation)
@@ -206,7 +199,6 @@ class _EstimatorMixin:
         self.destroy_timer(self._wall_timer)
         if self._rate_timer is not None:
             self.destroy_timer(self._rate_timer)
-        self._jump_handle = None
         self._subs = []
         self.pipeline = None
 
@@ -302,15 +294,6 @@ class _EstimatorMixin:
         if self._typed is not None:
             self._typed.publish(est)
         self._fixed_published += 1
-
-    def _on_clock_jump(self, info):
-        """rclpy's jump callback: the node clock went back (beyond the history and the
-        threshold) or changed source -- the steps of the old time line are void."""
-        if self.pipeline is not None and info.delta.nanoseconds < 0 and \
-                self.pipeline.last_estimate is not None:
-            self.pipeline.reset(f'time_jump: the node clock went back '
-                                f'{-info.delta.nanoseconds / 1e9:.6g} s')
-            self.get_logger().warn(self.pipeline.last_event)
 
     def _diagnostics_without_clock(self):
         if self.pipeline is None or self.get_clock().now().nanoseconds > 0:

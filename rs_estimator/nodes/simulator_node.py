@@ -8,6 +8,11 @@ it runs faster than real time (wall period 1/(rate·rate_factor)) for recording.
 comes from :class:`rs_estimator.plant.PlantSimulator`, so two simulators with the same seed
 publish the same values (and the same stamps with ``simulator.start_time``). The plant can
 change at ``simulator.damage.step`` (a :class:`~rs_estimator.plant.Schedule`).
+
+With ``simulator.sensors.names`` it publishes several sensors instead of the one measurement
+topic: each its rows of y on its topic, every ``divisor``-th step, with its latency, loss and
+delivery jitter (:mod:`rs_estimator.sensors` decides who publishes what when; header stamp =
+the true sample time). Ground truth is published at every step.
 """
 
 from __future__ import annotations
@@ -23,10 +28,12 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from msg_adapters import compile_writer, fill_vector
-from rs_estimator.config import SIMULATOR_PARAMS, load_simulator_config
+from rs_estimator.config import (SIMULATOR_PARAMS, load_simulator_config,
+                                 simulator_sensor_params, simulator_specs)
 from rs_estimator.nodes.common import (declare, message_class, qos_profile, run,
                                        strict_parameters)
 from rs_estimator.plant import PlantSimulator
+from rs_estimator.sensors import SensorSchedule
 
 NODE_NAME = 'gauss_markov_simulator'
 MAX_BURST = 10000       # samples published per timer tick at most (keeps the executor alive)
@@ -37,12 +44,22 @@ class SimulatorNode(Node):
     def __init__(self, node_name: str = NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
         values = declare(self, SIMULATOR_PARAMS)
+        for name in values['simulator.sensors.names']:
+            values.update(declare(self, simulator_sensor_params(name)))
         self.config = cfg = load_simulator_config(values)
         self.plant = PlantSimulator(cfg.schedule, seed=cfg.seed, x0=cfg.x0)
         mc = cfg.measurement
         self._meas_cls = message_class(mc.type)
         self._meas_writer = compile_writer(mc.type, mc.fields, mc.topic, cfg.frame_id).write
         self._meas_pub = self.create_publisher(self._meas_cls, mc.topic, qos_profile(mc.qos))
+        self._sensors = None
+        if cfg.sensors:
+            self._sensors = SensorSchedule(cfg.sensors, cfg.seed)
+            self._sensor_out = [
+                (message_class(sc.type), compile_writer(sc.type, sc.fields, sc.topic,
+                                                        cfg.frame_id).write,
+                 self.create_publisher(message_class(sc.type), sc.topic, qos_profile(sc.qos)))
+                for sc in cfg.sensors]
         self._truth_pub = self.create_publisher(JointState, cfg.ground_truth_topic,
                                                 QoSProfile(depth=max(10, mc.qos.depth)))
         self._control_pub = None
@@ -81,7 +98,9 @@ class SimulatorNode(Node):
 
     def _start(self) -> bool:
         cfg = self.config
-        if self._meas_pub.get_subscription_count() < cfg.wait_for_subscribers or \
+        subs = self._meas_pub.get_subscription_count() if self._sensors is None else \
+            min(p.get_subscription_count() for _, _, p in self._sensor_out)
+        if subs < cfg.wait_for_subscribers or \
                 self._truth_pub.get_subscription_count() < cfg.wait_for_truth_subscribers:
             return False
         # A use_sim_time subscriber stamps by /clock: samples it gets before its /clock
@@ -108,6 +127,10 @@ class SimulatorNode(Node):
             due = min(due, cfg.steps)
         for _ in range(min(MAX_BURST, due - self.plant.k)):
             self._publish_sample()
+        if self._sensors is not None:
+            last = self._t0_ns + (self.plant.k - 1) * self._dt_ns
+            finished = cfg.steps and self.plant.k >= cfg.steps
+            self._publish_sensors(None if finished else last)
         if cfg.steps and self.plant.k >= cfg.steps:
             self.get_logger().info(f'published {self.plant.k} samples; done')
             self._done_at = time.monotonic()
@@ -121,9 +144,12 @@ class SimulatorNode(Node):
             clock = Clock()
             clock.clock.sec, clock.clock.nanosec = divmod(stamp, 1_000_000_000)
             self._clock_pub.publish(clock)
-        msg = self._meas_cls()
-        self._meas_writer(msg, y, stamp)
-        self._meas_pub.publish(msg)
+        if self._sensors is not None:
+            self._sensors.sample(k, stamp, y)
+        else:
+            msg = self._meas_cls()
+            self._meas_writer(msg, y, stamp)
+            self._meas_pub.publish(msg)
         self._truth_pub.publish(fill_vector(JointState(), stamp, self._names, x,
                                             self.config.frame_id))
         if self._control_pub is not None and u is not None:
@@ -131,11 +157,18 @@ class SimulatorNode(Node):
             self._control_writer(cmsg, u, stamp)
             self._control_pub.publish(cmsg)
 
+    def _publish_sensors(self, now_ns):
+        """The sensor messages due by the simulated time ``now_ns`` (None: all left)."""
+        for _, k, i, stamp, values in self._sensors.due(now_ns):
+            cls, write, pub = self._sensor_out[i]
+            msg = cls()
+            write(msg, values, stamp)
+            pub.publish(msg)
+
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     return run(SimulatorNode, argv, 'simulator_node', __doc__.splitlines()[0],
-               check_config=strict_parameters(NODE_NAME, 'simulator',
-                                              lambda raw: SIMULATOR_PARAMS))
+               check_config=strict_parameters(NODE_NAME, 'simulator', simulator_specs))
 
 
 if __name__ == '__main__':
