@@ -1,7 +1,8 @@
 """Where the chunks of a Monte Carlo sweep or a fleet of bags run: in process, or on Dask.
 
 One seam for every batch job of the package (:func:`rs_estimator.montecarlo.run_sweep`,
-``rs-tune``, ``rs-experiment example1``, ``rs-bag replay`` of many bags): the job cuts its
+``rs-tune``, ``rs-experiment example1``, ``example2`` and ``damage`` (by seed ranges,
+:func:`map_seed_chunks`), ``rs-bag replay`` of many bags): the job cuts its
 work into independent chunks and hands them to an :class:`Executor`, which yields each
 chunk's result, or the exception it raised, as the chunk completes. The job merges the
 results itself, in an order that does not depend on completion (the Monte Carlo statistics
@@ -222,5 +223,48 @@ def chunk_ranges(n: int, size: int) -> List[Tuple[int, int]]:
     return [(lo, min(n, lo + size)) for lo in range(0, n, size)]
 
 
+def default_chunk_seeds(n: int, minimum: int = 16) -> int:
+    """Seeds per chunk of an experiment: n / 8 (so that a few workers all get some), at least
+    ``minimum`` (the batched filters amortise their per-step calls over the seeds), at most n.
+    From n alone, never from the executor: the same chunks in process and on any cluster."""
+    return max(1, min(int(n), max(int(minimum), -(-int(n) // 8))))
+
+
+def map_seed_chunks(executor: Executor, fn: Callable, shared: Any, n: int, chunk: int,
+                    seed_base: int = 0, progress: Optional[Callable[[int, int], None]] = None,
+                    what: str = 'chunks'):
+    """Per-seed arrays of ``fn(shared, (lo, hi))`` over seeds lo..hi-1 of 0..n, in seed order.
+
+    ``fn`` returns a mapping name -> array whose first axis is the chunk's seeds (each seed's
+    values computed from that seed alone); the chunks run on ``executor`` in any order and
+    are joined here by seed range, so every array equals the one of a single chunk of all
+    the seeds whatever the chunking and the workers, and reductions over seeds taken after
+    this call cannot change either. A chunk that raises is :class:`ChunkError` naming its
+    seeds (seed_base + lo .. seed_base + hi - 1) after all chunks were tried; its
+    ``partial`` is the finished chunks' arrays by range."""
+    ranges = chunk_ranges(int(n), chunk)
+    parts, failures = {}, []
+    for done, (i, res, exc) in enumerate(executor.map_unordered(fn, ranges, shared=shared),
+                                         1):
+        if exc is None:
+            parts[i] = res
+        else:
+            lo, hi = ranges[i]
+            failures.append((lo, f'seeds {seed_base + lo}..{seed_base + hi - 1}', exc))
+        if progress is not None:
+            progress(done, len(ranges))
+    if failures:
+        failures.sort(key=lambda f: f[0])
+        raise ChunkError([f[1:] for f in failures], len(ranges),
+                         partial={ranges[i]: parts[i] for i in sorted(parts)} or None,
+                         what=what)
+    import numpy as np
+    if not ranges:
+        return {}
+    return {k: np.concatenate([parts[i][k] for i in range(len(ranges))])
+            for k in parts[0]}
+
+
 __all__ = ['ChunkError', 'DaskExecutor', 'Executor', 'ExecutorError', 'InProcessExecutor',
-           'SCHEDULER_ENV', 'add_arguments', 'chunk_ranges', 'make_executor']
+           'SCHEDULER_ENV', 'add_arguments', 'chunk_ranges', 'default_chunk_seeds',
+           'make_executor', 'map_seed_chunks']

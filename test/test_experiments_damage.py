@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from rs_estimator.estimation import AdaptiveEstimator, AdaptiveFilter, make_filter
+from rs_estimator.executor import InProcessExecutor
 from rs_estimator.experiments import damage
 from rs_estimator.filters import KalmanFilter, RiskSensitiveFilter
 from rs_estimator.metrics import measured_cost
@@ -127,3 +128,56 @@ def test_mm_and_imm_rows_match_the_serial_bank(result):
                 sim.y)
             after.append(np.mean((sim.x[kd:, 0] - run.x[kd:, 0]) ** 2))
         assert result['filters'][name]['Wm_after'] == pytest.approx(np.mean(after), rel=1e-9)
+
+
+class _Reversed(InProcessExecutor):
+    """The chunks complete last first, as they may on Dask workers."""
+
+    def map_unordered(self, fn, items, shared=None):
+        return reversed(list(super().map_unordered(fn, items, shared)))
+
+
+def _without_time(out):
+    out = dict(out)
+    out.pop('elapsed_s')
+    return out
+
+
+def test_chunks_in_any_order_give_the_whole_batch_bit_for_bit():
+    """Chunks of 1 and 2 seeds completed in reverse against one chunk of all: the same JSON
+    (θ*, medians, percentiles and fractions taken over the seeds after the join)."""
+    kw = dict(seeds=5, length=LENGTH, seed_base=BASE)
+    whole, traces = damage.compute(chunk_seeds=5, **kw)
+    for chunk in (1, 2):
+        out, tr = damage.compute(chunk_seeds=chunk, executor=_Reversed(), **kw)
+        assert json.dumps(_without_time(out)) == json.dumps(_without_time(whole))
+        for name in traces['sq']:
+            np.testing.assert_array_equal(tr['sq'][name], traces['sq'][name])
+
+
+def test_two_dask_workers_print_the_in_process_json(capsys):
+    """--workers 2 (a LocalCluster), 4 chunks of 2 seeds: the same JSON as in process."""
+    args = ['--seeds', '8', '--length', '200', '--seed-base', str(BASE), '--json',
+            '--chunk-seeds', '2']
+    local = json.loads(_run(args, capsys))
+    dask = json.loads(_run(args + ['--workers', '2'], capsys))
+    assert _without_time(dask) == _without_time(local)
+
+
+def test_a_failing_chunk_is_named_by_its_seeds_and_exits_1(capsys, monkeypatch):
+    real = damage.per_seed
+
+    def flaky(spec, bounds):
+        if bounds == (4, 6):
+            raise MemoryError('injected')
+        return real(spec, bounds)
+    monkeypatch.setattr(damage, 'per_seed', flaky)
+    parser = argparse.ArgumentParser()
+    damage.add_arguments(parser)
+    args = ['--seeds', '6', '--length', '200', '--seed-base', str(BASE), '--json',
+            '--chunk-seeds', '2']
+    assert damage.run(parser.parse_args(args)) == 1
+    out, err = capsys.readouterr()
+    assert out == ''
+    assert err == (f'damage: 1 of 3 chunks failed: seeds {BASE + 4}..{BASE + 5}: '
+                   'MemoryError: injected\n')

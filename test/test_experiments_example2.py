@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from rs_estimator.estimation import AdaptiveEstimator, AdaptiveFilter, make_filter, multi_pass
+from rs_estimator.executor import InProcessExecutor
 from rs_estimator.experiments import example2
 from rs_estimator.model import LinearGaussianModel
 from rs_estimator.plant import simulate
@@ -156,3 +157,56 @@ def test_exact_statistics_multi_pass_is_em_with_a_smoother_written_here():
     cf = out['common_filter']
     assert cf['kf_output_error_mean'] == pytest.approx(np.mean(common[0.0]), rel=1e-9)
     assert cf['rs_output_error_mean'] == pytest.approx(np.mean(common[35.0]), rel=1e-9)
+
+
+class _Reversed(InProcessExecutor):
+    """The chunks complete last first, as they may on Dask workers."""
+
+    def map_unordered(self, fn, items, shared=None):
+        done = list(super().map_unordered(fn, items, shared))
+        return reversed(done)
+
+
+def _without_time(out):
+    out = dict(out)
+    out.pop('elapsed_s')
+    return out
+
+
+@pytest.mark.parametrize('statistics', ['plugin', 'exact'])
+def test_chunks_in_any_order_give_the_whole_batch_bit_for_bit(statistics):
+    """Seeds in chunks of 1 and 2, completed in reverse, against one chunk of all seeds:
+    every number of the JSON equal (per-seed values joined in seed order, reduced after)."""
+    kw = dict(seeds=5, length=LENGTH, passes=PASSES, seed_base=BASE, statistics=statistics)
+    whole, traces = example2.compute(chunk_seeds=5, **kw)
+    for chunk in (1, 2):
+        out, tr = example2.compute(chunk_seeds=chunk, executor=_Reversed(), **kw)
+        assert json.dumps(_without_time(out)) == json.dumps(_without_time(whole))
+        for key in traces:
+            np.testing.assert_array_equal(tr[key], traces[key])
+
+
+def test_two_dask_workers_print_the_in_process_json(capsys):
+    """--workers 2 (a LocalCluster), 4 chunks of 2 seeds: the same JSON as in process."""
+    args = ARGS[:1] + ['8'] + ARGS[2:] + ['--json', '--chunk-seeds', '2']
+    local = json.loads(_run(args, capsys))
+    dask = json.loads(_run(args + ['--workers', '2'], capsys))
+    assert _without_time(dask) == _without_time(local)
+
+
+def test_a_failing_chunk_is_named_by_its_seeds_and_exits_1(capsys, monkeypatch):
+    real = example2.per_seed
+
+    def flaky(spec, bounds):
+        if bounds == (2, 4):
+            raise FloatingPointError('injected')
+        return real(spec, bounds)
+    monkeypatch.setattr(example2, 'per_seed', flaky)
+    parser = argparse.ArgumentParser()
+    example2.add_arguments(parser)
+    args = ARGS[:1] + ['6'] + ARGS[2:] + ['--json', '--chunk-seeds', '2']
+    assert example2.run(parser.parse_args(args)) == 1
+    out, err = capsys.readouterr()
+    assert out == ''
+    assert err == (f'example2: 1 of 3 chunks failed: seeds {BASE + 2}..{BASE + 3}: '
+                   'FloatingPointError: injected\n')

@@ -17,6 +17,12 @@ Over many seeds this reports Â and the filtered output error 1/T Σ (y_k - C̄ 
 and RS, the fraction of seeds where RS is closer to A = 0.9 and where it has the lower output
 error; the online estimator (3.3)/(3.6) on the same data with Â fed back into the filter; and
 the convergence speed from a poor guess (Section 3.3) with the true model in the set.
+
+The seeds run in chunks (``--chunk-seeds``) in process or on Dask (``--workers N``,
+``--scheduler ADDRESS``, :mod:`rs_estimator.executor`): :func:`per_seed` computes every
+per-seed number from the seed's own record, the chunks are joined in seed order and
+:func:`summarise` reduces over seeds after that, so the output is the same bit for bit on
+any executor and any chunking; a chunk that raises is named by its seeds (exit 1).
 """
 
 from __future__ import annotations
@@ -24,9 +30,11 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
+from rs_estimator import executor as executors
 from rs_estimator.estimation import (
     STATISTICS, AdaptiveEstimator, AdaptiveFilter, BatchAdaptiveRun, batch_adaptive_filter,
     batch_multi_pass, make_filter, steps_to_converge, uniform_theta_bound)
@@ -57,6 +65,10 @@ def add_arguments(parser):
                              'the data: the smoother, EM for A); default plugin')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
     parser.add_argument('--plot', metavar='PNG', help='write Â per pass and Â_k online')
+    parser.add_argument('--chunk-seeds', type=int, metavar='N',
+                        help='seeds per chunk (default: seeds / 8, at least 16); the result '
+                             'does not depend on it')
+    executors.add_arguments(parser)
 
 
 def _stats(v) -> dict:
@@ -65,37 +77,30 @@ def _stats(v) -> dict:
             'median': float(np.median(v))}
 
 
-def _summary(res) -> dict:
-    A = res.A_final[:, 0, 0]
-    oe = res.output_error_final
-    pe = res.prediction_error[:, -1]
-    last_change = np.abs(res.A_hat[:, -1, 0, 0] - res.A_hat[:, -2, 0, 0])
-    return {'A_mean': float(A.mean()), 'A_std': float(A.std(ddof=1)) if A.size > 1 else 0.0,
-            'output_error_mean': float(oe.mean()),
-            'output_error_std': float(oe.std(ddof=1)) if oe.size > 1 else 0.0,
-            'prediction_error_mean': float(pe.mean()),
-            'last_pass_change_max': float(last_change.max()),
-            'A_per_pass_mean': res.A_hat[:, :, 0, 0].mean(axis=0).tolist()}
+# -- per seed (in chunks of seeds, on the executor) ----------------------------------------------
+
+@dataclass(frozen=True)
+class _Spec:
+    """What every chunk needs: a chunk's own argument is only its seed range."""
+
+    length: int
+    passes: int
+    theta: float
+    seed_base: int
+    statistics: str
+    traces: bool
 
 
-def _compare(kf, rs) -> dict:
-    dk = np.abs(kf.A_final[:, 0, 0] - A_TRUE)
-    dr = np.abs(rs.A_final[:, 0, 0] - A_TRUE)
-    return {'rs_closer_fraction': float(np.mean(dr < dk)),
-            'rs_lower_output_error_fraction': float(np.mean(
-                rs.output_error_final < kf.output_error_final)),
-            'rs_lower_prediction_error_fraction': float(np.mean(
-                rs.prediction_error[:, -1] < kf.prediction_error[:, -1]))}
-
-
-_CACHE: dict = {}
-
-
-def _cached(key, fn):
-    # The KF runs and existence bounds repeat across θ values of one C̄ and one record set.
-    if key not in _CACHE:
-        _CACHE[key] = fn()
-    return _CACHE[key]
+def _settings(theta):
+    """(key, C̄, θ, Â^0) of every multi-pass setting: the paper's, other C̄, other Â^0."""
+    out = [('main', 0.6, theta, A0)]
+    for C_bar in (0.8, 0.9):
+        bound = uniform_theta_bound(TRUE.replace(C=C_bar))
+        for th in (theta, round(PAPER_MARGIN * bound, 2)):
+            out.append((f'C{C_bar}_theta{th:g}', C_bar, th, A0))
+    for a0 in (0.3, 0.95):
+        out.append((f'A0{a0}', 0.6, theta, a0))
+    return out
 
 
 def common_filter_output_error(Y, A_hat, C_bar) -> np.ndarray:
@@ -107,29 +112,6 @@ def common_filter_output_error(Y, A_hat, C_bar) -> np.ndarray:
                      P0=np.array([[R0]]))
     e = Y[:, 1:, 0] - C_bar * X[:, 1:, 0]
     return np.mean(e * e, axis=1)
-
-
-def _multi_pass_setting(Y, C_bar, theta, passes, a0=A0, statistics='plugin'):
-    assumed = TRUE.replace(A=a0, C=C_bar)
-    tag = (id(Y), Y.shape, C_bar, passes, a0, statistics)
-    kf = _cached(('kf',) + tag, lambda: batch_multi_pass(assumed, Y, A0=a0, passes=passes,
-                                                         theta=0.0, P0=R0,
-                                                         statistics=statistics))
-    rs = batch_multi_pass(assumed, Y, A0=a0, passes=passes, theta=theta, P0=R0,
-                          statistics=statistics)
-    bound = _cached(('bound', C_bar, a0), lambda: existence_bound(assumed,
-                                                                  R0=np.array([[R0]])))
-    out = {'C_bar': C_bar, 'theta': theta,
-           'theta_uniform_bound': uniform_theta_bound(assumed),
-           'theta_bound_at_A0': bound,
-           'kf': _summary(kf), 'rs': _summary(rs)}
-    out.update(_compare(kf, rs))
-    ck = common_filter_output_error(Y, kf.A_final[:, 0, 0], C_bar)
-    cr = common_filter_output_error(Y, rs.A_final[:, 0, 0], C_bar)
-    out['common_filter'] = {'kf_output_error_mean': float(ck.mean()),
-                            'rs_output_error_mean': float(cr.mean()),
-                            'rs_higher_fraction': float(np.mean(cr > ck))}
-    return out, kf, rs
 
 
 def _online(Y, assumed, theta, warmup, a0, statistics='plugin'):
@@ -153,12 +135,9 @@ def _online(Y, assumed, theta, warmup, a0, statistics='plugin'):
                             ready=np.ones((S, T), bool), fed_back=np.ones((S, T), bool))
 
 
-def _online_summary(run, Y, C_bar) -> dict:
-    A = run.A_hat[:, -1, 0, 0]
+def _online_output_error(run, Y, C_bar):
     e = Y[:, 1:, 0] - C_bar * run.x[:, 1:, 0]
-    oe = np.mean(e * e, axis=1)
-    return {'A_mean': float(A.mean()), 'A_std': float(A.std(ddof=1)) if A.size > 1 else 0.0,
-            'output_error_mean': float(oe.mean()), '_A': A, '_oe': oe}
+    return np.mean(e * e, axis=1)
 
 
 def _settling(A_hat, a, tol):
@@ -170,12 +149,124 @@ def _settling(A_hat, a, tol):
     return np.where(outside[:, -1], -1, settled)
 
 
-def _speed(run, tol) -> dict:
-    first = steps_to_converge(run.A_hat, A_TRUE, tol)
-    settle = _settling(run.A_hat, A_TRUE, tol)
-    err = np.abs(run.A_hat[:, :, 0, 0] - A_TRUE)
-    T = err.shape[1]
-    at = {str(k): float(err[:, k].mean()) for k in (50, 100, 300, T - 1) if k < T}
+_ERROR_STEPS = (50, 100, 300)
+ONLINE_WARMUP = 20
+CONVERGENCE_WARMUP = 10
+CONVERGENCE_DRIVERS = (('kf', 0.0), ('rs', None), ('rs_theta10', 10.0))
+
+
+def per_seed(spec: _Spec, bounds) -> dict:
+    """Every per-seed number of Example 2 for seeds seed_base + lo .. seed_base + hi - 1: each
+    record is simulated from its own seed and every filter and estimator below works seed by
+    seed (batched, but no value mixes seeds), so a seed's numbers do not depend on the
+    chunk it is in. Arrays (seeds first) by name; :func:`summarise` reduces over seeds."""
+    lo, hi = bounds
+    Y = np.stack([simulate(TRUE, spec.length, seed=spec.seed_base + s).y
+                  for s in range(lo, hi)])
+    out, kf_runs = {}, {}
+    for key, C_bar, th, a0 in _settings(spec.theta):
+        assumed = TRUE.replace(A=a0, C=C_bar)
+        if (C_bar, a0) not in kf_runs:           # the KF repeats across θ of one C̄, Â^0
+            kf_runs[C_bar, a0] = batch_multi_pass(assumed, Y, A0=a0, passes=spec.passes,
+                                                  theta=0.0, P0=R0,
+                                                  statistics=spec.statistics)
+        runs = {'kf': kf_runs[C_bar, a0],
+                'rs': batch_multi_pass(assumed, Y, A0=a0, passes=spec.passes, theta=th,
+                                       P0=R0, statistics=spec.statistics)}
+        for f, res in runs.items():
+            out[f'{key}.{f}.A'] = res.A_hat[:, :, 0, 0]
+            out[f'{key}.{f}.oe'] = res.output_error_final
+            out[f'{key}.{f}.pe'] = res.prediction_error[:, -1]
+            out[f'{key}.{f}.common'] = common_filter_output_error(Y, res.A_final[:, 0, 0],
+                                                                  C_bar)
+    # the online estimator (3.3)/(3.6) on the same data, Â_k fed back into the filter, with
+    # the run's statistics and with the covariance added (E[xx'|y] ≈ x̂x̂' + P)
+    assumed = TRUE.replace(A=A0, C=0.6)
+    for tag, stats in (('online', spec.statistics), ('online_covariance', 'covariance')):
+        for f, th in (('kf', 0.0), ('rs', spec.theta)):
+            run = _online(Y, assumed, th, ONLINE_WARMUP, A0, stats)
+            A = run.A_hat[:, -1, 0, 0]
+            out[f'{tag}.{f}.A'] = A
+            out[f'{tag}.{f}.oe'] = _online_output_error(run, Y, 0.6)
+            if tag == 'online':
+                out[f'{tag}.{f}.common'] = common_filter_output_error(Y, A, 0.6)
+                if spec.traces:
+                    out[f'trace.online_{f}'] = run.A_hat[:, :, 0, 0]
+    # convergence from a poor guess with the true model in the set (C̄ = C = 1)
+    in_set = TRUE.replace(A=CONVERGENCE_A0)
+    T = Y.shape[1]
+    at = [k for k in _ERROR_STEPS + (T - 1,) if k < T]
+    for f, th in CONVERGENCE_DRIVERS:
+        th = spec.theta if th is None else th
+        run = _online(Y, in_set, th, CONVERGENCE_WARMUP, CONVERGENCE_A0)
+        out[f'conv.{f}.first'] = steps_to_converge(run.A_hat, A_TRUE, CONVERGENCE_TOL)
+        out[f'conv.{f}.settle'] = _settling(run.A_hat, A_TRUE, CONVERGENCE_TOL)
+        out[f'conv.{f}.err_at'] = np.abs(run.A_hat[:, at, 0, 0] - A_TRUE)
+        out[f'conv.{f}.A'] = run.A_hat[:, -1, 0, 0]
+        if spec.traces and f in ('kf', 'rs'):
+            out[f'trace.conv_{f}'] = run.A_hat[:, :, 0, 0]
+    return out
+
+
+# -- over seeds (after the merge, in seed order) -------------------------------------------------
+
+def _summary(d, key) -> dict:
+    A_hat = d[key + '.A']                                  # (S, passes + 1)
+    A, oe, pe = A_hat[:, -1], d[key + '.oe'], d[key + '.pe']
+    last_change = np.abs(A_hat[:, -1] - A_hat[:, -2])
+    return {'A_mean': float(A.mean()), 'A_std': float(A.std(ddof=1)) if A.size > 1 else 0.0,
+            'output_error_mean': float(oe.mean()),
+            'output_error_std': float(oe.std(ddof=1)) if oe.size > 1 else 0.0,
+            'prediction_error_mean': float(pe.mean()),
+            'last_pass_change_max': float(last_change.max()),
+            'A_per_pass_mean': A_hat.mean(axis=0).tolist()}
+
+
+def _compare(d, key) -> dict:
+    dk = np.abs(d[key + '.kf.A'][:, -1] - A_TRUE)
+    dr = np.abs(d[key + '.rs.A'][:, -1] - A_TRUE)
+    return {'rs_closer_fraction': float(np.mean(dr < dk)),
+            'rs_lower_output_error_fraction': float(np.mean(d[key + '.rs.oe']
+                                                            < d[key + '.kf.oe'])),
+            'rs_lower_prediction_error_fraction': float(np.mean(d[key + '.rs.pe']
+                                                                < d[key + '.kf.pe']))}
+
+
+def _common(d, key) -> dict:
+    ck, cr = d[key + '.kf.common'], d[key + '.rs.common']
+    return {'kf_output_error_mean': float(ck.mean()), 'rs_output_error_mean': float(cr.mean()),
+            'rs_higher_fraction': float(np.mean(cr > ck))}
+
+
+def _multi_pass_setting(d, key, C_bar, theta, a0):
+    assumed = TRUE.replace(A=a0, C=C_bar)
+    out = {'C_bar': C_bar, 'theta': theta,
+           'theta_uniform_bound': uniform_theta_bound(assumed),
+           'theta_bound_at_A0': existence_bound(assumed, R0=np.array([[R0]])),
+           'kf': _summary(d, key + '.kf'), 'rs': _summary(d, key + '.rs')}
+    out.update(_compare(d, key))
+    out['common_filter'] = _common(d, key)
+    return out
+
+
+def _online_part(d, tag, setting):
+    part = {'setting': setting}
+    for f in ('kf', 'rs'):
+        A, oe = d[f'{tag}.{f}.A'], d[f'{tag}.{f}.oe']
+        part[f] = {'A_mean': float(A.mean()),
+                   'A_std': float(A.std(ddof=1)) if A.size > 1 else 0.0,
+                   'output_error_mean': float(oe.mean())}
+    part['rs_closer_fraction'] = float(np.mean(np.abs(d[f'{tag}.rs.A'] - A_TRUE)
+                                               < np.abs(d[f'{tag}.kf.A'] - A_TRUE)))
+    part['rs_lower_output_error_fraction'] = float(np.mean(d[f'{tag}.rs.oe']
+                                                           < d[f'{tag}.kf.oe']))
+    return part
+
+
+def _speed(d, f, T) -> dict:
+    first, settle = d[f'conv.{f}.first'], d[f'conv.{f}.settle']
+    err = d[f'conv.{f}.err_at']
+    at = [k for k in _ERROR_STEPS + (T - 1,) if k < T]
 
     def med(v):
         ok = v >= 0
@@ -183,89 +274,73 @@ def _speed(run, tol) -> dict:
 
     return {'first_within_median': med(first), 'first_within_never': int(np.sum(first < 0)),
             'settled_median': med(settle), 'settled_never': int(np.sum(settle < 0)),
-            'mean_abs_error_at_step': at, 'A_final_mean': float(run.A_hat[:, -1, 0, 0].mean()),
-            '_settle': settle}
+            'mean_abs_error_at_step': {str(k): float(err[:, j].mean())
+                                       for j, k in enumerate(at)},
+            'A_final_mean': float(d[f'conv.{f}.A'].mean())}
 
 
-def compute(seeds=200, length=1000, passes=10, theta=35.0, seed_base=0, statistics='plugin'):
-    """All Example 2 numbers; returns (summary dict, traces for plotting)."""
-    t0 = time.perf_counter()
-    Y = np.stack([simulate(TRUE, length, seed=seed_base + s).y for s in range(seeds)])
-    main, kf, rs = _multi_pass_setting(Y, 0.6, theta, passes, statistics=statistics)
-    out = dict(main)
+def summarise(d, spec: _Spec, seeds: int) -> dict:
+    """The Example 2 JSON from the per-seed arrays of every seed (in seed order)."""
+    theta, statistics = spec.theta, spec.statistics
+    settings = _settings(theta)
+    key, C_bar, th, a0 = settings[0]
+    out = _multi_pass_setting(d, key, C_bar, th, a0)
     out['setting'] = {'A': A_TRUE, 'C': 1.0, 'B': 0.1, 'D': 0.1, 'C_bar': 0.6, 'B_bar': 0.1,
-                      'D_bar': 0.1, 'A0': A0, 'length': length, 'passes': passes,
+                      'D_bar': 0.1, 'A0': A0, 'length': spec.length, 'passes': spec.passes,
                       'theta': theta, 'Q': 1.0, 'R0': R0, 'seeds': seeds,
-                      'seed_base': seed_base, 'statistics': statistics}
+                      'seed_base': spec.seed_base, 'statistics': statistics}
     out['paper'] = PAPER
-    others = []
-    for C_bar in (0.8, 0.9):
-        bound = uniform_theta_bound(TRUE.replace(C=C_bar))
-        for th in (theta, round(PAPER_MARGIN * bound, 2)):
-            o, _, _ = _multi_pass_setting(Y, C_bar, th, passes, statistics=statistics)
-            others.append(o)
-    out['other_settings'] = others
+    out['other_settings'] = [_multi_pass_setting(d, *s) for s in settings[1:5]]
     out['initial_guesses'] = []
-    for a0 in (0.3, 0.95):
-        o, _, _ = _multi_pass_setting(Y, 0.6, theta, passes, a0=a0, statistics=statistics)
+    for key, C_bar, th, a0 in settings[5:]:
+        o = _multi_pass_setting(d, key, C_bar, th, a0)
         out['initial_guesses'].append({'A0': a0, 'kf_A_mean': o['kf']['A_mean'],
                                        'rs_A_mean': o['rs']['A_mean']})
-
-    # The online estimator (3.3)/(3.6) on the same data: Â_k fed back into the filter.
-    assumed = TRUE.replace(A=A0, C=0.6)
-    warmup = 20
-    on_kf = _online(Y, assumed, 0.0, warmup, A0, statistics)
-    on_rs = _online(Y, assumed, theta, warmup, A0, statistics)
-    skf, srs = _online_summary(on_kf, Y, 0.6), _online_summary(on_rs, Y, 0.6)
-    online = {'setting': {'C_bar': 0.6, 'A0': A0, 'theta': theta, 'warmup': warmup,
-                          'forgetting': 1.0, 'statistics': statistics, 'feedback': True},
-              'kf': {k: v for k, v in skf.items() if not k.startswith('_')},
-              'rs': {k: v for k, v in srs.items() if not k.startswith('_')},
-              'rs_closer_fraction': float(np.mean(np.abs(srs['_A'] - A_TRUE)
-                                                  < np.abs(skf['_A'] - A_TRUE))),
-              'rs_lower_output_error_fraction': float(np.mean(srs['_oe'] < skf['_oe']))}
-    ck = common_filter_output_error(Y, skf['_A'], 0.6)
-    cr = common_filter_output_error(Y, srs['_A'], 0.6)
-    online['common_filter'] = {'kf_output_error_mean': float(ck.mean()),
-                               'rs_output_error_mean': float(cr.mean()),
-                               'rs_higher_fraction': float(np.mean(cr > ck))}
+    online = _online_part(d, 'online', {'C_bar': 0.6, 'A0': A0, 'theta': theta,
+                                        'warmup': ONLINE_WARMUP, 'forgetting': 1.0,
+                                        'statistics': statistics, 'feedback': True})
+    online['common_filter'] = _common(d, 'online')
     out['online'] = online
-    # The same with the filter covariance added to the statistics (E[xx'|y] ≈ x̂x̂' + P).
-    cov = {'setting': dict(online['setting'], statistics='covariance')}
-    runs = {}
-    for name, th in (('kf', 0.0), ('rs', theta)):
-        runs[name] = _online_summary(_online(Y, assumed, th, warmup, A0, 'covariance'), Y, 0.6)
-        cov[name] = {k: v for k, v in runs[name].items() if not k.startswith('_')}
-    cov['rs_closer_fraction'] = float(np.mean(np.abs(runs['rs']['_A'] - A_TRUE)
-                                              < np.abs(runs['kf']['_A'] - A_TRUE)))
-    cov['rs_lower_output_error_fraction'] = float(np.mean(runs['rs']['_oe']
-                                                          < runs['kf']['_oe']))
-    out['online_covariance'] = cov
-
-    # Convergence from a poor guess with the true model in the set (C̄ = C = 1).
-    in_set = TRUE.replace(A=CONVERGENCE_A0)
+    out['online_covariance'] = _online_part(d, 'online_covariance',
+                                            dict(online['setting'], statistics='covariance'))
     conv = {'setting': {'C_bar': 1.0, 'A0': CONVERGENCE_A0, 'tol': CONVERGENCE_TOL,
-                        'warmup': 10, 'forgetting': 1.0, 'statistics': 'plugin',
-                        'feedback': True, 'theta_uniform_bound': uniform_theta_bound(TRUE)}}
-    cv_runs = {}
-    for name, th in (('kf', 0.0), ('rs', theta), ('rs_theta10', 10.0)):
-        run = _online(Y, in_set, th, 10, CONVERGENCE_A0)
-        sp = _speed(run, CONVERGENCE_TOL)
-        cv_runs[name] = (run, sp)
-        conv[name] = {k: v for k, v in sp.items() if not k.startswith('_')}
-        conv[name]['theta'] = th
-    sk, sr = cv_runs['kf'][1]['_settle'], cv_runs['rs'][1]['_settle']
+                        'warmup': CONVERGENCE_WARMUP, 'forgetting': 1.0,
+                        'statistics': 'plugin', 'feedback': True,
+                        'theta_uniform_bound': uniform_theta_bound(TRUE)}}
+    for f, th in CONVERGENCE_DRIVERS:
+        conv[f] = _speed(d, f, spec.length)
+        conv[f]['theta'] = theta if th is None else th
+    sk, sr = d['conv.kf.settle'], d['conv.rs.settle']
     both = (sk >= 0) & (sr >= 0)
     conv['rs_settles_sooner_fraction'] = float(np.mean(sr[both] < sk[both])) if np.any(
         both) else None
     out['convergence'] = conv
-    _CACHE.clear()
+    return out
+
+
+def compute(seeds=200, length=1000, passes=10, theta=35.0, seed_base=0, statistics='plugin',
+            executor=None, chunk_seeds=None, traces=True, progress=None):
+    """All Example 2 numbers; returns (summary dict, traces for plotting or None).
+
+    The seeds run in chunks (``chunk_seeds``, default :func:`default_chunk_seeds`) on
+    ``executor`` (default in process): the per-seed numbers are joined in seed order and
+    every mean, std, median and fraction over seeds is taken after that, so the result is
+    the same bit for bit whatever the chunks and the workers. A chunk that raises is
+    :class:`rs_estimator.executor.ChunkError` naming its seeds."""
+    t0 = time.perf_counter()
+    spec = _Spec(length=int(length), passes=int(passes), theta=float(theta),
+                 seed_base=int(seed_base), statistics=statistics, traces=bool(traces))
+    executor = executors.InProcessExecutor() if executor is None else executor
+    chunk = executors.default_chunk_seeds(seeds) if chunk_seeds is None else int(chunk_seeds)
+    d = executors.map_seed_chunks(executor, per_seed, spec, seeds, chunk, seed_base,
+                                  progress=progress)
+    out = summarise(d, spec, seeds)
     out['elapsed_s'] = round(time.perf_counter() - t0, 2)
-    traces = {'kf_passes': kf.A_hat[:, :, 0, 0], 'rs_passes': rs.A_hat[:, :, 0, 0],
-              'online_kf': on_kf.A_hat[:, :, 0, 0], 'online_rs': on_rs.A_hat[:, :, 0, 0],
-              'conv_kf': cv_runs['kf'][0].A_hat[:, :, 0, 0],
-              'conv_rs': cv_runs['rs'][0].A_hat[:, :, 0, 0]}
-    return out, traces
+    if not traces:
+        return out, None
+    return out, {'kf_passes': d['main.kf.A'], 'rs_passes': d['main.rs.A'],
+                 'online_kf': d['trace.online_kf'], 'online_rs': d['trace.online_rs'],
+                 'conv_kf': d['trace.conv_kf'], 'conv_rs': d['trace.conv_rs']}
 
 
 def _fmt_row(name, d):
@@ -363,9 +438,23 @@ def run(args) -> int:
     if args.seeds < 2 or args.length < 20 or args.passes < 1:
         print('example2: need --seeds >= 2, --length >= 20, --passes >= 1', file=sys.stderr)
         return 2
-    out, traces = compute(seeds=args.seeds, length=args.length, passes=args.passes,
-                          theta=args.theta, seed_base=args.seed_base,
-                          statistics=getattr(args, 'statistics', 'plugin'))
+    chunk = getattr(args, 'chunk_seeds', None)
+    if chunk is not None and chunk < 1:
+        print(f'example2: --chunk-seeds must be >= 1, got {chunk}', file=sys.stderr)
+        return 2
+    try:
+        with executors.make_executor(getattr(args, 'workers', None),
+                                     getattr(args, 'scheduler', None)) as ex:
+            out, traces = compute(seeds=args.seeds, length=args.length, passes=args.passes,
+                                  theta=args.theta, seed_base=args.seed_base,
+                                  statistics=getattr(args, 'statistics', 'plugin'),
+                                  executor=ex, chunk_seeds=chunk, traces=bool(args.plot))
+    except executors.ChunkError as exc:          # named by its seeds; nothing is printed
+        print(f'example2: {exc}', file=sys.stderr)
+        return 1
+    except executors.ExecutorError as exc:
+        print(f'example2: {exc}', file=sys.stderr)
+        return 2
     if args.plot:
         out['plot'] = plot(args.plot, out, traces)
     if args.json:
