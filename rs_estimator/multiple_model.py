@@ -289,14 +289,17 @@ def _mm_chunk(spec: _MMSpec, item):
 
 def mm_sweep(bank: ModelSet, true_models, seeds: Sequence[int], T: int, x0=None,
              prior=None, filter_x0=None, filter_P0=None, switching=None,
-             chunk_runs: int = 512, schedule=None, executor=None) -> MMSweep:
+             chunk_runs: int = 512, schedule=None, executor=None,
+             progress=None) -> MMSweep:
     """The bank on the Monte Carlo engine's records: seeds × true models of ``true_models``
     (a ModelSet, or a list of plant Schedules with ``schedule=True``), T + 1 samples each, W^m
     over k = 1..T. For one model, run_sweep's records bit for bit when N = 1 (the same
     :func:`simulate_runs`), so the numbers pair with run_sweep's seed by seed. Chunks of
     ``chunk_runs`` seeds × one true model run on ``executor`` (default in process,
     :mod:`rs_estimator.executor`); every operation is per run, so the result does not
-    depend on the chunks or where they ran."""
+    depend on the chunks or where they ran. ``progress(done, total)`` is called per completed
+    chunk; chunks that raise are :class:`rs_estimator.executor.ChunkError` naming their seeds
+    and true model, raised once every chunk was tried."""
     from rs_estimator.executor import ChunkError, InProcessExecutor
     seeds = list(seeds)
     truths = true_models if schedule else (
@@ -313,13 +316,19 @@ def mm_sweep(bank: ModelSet, true_models, seeds: Sequence[int], T: int, x0=None,
     wm = np.empty((len(plants), len(seeds)))
     mu_T = np.zeros((len(plants), len(bank)))
     anees = np.zeros(len(plants))
-    parts = {}
-    for i, res, exc in executor.map_unordered(_mm_chunk, items, shared=spec):
+    parts, failures = {}, []
+    for done, (i, res, exc) in enumerate(executor.map_unordered(_mm_chunk, items,
+                                                                shared=spec), 1):
         if exc is not None:
             a, part = items[i]
-            raise ChunkError(f'mm_sweep: seeds {part[0]}..{part[-1]} of true model {a}: '
-                             f'{exc}') from exc
-        parts[i] = res
+            failures.append((i, f'seeds {part[0]}..{part[-1]} of true model {a}', exc))
+        else:
+            parts[i] = res
+        if progress is not None:
+            progress(done, len(items))
+    if failures:                            # every chunk was tried; all failures named
+        failures.sort(key=lambda f: f[0])
+        raise ChunkError([f[1:] for f in failures], len(items), what='mm_sweep chunks')
     at = {}
     for i, (a, part) in enumerate(items):       # in item order: sums independent of timing
         w, mu, ne = parts[i]

@@ -329,19 +329,24 @@ def report(result: TuneResult, out=None):
           f'T = {result.sweep.T})', file=out)
 
 
-def mm_expected_cost(problem: TuneProblem, seeds=None, switching=None):
+def mm_expected_cost(problem: TuneProblem, seeds=None, switching=None, executor=None,
+                     progress=None):
     """W(φ) (2.5) of the multiple-model bank over ``problem.models`` (their priors as the
-    bank's) on the sweep's records (:func:`rs_estimator.multiple_model.mm_sweep`)."""
+    bank's) on the sweep's records (:func:`rs_estimator.multiple_model.mm_sweep`), its
+    chunks on ``executor`` (default in process; the same result on any)."""
     from rs_estimator.multiple_model import mm_sweep
     seeds = range(*problem.seeds) if seeds is None else seeds
     return mm_sweep(problem.models, problem.models, seeds, problem.T, x0=problem.plant_x0,
                     prior=problem.plant_prior, filter_x0=problem.filter_x0,
-                    filter_P0=problem.filter_P0, switching=switching)
+                    filter_P0=problem.filter_P0, switching=switching, executor=executor,
+                    progress=progress)
 
 
-def report_mm(problem: TuneProblem, result: TuneResult, out=None):
+def report_mm(problem: TuneProblem, result: TuneResult, out=None, executor=None,
+              progress=None):
     out = sys.stdout if out is None else out
-    mm = mm_expected_cost(problem, result.sweep.seeds.tolist())
+    mm = mm_expected_cost(problem, result.sweep.seeds.tolist(), executor=executor,
+                          progress=progress)
     W, se = mm.expected_cost()
     b = result.best
     print(f'multiple-model bank over the {len(problem.models)} models: W = {W:.6g} (95% CI '
@@ -416,24 +421,28 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             if getattr(args, opt) is not None and getattr(args, opt) < 1:
                 raise TuneError(f'--{opt.replace("_", "-")} must be >= 1, got '
                                 f'{getattr(args, opt)}')
+        if args.mm and args.merge:
+            raise TuneError('--mm needs the seeds: not with --merge')
         if args.merge:
             result = result_from_sweep(merge_all([SweepResult.load(p) for p in args.merge]))
+            report(result)
         else:
             with executors.make_executor(args.workers, args.scheduler) as ex:
                 result = tune(problem, progress=None if args.quiet else _Progress(),
                               executor=ex, chunk_runs=args.chunk_runs,
                               models_per_chunk=args.models_per_chunk)
+                report(result)
+                if args.mm:          # the bank's chunks on the same executor
+                    report_mm(problem, result, executor=ex,
+                              progress=None if args.quiet else _Progress())
     except SweepIncomplete as exc:
         return _incomplete(exc, args.save_sweep or PARTIAL_SWEEP)
+    except executors.ChunkError as exc:      # the bank's: the sweep is reported above
+        print(f'rs-tune: {exc}', file=sys.stderr)
+        return 1
     except (TuneError, executors.ExecutorError, OSError, yaml.YAMLError) as exc:
         print(f'rs-tune: {exc}', file=sys.stderr)
         return 2
-    report(result)
-    if args.mm:
-        if args.merge:
-            print('rs-tune: --mm needs the seeds: not with --merge', file=sys.stderr)
-            return 2
-        report_mm(problem, result)
     if args.save_sweep:
         result.sweep.save(args.save_sweep)
     if args.plot:

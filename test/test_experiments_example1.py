@@ -220,3 +220,10 @@ def test_mm_reports_w_of_kf_rs_at_theta_star_and_the_bank(capsys):
     direct = mm_sweep(true, true, range(4), 50, x0=np.zeros(1), filter_x0=[0.0],
                       filter_P0=np.eye(1))
     assert mm['mm_true_set']['W'] == pytest.approx(direct.expected_cost()[0], rel=1e-12)
+
+
+def test_mm_on_two_dask_workers_prints_the_in_process_json(capsys):
+    """--mm --workers 2: the θ* sweep and the banks run on the cluster, the same JSON."""
+    args = ['--seeds', '6', '--steps', '40', '--mm', '--json']
+    local = json.loads(_run(args, capsys))
+    assert json.loads(_run(args + ['--workers', '2'], capsys)) == local

@@ -197,3 +197,52 @@ def test_mm_compares_the_multiple_model_bank_on_the_same_seeds(tmp_path, capsys)
             w += p * np.mean(np.sum((sim.x[1:] - run.x[1:]) ** 2, axis=1))
         per_seed.append(w)
     assert W == pytest.approx(np.mean(per_seed), rel=1e-5)      # printed to 6 digits
+
+
+def _mm_line(text):
+    return [s for s in text.splitlines() if s.startswith('multiple-model')]
+
+
+def test_mm_bank_on_two_dask_workers_gives_the_in_process_bank(tmp_path, capsys):
+    """--mm on the executor: through --scheduler (a 2-worker LocalCluster) the same printed
+    bank line, and mm_sweep's per-run W^m, μ_T and ANEES bit for bit, as in process."""
+    from distributed import get_task_stream
+    from rs_estimator.executor import DaskExecutor
+    from rs_estimator.tune import mm_expected_cost
+    cfg = tmp_path / 'tune.yaml'
+    cfg.write_text(yaml.safe_dump(SMALL))
+    common = [str(cfg), '--mm', '--quiet', '--plot', '', '-o', '']
+    assert main(common) == 0
+    local = capsys.readouterr().out
+    problem = load_problem(str(cfg))
+    ref = mm_expected_cost(problem)
+    with DaskExecutor(workers=2, timeout=120) as ex:
+        ex.client.wait_for_workers(2, timeout=120)
+        with get_task_stream(ex.client) as stream:
+            assert main(common + ['--scheduler', ex.client.scheduler.address]) == 0
+        dask = capsys.readouterr().out
+        chunks = [t for t in stream.data if t['key'].startswith('_call_shared')]
+        assert len(chunks) == 1 + 2          # the sweep's one chunk, the bank's two (models)
+        got = mm_expected_cost(problem, executor=ex)
+    assert len(_mm_line(local)) == 1 and _mm_line(dask) == _mm_line(local)
+    for name in ('wm', 'final_mu', 'anees'):
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name))
+
+
+def test_a_failing_bank_chunk_exits_1_naming_its_seeds_and_model(tmp_path, capsys,
+                                                                 monkeypatch):
+    from rs_estimator import multiple_model
+    cfg = tmp_path / 'tune.yaml'
+    cfg.write_text(yaml.safe_dump(SMALL))
+    real = multiple_model._mm_chunk
+
+    def flaky(spec, item):
+        if item[0] == 1:
+            raise FloatingPointError('injected')
+        return real(spec, item)
+    monkeypatch.setattr(multiple_model, '_mm_chunk', flaky)
+    assert main([str(cfg), '--mm', '--quiet', '--plot', '', '-o', '']) == 1
+    captured = capsys.readouterr()
+    assert 'best theta' in captured.out                 # the sweep itself is reported
+    assert captured.err == ('rs-tune: 1 of 2 mm_sweep chunks failed: seeds 0..11 of true '
+                            'model 1: FloatingPointError: injected\n')

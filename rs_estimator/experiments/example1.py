@@ -268,7 +268,7 @@ def compare_mm(seeds: Sequence[int], T: int, executor=None, points: int = 21) ->
     for key, d in (('mm_true_set', 1.0), ('mm_assumed_noise', D_ASSUMED)):
         bank = ModelSet([LinearGaussianModel(a, 1.0, 1.0, d) for a in A_VALUES])
         mm = mm_sweep(bank, true, list(seeds), T, x0=np.full(1, X0), filter_x0=[X0],
-                      filter_P0=np.full((1, 1), P0))
+                      filter_P0=np.full((1, 1), P0), executor=executor)
         w, s = mm.expected_cost()
         out[key] = {'W': w, 'se': s, 'anees': float(mm.probabilities @ mm.anees),
                     'final_probability_of_truth': float(np.mean(np.diag(mm.final_mu)))}
@@ -442,6 +442,8 @@ def run(args: argparse.Namespace, out=None) -> int:
                                      getattr(args, 'scheduler', None)) as ex:
             result = compute(seeds, args.steps, theta=args.theta, progress=_Progress(),
                              executor=ex)
+            if getattr(args, 'mm', False):       # its sweeps on the same executor
+                mm = compare_mm(seeds, args.steps, executor=ex)
     except executors.ChunkError as exc:     # incl. a Monte Carlo chunk: named by its seeds
         sys.stderr.write(f'example1: {exc}\n')
         return 1
@@ -458,7 +460,7 @@ def run(args: argparse.Namespace, out=None) -> int:
     if paper:
         result = paper_scaled(result)
     if getattr(args, 'mm', False):
-        result['multiple_model'] = compare_mm(seeds, args.steps)
+        result['multiple_model'] = mm
     if args.json:
         out.write(json.dumps(result) + '\n')
     else:
