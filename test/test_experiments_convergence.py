@@ -9,6 +9,7 @@ import pytest
 from scipy import stats
 
 from rs_estimator.estimation import AdaptiveEstimator, AdaptiveFilter, make_filter
+from rs_estimator.executor import InProcessExecutor
 from rs_estimator.experiments import convergence
 from rs_estimator.plant import simulate
 
@@ -60,3 +61,50 @@ def test_json_has_the_documented_keys(capsys, tmp_path):
         assert set(c['median_settling']) == {'kf', 'rs'}
         assert np.max(np.abs(c['A0'])) > 0.0               # never the Â₀ = 0 start
     assert png.stat().st_size > 1000
+
+
+class _Reversed(InProcessExecutor):
+    """The chunks complete last first, as they may on Dask workers."""
+
+    def map_unordered(self, fn, items, shared=None):
+        return reversed(list(super().map_unordered(fn, items, shared)))
+
+
+def test_chunks_in_any_order_give_run_case_on_all_seeds():
+    """compute in chunks of 1 and 2 seeds, completed in reverse, against run_case on one
+    batch of all the seeds (a separate code path), bit for bit."""
+    seeds, steps = 5, 80
+    ref = []
+    for name, model, guesses, thetas in convergence.CASES:
+        for A0 in guesses:
+            for theta in thetas:
+                res, err = convergence.run_case(model, A0, theta, seeds, steps)
+                ref.append((dict(res, plant=name), err))
+    for chunk in (1, 2):
+        out, traces = convergence.compute(seeds, steps, executor=_Reversed(),
+                                          chunk_seeds=chunk)
+        assert json.dumps(out['cases']) == json.dumps([r for r, _ in ref])
+        for (_, _, _, err), (_, ref_err) in zip(traces, ref):
+            for d in ('kf', 'rs'):
+                np.testing.assert_array_equal(err[d], ref_err[d])
+
+
+def test_two_dask_workers_and_a_failing_chunk(capsys, monkeypatch):
+    parser = argparse.ArgumentParser()
+    convergence.add_arguments(parser)
+    args = ['--seeds', '4', '--steps', '40', '--json', '--chunk-seeds', '2']
+    assert convergence.run(parser.parse_args(args)) == 0
+    local = json.loads(capsys.readouterr().out)
+    assert convergence.run(parser.parse_args(args + ['--workers', '2'])) == 0
+    assert json.loads(capsys.readouterr().out) == local
+    real = convergence.per_seed
+
+    def flaky(spec, bounds):
+        if bounds == (2, 4):
+            raise FloatingPointError('injected')
+        return real(spec, bounds)
+    monkeypatch.setattr(convergence, 'per_seed', flaky)
+    assert convergence.run(parser.parse_args(args)) == 1
+    out, err = capsys.readouterr()
+    assert out == '' and err == ('rs-experiment convergence: 1 of 2 chunks failed: seeds '
+                                 '2..3: FloatingPointError: injected\n')

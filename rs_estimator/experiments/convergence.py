@@ -15,6 +15,10 @@ Plants: the scalar one of Example 2 (A = 0.9, B = D = 0.1, C = 1; θ uniform bou
 2-state oscillator with two outputs (A = 0.95 R(0.3), B = 0.1 I, C = I, D = 0.1 I; bound 100)
 and a slower, noisier one (A = 0.98 R(0.2), B = 0.1 I, C = I, D = 0.3 I; bound 11.1), with
 R(w) the rotation by w; θ at 10-90 % of the uniform bound.
+
+The seeds run in chunks (``--chunk-seeds``) in process or on Dask (``--workers N``,
+``--scheduler ADDRESS``): per-seed settling steps joined in seed order, every statistic over
+seeds taken after that (the same output on any executor); a failed chunk names its seeds.
 """
 
 from __future__ import annotations
@@ -23,9 +27,11 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import dataclass
 
 import numpy as np
 
+from rs_estimator import executor as executors
 from rs_estimator.estimation import batch_adaptive_filter, uniform_theta_bound
 from rs_estimator.model import LinearGaussianModel
 from rs_estimator.plant import simulate
@@ -54,6 +60,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='statistics of the estimator (default plugin)')
     parser.add_argument('--json', action='store_true', help='print one JSON object')
     parser.add_argument('--plot', metavar='PNG', help='mean max|Â_k - A| per driver and case')
+    parser.add_argument('--chunk-seeds', type=int, metavar='N',
+                        help='seeds per chunk (default: seeds / 8, at least 16); the result '
+                             'does not depend on it')
+    executors.add_arguments(parser)
 
 
 def sign_test(faster: int, slower: int) -> float:
@@ -75,37 +85,92 @@ def settling(A_hat: np.ndarray, A_true: np.ndarray, tol: float = TOL) -> np.ndar
     return np.where(outside.any(axis=1), last_out + 1, 0)
 
 
-def run_case(model, A0, theta, seeds, steps, statistics='plugin'):
-    Y = np.stack([simulate(model, steps, seed=s).y for s in range(seeds)])
-    start = model.replace(A=A0)
-    runs = {}
-    for driver, th in (('kf', 0.0), ('rs', theta)):
-        runs[driver] = batch_adaptive_filter(start, Y, theta=th, estimate='A',
-                                             statistics=statistics, warmup=WARMUP,
-                                             feedback=True, A0=A0)
-    sk, sr = settling(runs['kf'].A_hat, model.A), settling(runs['rs'].A_hat, model.A)
+def _drive(start, Y, theta, statistics, A0):
+    return batch_adaptive_filter(start, Y, theta=theta, estimate='A', statistics=statistics,
+                                 warmup=WARMUP, feedback=True, A0=A0)
+
+
+def _error(run, model):
+    return np.max(np.abs(run.A_hat - model.A), axis=(-2, -1))           # (S, T)
+
+
+def _case_summary(model, A0, theta, sk, sr, steps, err=None) -> dict:
+    """One case's numbers from the settling steps of every seed (KF- and RS-driven)."""
+    seeds = len(sk)
     faster, slower = int(np.sum(sr < sk)), int(np.sum(sr > sk))
-    err = {d: np.max(np.abs(r.A_hat - model.A), axis=(-2, -1)).mean(axis=0)
-           for d, r in runs.items()}
     return {'theta': theta, 'A0': np.asarray(A0).tolist(), 'seeds': seeds, 'steps': steps,
             'rs_faster_fraction': faster / seeds, 'rs_slower_fraction': slower / seeds,
             'median_settling': {'kf': float(np.median(sk)), 'rs': float(np.median(sr))},
             'never_settled': {'kf': int(np.sum(sk >= steps)), 'rs': int(np.sum(sr >= steps))},
             'p_value': sign_test(faster, slower), 'faster': faster, 'slower': slower,
-            'theta_uniform_bound': uniform_theta_bound(model)}, err
+            'theta_uniform_bound': uniform_theta_bound(model)}
 
 
-def compute(seeds=100, steps=1500, statistics='plugin'):
-    cases, traces = [], []
+def run_case(model, A0, theta, seeds, steps, statistics='plugin'):
+    """One case over seeds 0..seeds-1 in one batch: (numbers, mean max|Â_k - A| per driver)."""
+    Y = np.stack([simulate(model, steps, seed=s).y for s in range(seeds)])
+    start = model.replace(A=A0)
+    runs = {d: _drive(start, Y, th, statistics, A0) for d, th in (('kf', 0.0), ('rs', theta))}
+    sk, sr = settling(runs['kf'].A_hat, model.A), settling(runs['rs'].A_hat, model.A)
+    return (_case_summary(model, A0, theta, sk, sr, steps),
+            {d: _error(r, model).mean(axis=0) for d, r in runs.items()})
+
+
+@dataclass(frozen=True)
+class _Spec:
+    steps: int
+    statistics: str
+    traces: bool
+
+
+def per_seed(spec: _Spec, bounds) -> dict:
+    """The settling steps (and with ``traces`` max|Â_k - A| per step) of every case for
+    seeds lo..hi-1: each record simulated from its own seed, every estimator run per seed, so
+    a seed's numbers do not depend on its chunk. The KF-driven run of a plant and Â₀ is the
+    same for every θ: run once."""
+    lo, hi = bounds
+    out = {}
     for name, model, guesses, thetas in CASES:
-        for A0 in guesses:
+        Y = np.stack([simulate(model, spec.steps, seed=s).y for s in range(lo, hi)])
+        for g, A0 in enumerate(guesses):
+            start = model.replace(A=A0)
+            kf = _drive(start, Y, 0.0, spec.statistics, A0)
             for theta in thetas:
-                res, err = run_case(model, A0, theta, seeds, steps, statistics)
+                key = f'{name}.{g}.{theta:g}'
+                rs = _drive(start, Y, theta, spec.statistics, A0)
+                out[key + '.kf'] = settling(kf.A_hat, model.A)
+                out[key + '.rs'] = settling(rs.A_hat, model.A)
+                if spec.traces:
+                    out[key + '.err_kf'] = _error(kf, model)
+                    out[key + '.err_rs'] = _error(rs, model)
+    return out
+
+
+def compute(seeds=100, steps=1500, statistics='plugin', executor=None, chunk_seeds=None,
+            traces=True):
+    """Every case over seeds 0..seeds-1, the seeds in chunks (``chunk_seeds``, default
+    :func:`rs_estimator.executor.default_chunk_seeds`) on ``executor`` (default in
+    process): per-seed settling steps joined in seed order, the medians, fractions and sign
+    tests taken after the join, so the result is the same bit for bit on any executor and
+    chunking. A chunk that raises is :class:`rs_estimator.executor.ChunkError`."""
+    spec = _Spec(steps=int(steps), statistics=statistics, traces=bool(traces))
+    executor = executors.InProcessExecutor() if executor is None else executor
+    chunk = executors.default_chunk_seeds(seeds) if chunk_seeds is None else int(chunk_seeds)
+    d = executors.map_seed_chunks(executor, per_seed, spec, seeds, chunk)
+    cases, trace_list = [], []
+    for name, model, guesses, thetas in CASES:
+        for g, A0 in enumerate(guesses):
+            for theta in thetas:
+                key = f'{name}.{g}.{theta:g}'
+                res = _case_summary(model, A0, theta, d[key + '.kf'], d[key + '.rs'], steps)
                 res['plant'] = name
                 cases.append(res)
-                traces.append((name, A0, theta, err))
+                if traces:
+                    trace_list.append((name, A0, theta,
+                                       {dr: d[f'{key}.err_{dr}'].mean(axis=0)
+                                        for dr in ('kf', 'rs')}))
     return {'setting': {'tol': TOL, 'warmup': WARMUP, 'statistics': statistics,
-                        'feedback': True, 'forgetting': 1.0}, 'cases': cases}, traces
+                        'feedback': True, 'forgetting': 1.0}, 'cases': cases}, trace_list
 
 
 def format_text(result) -> str:
@@ -146,7 +211,22 @@ def run(args: argparse.Namespace, out=None) -> int:
         print(f'rs-experiment convergence: --seeds must be >= 1 and --steps > {WARMUP}, got '
               f'{args.seeds}, {args.steps}', file=sys.stderr)
         return 2
-    result, traces = compute(args.seeds, args.steps, args.statistics)
+    chunk = getattr(args, 'chunk_seeds', None)
+    if chunk is not None and chunk < 1:
+        print(f'rs-experiment convergence: --chunk-seeds must be >= 1, got {chunk}',
+              file=sys.stderr)
+        return 2
+    try:
+        with executors.make_executor(getattr(args, 'workers', None),
+                                     getattr(args, 'scheduler', None)) as ex:
+            result, traces = compute(args.seeds, args.steps, args.statistics, executor=ex,
+                                     chunk_seeds=chunk, traces=bool(args.plot))
+    except executors.ChunkError as exc:          # named by its seeds; nothing is printed
+        print(f'rs-experiment convergence: {exc}', file=sys.stderr)
+        return 1
+    except executors.ExecutorError as exc:
+        print(f'rs-experiment convergence: {exc}', file=sys.stderr)
+        return 2
     if args.plot:
         try:
             plot(args.plot, traces)
