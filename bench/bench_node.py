@@ -251,8 +251,12 @@ def _write_config(path):
 
 
 def _estimator_section(name, topic, decimation):
+    # model.dt: the grid of the fastest phase (10 kHz), so no phase's stamps share a step; a
+    # slower phase predicts through the steps between its samples (issue 13), which the
+    # per-message costs of this bench include
     return f'''{name}:
   ros__parameters:
+    model.dt: 0.0001
     model.A: [1.0, 0.01, 0.0, 1.0]
     model.B: [0.0005, 0.0, 0.0, 0.05]
     model.C: [1.0, 0.0]

@@ -7,8 +7,6 @@ Run: .venv/bin/python bench/bench_time.py  (prints a markdown table)
 
 import time
 
-import numpy as np
-
 from rs_estimator.config import load_config
 from rs_estimator.pipeline import Pipeline
 from rs_estimator.plant import simulate

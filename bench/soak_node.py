@@ -33,6 +33,7 @@ SEC = 1_000_000_000
 ESTIMATOR_YAML = """\
 rs_estimator:
   ros__parameters:
+    model.dt: {dt!r}
     model.A: [1.0, 0.001, 0.0, 1.0]
     model.B: [0.0000005, 0.0, 0.0, 0.001]
     model.C: [1.0, 0.0]
@@ -88,7 +89,7 @@ def soak(duration: float, rate: float, domain: int, warmup: float = 2.0,
     workdir = tempfile.mkdtemp(prefix='rs_soak_')
     cfg = os.path.join(workdir, 'soak.yaml')
     with open(cfg, 'w') as f:
-        f.write(ESTIMATOR_YAML)
+        f.write(ESTIMATOR_YAML.format(dt=1.0 / rate))     # the grid of the source's stamps
     est_log = open(os.path.join(workdir, 'estimator.log'), 'w+')
     est = subprocess.Popen([os.path.join(BIN, 'estimator_node'), '--ros-args', '--params-file',
                             cfg], env=ros_env(domain), stdout=est_log, stderr=subprocess.STDOUT,
