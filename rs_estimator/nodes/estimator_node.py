@@ -123,12 +123,11 @@ class _EstimatorMixin:
         self._subs = []
         for mc in cfg.measurements:
             cls = message_class(mc.type)
-            needs_clock = not self.pipeline.stamped(mc.topic)
             raw = self._raw_reader(mc, cls)
             if raw is not None:
                 self.pipeline.set_reader(mc.topic, raw.read)
             self._subs.append(self.create_subscription(
-                cls, mc.topic, self._measurement_callback(mc.topic, needs_clock),
+                cls, mc.topic, self._measurement_callback(mc.topic),
                 qos_profile(mc.qos), raw=raw is not None))
         if cfg.control.enabled:
             cls = message_class(cfg.control.type)
@@ -203,28 +202,20 @@ class _EstimatorMixin:
         self.pipeline = None
 
     # -- input ----------------------------------------------------------------------------
-    def _measurement_callback(self, topic: str, needs_clock: bool):
+    def _measurement_callback(self, topic: str):
         on_measurement = self.pipeline.on_measurement
         publish = self._publish
         clock = self.get_clock()
 
-        if needs_clock:
-            def callback(msg):
-                if not self._active:
-                    self._dropped_inactive += 1
-                    return
-                for est in on_measurement(topic, msg, clock.now().nanoseconds):
-                    publish(est)
-                self._after_input()
-        else:
-            def callback(msg):
-                if not self._active:
-                    self._dropped_inactive += 1
-                    return
-                # the header stamps the sample; the receive time bounds it (future_stamp)
-                for est in on_measurement(topic, msg, clock.now().nanoseconds):
-                    publish(est)
-                self._after_input()
+        def callback(msg):
+            if not self._active:
+                self._dropped_inactive += 1
+                return
+            # the receive time stamps a header-less sample; for one with a header it bounds
+            # the header stamp (future_stamp): either way the clock is read
+            for est in on_measurement(topic, msg, clock.now().nanoseconds):
+                publish(est)
+            self._after_input()
         return callback
 
     def _after_input(self):
