@@ -8,6 +8,7 @@ heavy for that reason; :func:`rs_estimator.nodes.common.run` takes the same requ
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 from typing import Optional
@@ -67,16 +68,32 @@ class StopRequest:
         return signal.Signals(self.signum).name
 
 
+def _leave(code: int) -> int:
+    """End the process with ``code`` once the node has shut down in order.
+
+    Everything is destroyed and the context shut down by then (``run``), so nothing is left
+    for the interpreter's own finalisation to do but wait: in one CI run of the merged
+    package the estimator printed 'stopped by SIGINT' (``run`` had returned) and was still
+    alive 20 s later (test_faults' stop test). Leaving here makes the exit as certain as the
+    teardown; the output streams are flushed first."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 def estimator() -> int:
     stop = StopRequest().install()
     from rs_estimator.nodes import estimator_node
-    return estimator_node.main(stop=stop)
+    return _leave(estimator_node.main(stop=stop))
 
 
 def simulator() -> int:
     stop = StopRequest().install()
     from rs_estimator.nodes import simulator_node
-    return simulator_node.main(stop=stop)
+    return _leave(simulator_node.main(stop=stop))
 
 
 if __name__ == '__main__':
