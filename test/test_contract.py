@@ -393,7 +393,15 @@ def masks_for(m, seed=11):
 
 def missing_reference(m, theta, Q, Y, U, masks):
     """The reference step with missing rows: ``step(None)`` / ``step(y[rows], rows=rows)``."""
-    f = make(m, theta, Q)
+    return _missing_steps(make(m, theta, Q), Y, U, masks)
+
+
+def missing_stepper(m, theta, Q, Y, U, masks):
+    return _missing_steps(FastStepper(make(m, theta, Q)), Y, U, masks)
+
+
+def _missing_steps(f, Y, U, masks):
+    """Step ``f`` (a filter or a FastStepper) through Y with the rows of ``masks``."""
     out = {k: [] for k in ('x', 'P', 'nis', 'P_next')}
     for k in range(T):
         u = None if U is None or k == 0 else U[k - 1]
@@ -408,25 +416,6 @@ def missing_reference(m, theta, Q, Y, U, masks):
         out['P'].append(f.P)
         out['nis'].append(np.nan if f.nis is None else f.nis)
         out['P_next'].append(f.prediction_cov())
-    return {k: np.array(v) for k, v in out.items()}
-
-
-def missing_stepper(m, theta, Q, Y, U, masks):
-    s = FastStepper(make(m, theta, Q))
-    out = {k: [] for k in ('x', 'P', 'nis', 'P_next')}
-    for k in range(T):
-        u = None if U is None or k == 0 else U[k - 1]
-        rows = masks[k]
-        if rows is None:
-            s.step(None, u)
-        elif rows == ():
-            s.step(Y[k], u)
-        else:
-            s.step(Y[k][list(rows)], u, rows=rows)
-        out['x'].append(s.x)
-        out['P'].append(s.P)
-        out['nis'].append(np.nan if s.nis is None else s.nis)
-        out['P_next'].append(s.prediction_cov())
     return {k: np.array(v) for k, v in out.items()}
 
 

@@ -528,6 +528,15 @@ class BagReader:
 
     def schema_of(self, topic: str):
         """(name, encoding, data) of the topic's recorded schema, or None."""
+        for c, schemas in self._channels():
+            if c.topic == topic and c.schema_id in schemas:
+                sc = schemas[c.schema_id]
+                return sc.name, sc.encoding, bytes(sc.data)
+        return None
+
+    def _channels(self):
+        """(channel, the file's schemas) for every channel record of every readable file,
+        from the summary where the file has one, else from what its reader walked."""
         for f in self.files:
             try:
                 r = self.reader(f)
@@ -537,22 +546,13 @@ class BagReader:
             chans = s.channels if s is not None else r.channels
             schemas = s.schemas if s is not None else r.schemas
             for c in chans.values():
-                if c.topic == topic and c.schema_id in schemas:
-                    sc = schemas[c.schema_id]
-                    return sc.name, sc.encoding, bytes(sc.data)
-        return None
+                yield c, schemas
 
     def channel_metadata(self, topic: str) -> Optional[Dict[str, str]]:
         """The recorded channel metadata of the topic (offered QoS and type hash), or None."""
-        for f in self.files:
-            try:
-                r = self.reader(f)
-                s = r.summary()
-            except BagError:
-                continue
-            for c in (s.channels if s is not None else r.channels).values():
-                if c.topic == topic:
-                    return dict(c.metadata)
+        for c, _ in self._channels():
+            if c.topic == topic:
+                return dict(c.metadata)
         return None
 
     def blocks(self, topics: Optional[Sequence[str]] = None
