@@ -176,6 +176,10 @@ class StepAssembler:
         self._records: deque = deque()
         self._latest: Optional[int] = None
         self._floor: Optional[int] = None    # no re-filtering before this step (apply())
+        # The latest clock reading of this run: samples are judged future against it, so a
+        # clock that has just jumped back (a looping bag's /clock overtaking its last
+        # measurement) does not make the samples still in flight on the old time line future.
+        self._clock_high: Optional[int] = None
         for s in self._sensors.values():
             s.first_k = s.first_ns = s.last_ns = None
             s.samples = 0
@@ -269,12 +273,14 @@ class StepAssembler:
                 self.reject('zero_stamp', f'{where}: header stamp {header_stamp}', control)
                 return None
             stamp = int(header_stamp)
-            if stamp_ns is not None and stamp_ns > 0 and \
-                    stamp - stamp_ns > self._max_future_ns:
-                self.reject('future_stamp', f'{where}: header stamp {stamp} is '
-                            f'{(stamp - stamp_ns) / 1e9:.6g} s ahead of the clock (max '
-                            f'{self._max_future_ns / 1e9:.6g} s)', control)
-                return None
+            if stamp_ns is not None and stamp_ns > 0:
+                if self._clock_high is None or stamp_ns > self._clock_high:
+                    self._clock_high = stamp_ns
+                if stamp - self._clock_high > self._max_future_ns:
+                    self.reject('future_stamp', f'{where}: header stamp {stamp} is '
+                                f'{(stamp - self._clock_high) / 1e9:.6g} s ahead of the clock '
+                                f'(max {self._max_future_ns / 1e9:.6g} s)', control)
+                    return None
         else:
             if stamp_ns is None:
                 self.reject('no_stamp', f'{where}: no header and no receive time', control)
