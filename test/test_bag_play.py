@@ -190,3 +190,86 @@ def test_play_skips_an_uninstalled_type_and_reports_damage(ros_domain, tmp_path)
     finally:
         node.destroy_node()
         rclpy.shutdown()
+
+
+def _qos(durability, depth):
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+    zero = QosTime(sec=0, nsec=0)
+    return Qos(history=QosHistory.KEEP_LAST, depth=depth, reliability=QosReliability.RELIABLE,
+               durability=getattr(QosDurability, durability), deadline=zero, lifespan=zero,
+               liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=zero,
+               avoid_ros_namespace_conventions=False)
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_latched_depth_reads_rosbags_and_rosbag2_qos(tmp_path, storage):
+    """The recorded offered QoS as rosbags writes it (both storages) and as an older rosbag2
+    wrote it (numeric enums, the shared fixture's /rosout is transient_local)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    from rs_estimator.bag.bag import BagReader
+    from rs_estimator.bag.play import latched_depth
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    path = tmp_path / 'bag'
+    plugin = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}[storage]
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        topics = {'/latched': [_qos('TRANSIENT_LOCAL', 3), _qos('TRANSIENT_LOCAL', 7)],
+                  '/mixed': [_qos('TRANSIENT_LOCAL', 3), _qos('VOLATILE', 7)],
+                  '/stream': [_qos('VOLATILE', 10)], '/none': []}
+        for t, q in topics.items():
+            c = w.add_connection(t, 'std_msgs/msg/String', typestore=ts,
+                                 offered_qos_profiles=q)
+            w.write(c, 1, bytes(ts.serialize_cdr(ts.types['std_msgs/msg/String'](data='a'),
+                                                 'std_msgs/msg/String')))
+    info = BagReader(str(path)).topics()
+    assert {t: latched_depth(i.qos) for t, i in info.items()} == \
+        {'/latched': 7, '/mixed': None, '/stream': None, '/none': None}
+    fixture = REPO.parent / 'shared' / 'fixtures' / 'rosbag2' / 'talker'
+    if fixture.is_dir():
+        got = {t: latched_depth(i.qos) for t, i in BagReader(str(fixture)).topics().items()}
+        assert got['/rosout'] == 1 and got['/topic'] is None, got
+
+
+def test_play_offers_transient_local_where_the_bag_recorded_it(ros_domain, tmp_path):
+    """A latched topic (every recorded publisher transient_local) is played transient_local:
+    a transient_local subscriber matches and receives it. A volatile player (the old
+    behaviour) is incompatible with that subscriber: nothing arrives."""
+    import rclpy
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    from std_msgs.msg import String
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    path = tmp_path / 'latched'
+    sent = []
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection('/map_meta', 'std_msgs/msg/String', typestore=ts,
+                             offered_qos_profiles=[_qos('TRANSIENT_LOCAL', 5)])
+        for k in range(5):
+            data = bytes(ts.serialize_cdr(ts.types['std_msgs/msg/String'](data=f'm{k}'),
+                                          'std_msgs/msg/String'))
+            sent.append(data)
+            w.write(c, 1_000_000_000 + k * 10_000_000, data)
+    rclpy.init()
+    node = rclpy.create_node('rs_bag_play_latched')
+    got = []
+    try:
+        node.create_subscription(String, '/map_meta', lambda m: got.append(m.data), QoSProfile(
+            depth=5, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        proc = subprocess.Popen(RS_BAG + ['play', str(path), '--wait-for-subscribers', '20'],
+                                env=ros_environment(ros_domain), cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            ok = _spin_until(node, lambda: len(got) >= len(sent), 40)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert ok, f'received {len(got)} of {len(sent)}; player: {err}'
+        assert got == [f'm{k}' for k in range(len(sent))]
+        assert proc.returncode == 0 and 'no subscriber' not in err, err
+    finally:
+        node.destroy_node()
+        rclpy.shutdown()

@@ -7,7 +7,10 @@ the bag's time. ``--loop`` starts over, and the clock jumps back to the first st
 estimator's time-jump reset (``time.jump_threshold``) is what handles that.
 Publishers are reliable (they match reliable and best-effort subscribers) with a deep queue,
 and playback can wait until every topic has a subscriber, since anything published before
-discovery completes is lost.
+discovery completes is lost. A topic whose recorded publishers all offered transient_local
+durability (a latched topic, e.g. /tf_static) is played transient_local with the largest
+recorded depth, as rosbag2 does: a volatile publisher would not match its transient_local
+subscribers at all.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import time
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
+import yaml
 
 from rs_estimator.bag.bag import BagReader
 from rs_estimator.bag.mcap_io import BagError
@@ -49,6 +53,27 @@ def load_messages(bag: str, topics: Optional[Sequence[str]] = None, log=print
     return out, types, error
 
 
+# rmw's numeric durability, as older rosbag2 versions wrote it into offered_qos_profiles
+_TRANSIENT_LOCAL = ('transient_local', 1)
+
+
+def latched_depth(qos_text: str) -> Optional[int]:
+    """The queue depth to play a topic with transient_local durability, or None to play it
+    volatile: only when every recorded publisher offered transient_local (unparsable or
+    missing QoS text plays volatile, the default)."""
+    try:
+        profiles = yaml.safe_load(qos_text) if qos_text else None
+    except yaml.YAMLError:
+        return None
+    if not isinstance(profiles, list) or not profiles or \
+            not all(isinstance(p, dict) for p in profiles):
+        return None
+    if not all(p.get('durability') in _TRANSIENT_LOCAL for p in profiles):
+        return None
+    depths = [p.get('depth') for p in profiles]
+    return max([d for d in depths if isinstance(d, int) and d > 0] or [1])
+
+
 def play(bag: str, rate: float = 1.0, loop: bool = False, start_offset: float = 0.0,
          topics: Optional[Sequence[str]] = None, clock: bool = True,
          wait_for_subscribers: float = 0.0, max_loops: Optional[int] = None,
@@ -66,6 +91,8 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, start_offset: float = 
     if rate <= 0:
         raise ValueError(f'rate must be > 0, got {rate}')
     msgs, types, error = load_messages(bag, topics, log=log)
+    latched = {t: d for t, i in BagReader(bag).topics().items()
+               if t in types and (d := latched_depth(i.qos)) is not None}
     if error is not None:
         log(f'rs-bag play: damaged: {error}; playing the {len(msgs)} messages before it',
             file=sys.stderr)
@@ -94,8 +121,15 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, start_offset: float = 
         qos = QoSProfile(depth=1000, history=HistoryPolicy.KEEP_LAST,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-        pubs = {t: node.create_publisher(cls, t, qos) for t, cls in classes.items()
-                if t != '/clock'}
+        pubs = {}
+        for t, cls in classes.items():
+            if t == '/clock':
+                continue
+            depth = latched.get(t)
+            pubs[t] = node.create_publisher(cls, t, qos if depth is None else QoSProfile(
+                depth=depth, history=HistoryPolicy.KEEP_LAST,
+                reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.TRANSIENT_LOCAL))
         clock_pub = node.create_publisher(Clock, '/clock', QoSProfile(
             depth=10, reliability=ReliabilityPolicy.RELIABLE)) if clock else None
         if wait_for_subscribers > 0:
