@@ -375,6 +375,67 @@ def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclp
             p.stop()
 
 
+@pytest.mark.ros
+def test_last_resort_theta_clamp_shows_in_the_parameter(tmp_path, ros_domain, rclpy_context):
+    """θ fails Theorem 1 under the user's own model (an adapted model whose bound falls below
+    θ): the node clamps θ to 0.9 of that step's bound (the library's AdaptiveFilter raises
+    there instead, naming the bound). The parameter filter.theta then reads the clamped θ,
+    with a parameter event; before, it kept reading the θ that no longer ran."""
+    from rcl_interfaces.msg import ParameterEvent
+    from rclpy.parameter_client import AsyncParameterClient
+    from rs_estimator.estimation import AdaptiveEstimator, AdaptiveFilter
+    from rs_estimator.filters import ExistenceError, RiskSensitiveFilter, existence_bound
+    from rs_estimator.model import LinearGaussianModel
+    from rs_estimator.plant import simulate
+    assumed = LinearGaussianModel(0.5, 1.0, 1.0, 0.5)
+    true = LinearGaussianModel(0.99, 1.0, 1.0, 0.5)
+    theta = 0.5 * (existence_bound(assumed, Q=np.eye(1), R0=np.eye(1)) +
+                   existence_bound(true, Q=np.eye(1), R0=np.eye(1)))
+    Y = simulate(true, 40, seed=1).y[:, 0]
+    af = AdaptiveFilter(RiskSensitiveFilter(assumed, theta=theta, R0=np.eye(1)),
+                        AdaptiveEstimator(assumed, estimate='A', forgetting=0.99, warmup=5),
+                        feedback=True)
+    for k, y in enumerate(Y):
+        try:
+            af.step(np.array([y]))
+        except ExistenceError as exc:
+            clamped = 0.9 * exc.max_theta
+            break
+    else:
+        pytest.fail('θ never failed Theorem 1 on this data: the test needs that step')
+    cfg = {**ESTIMATOR, 'model.A': [0.5], 'model.B': [1.0], 'model.D': [0.5],
+           'filter.theta': float(theta), 'adaptation.enabled': True,
+           'adaptation.feedback': True, 'adaptation.warmup': 5, 'adaptation.forgetting': 0.99}
+    path = write_config(tmp_path, rs_estimator=cfg)
+    proc = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+    probe = Probe()
+    probe.publisher()
+    events = []
+    probe.node.create_subscription(ParameterEvent, '/parameter_events', events.append,
+                                   probe.qos)
+    try:
+        wait_matched(probe.node, probe.pub, 2, 30.0, [proc])
+        wait_for_subscribers(probe.node, '/parameter_events', 1, 30.0, [proc])
+        for k, y in enumerate(Y):
+            probe.publish(90 * SEC + k * 3_333_333, y)
+        probe.spin_until(lambda: len(probe.states) >= len(Y), 20.0, f'{len(Y)} states')
+
+        def theta_events():
+            return [p.value.double_value for e in events for p in e.changed_parameters
+                    if p.name == 'filter.theta' and e.node == '/rs_estimator']
+        probe.spin_until(theta_events, 15.0, 'the parameter event of filter.theta')
+        assert theta_events() == [pytest.approx(clamped, rel=1e-9)]
+        client = AsyncParameterClient(probe.node, 'rs_estimator')
+        assert client.wait_for_services(timeout_sec=30.0)
+        fut = client.get_parameters(['filter.theta'])
+        probe.spin_until(fut.done, 15.0, 'filter.theta')
+        assert fut.result().values[0].double_value == pytest.approx(clamped, rel=1e-9)
+        assert fut.result().values[0].double_value < theta
+    finally:
+        probe.node.destroy_node()
+        proc.stop()
+
+
 # -- a bag cut at an arbitrary byte ---------------------------------------------------------
 
 def run_cli(*args, timeout=120):

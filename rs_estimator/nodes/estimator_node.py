@@ -160,7 +160,7 @@ class _EstimatorMixin:
         self._model_dirty = True
         self._rejected_seen = 0
         self._event_seen = ''
-        self._mode_param = self.pipeline.mode
+        self._mode_param, self._theta_param = self.pipeline.mode, self.pipeline.theta
         self.get_logger().info(
             f'{cfg.filter.mode} filter, N={cfg.model.n_states}, P={cfg.model.n_outputs}, '
             f'θ={cfg.filter.theta:g}; sensors: '
@@ -229,19 +229,23 @@ class _EstimatorMixin:
             self._event_seen = pipe.last_event
             self.get_logger().warn(pipe.last_event)
         if pipe.mode != self._mode_param:
-            self._sync_mode(pipe.mode)
+            self._mode_param = pipe.mode
+            self._sync('filter.mode', pipe.mode)
+        if pipe.theta != self._theta_param:
+            self._theta_param = pipe.theta
+            self._sync('filter.theta', pipe.theta)
 
-    def _sync_mode(self, mode):
-        """The pipeline changed mode by itself (consistency.action fallback_kf): the
-        parameter filter.mode follows, with its parameter event, so that a parameter client
-        reads the mode that runs. Not a request: the set-parameters callback lets it pass."""
-        self._mode_param = mode
+    def _sync(self, name, value):
+        """The pipeline changed a parameter by itself (the mode by consistency.action
+        fallback_kf, θ by the last-resort clamp of Theorem 1): the ROS parameter follows, with
+        its parameter event, so that a parameter client reads what runs. Not a request: the
+        set-parameters callback lets it pass."""
         self._syncing = True
         try:
-            self.set_parameters([Parameter('filter.mode', value=mode)])
+            self.set_parameters([Parameter(name, value=value)])
         finally:
             self._syncing = False
-        self.get_logger().info(f'filter.mode now reads {mode!r} (automatic change)')
+        self.get_logger().info(f'{name} now reads {value!r} (automatic change)')
 
     # -- output ----------------------------------------------------------------------------
     def _publish(self, est):
@@ -371,7 +375,7 @@ class _EstimatorMixin:
             self.get_logger().warn(f'rejected parameter change: {exc}')
             return SetParametersResult(successful=False, reason=str(exc))
         self._model_dirty = True
-        self._mode_param = self.pipeline.mode
+        self._mode_param, self._theta_param = self.pipeline.mode, self.pipeline.theta
         self.get_logger().info('parameters changed: ' + ', '.join(
             f'{k}={v!r}' for k, v in changes.items()))
         return SetParametersResult(successful=True)
