@@ -20,6 +20,7 @@ before y_0 is seen. Step 0 only updates; step k >= 1 predicts with u_k-1, then u
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Optional
 
@@ -30,6 +31,10 @@ from rs_estimator.kernels import (ExistenceError, existence_margin, max_theta_fo
                                   posterior, predictor_admissible, risk_sensitive_cov)
 from rs_estimator.model import (LinearGaussianModel, ModelError, as_matrix, as_record,
                                 check_symmetric, check_theta)
+
+# Riccati transitions memoised per filter: a cycle of rows up to this long (a slow sensor at a
+# divisor of up to ~60 with a fast one) runs from the memo in its steady state.
+MEMO_SIZE = 64
 
 # Older spellings of two kernels, kept for the modules and tests that import them from here.
 _sym, _T = kernels.sym, kernels.T
@@ -137,7 +142,7 @@ class KalmanFilter:
         if P0 is not None:
             self._P0 = as_matrix(self._prior_name, P0, rows=self._x0.shape[0],
                                  cols=self._x0.shape[0])
-        self._memo = None
+        self._memo = self._last_in = None
         self._state = FilterState(k=-1, x=self._x0.copy(), P=self._P0.copy(),
                                   P_prop=self._P0.copy(), z=self._x0.copy(),
                                   x_pred=self._x0.copy(), P_pred=self._P0.copy())
@@ -153,7 +158,7 @@ class KalmanFilter:
                 f'new model has N={model.n_states}, P={model.n_outputs}; the filter has '
                 f'N={self._model.n_states}, P={self._model.n_outputs}')
         self._model = model
-        self._memo = None
+        self._memo = self._last_in = None
 
     @property
     def state(self) -> FilterState:
@@ -258,15 +263,25 @@ class KalmanFilter:
 
         ``measured``: False (predict only), True (every row) or the tuple of rows updated.
         The Riccati recursion does not depend on y, so once (2.15) reaches its fixed point the
-        transition repeats bit for bit; the last one is memoised (keyed on the rows and the
-        incoming P̃ by value, cleared when the model, θ or Q change) and reused, which makes
-        the steady-state step cheap while its results stay identical to a recomputation.
+        transition repeats bit for bit, and with a periodic pattern of rows (a sensor every
+        n-th step, lost samples predicted through) it reaches a cycle of transitions that
+        repeat bit for bit. The last :data:`MEMO_SIZE` transitions are memoised (keyed on the
+        rows and the incoming P̃ by value, cleared when the model, θ or Q change) and reused:
+        the steady step, periodic or not, is cheap while its results stay identical to a
+        recomputation (a hit returns what the same inputs gave).
         """
         m = self._model
         memo = self._memo
-        if memo is not None and k > 0 and memo[0] == measured and (
-                memo[1] is s.P_prop or np.array_equal(memo[1], s.P_prop)):
-            return memo[2]
+        key = None
+        if k > 0:
+            key = (measured, s.P_prop.tobytes())
+            if memo is None:
+                memo = self._memo = OrderedDict()
+            hit = memo.get(key)
+            if hit is not None:
+                memo.move_to_end(key)
+                self._last_in = (s.P_prop, hit[0])
+                return hit
         P_pred = s.P_pred if k == 0 else kernels.time_update(s.P_prop, m.A, m.BBt)
         C, DDt = m.C, m.DDt
         if measured is not True and measured is not False:
@@ -284,8 +299,11 @@ class KalmanFilter:
             if arr is not None:
                 arr.setflags(write=False)    # shared by later steps: never edited in place
         result = (P_pred, Sigma, P_prop, (K, S, M, prediction_ok))
-        if k > 0:
-            self._memo = (measured, s.P_prop, result)
+        if key is not None:
+            memo[key] = result
+            if len(memo) > MEMO_SIZE:
+                memo.popitem(last=False)
+            self._last_in = (s.P_prop, P_pred)
         return result
 
     def _predictor_gain(self, P_prop: np.ndarray, C=None, DDt=None):
@@ -306,9 +324,9 @@ class KalmanFilter:
     def prediction_cov(self) -> np.ndarray:
         """Covariance carried into the next step: A P̃_k A' + BB' (RS: R_k+1 of (2.15))."""
         m = self._model
-        memo = self._memo
-        if memo is not None and memo[1] is self._state.P_prop:
-            return memo[2][0]            # the same expression, already evaluated
+        last = self._last_in
+        if last is not None and last[0] is self._state.P_prop:
+            return last[1]               # the same expression, already evaluated
         return kernels.time_update(self._state.P_prop, m.A, m.BBt)
 
     # -- batch -----------------------------------------------------------------------------
@@ -415,7 +433,7 @@ class RiskSensitiveFilter(KalmanFilter):
             P_prop = risk_sensitive_cov(s.P, theta, Q_chol, s.k)
             self._state = FilterState(**{**s.__dict__, 'P_prop': P_prop})
         self._theta, self._Q, self._Q_chol = theta, Q, Q_chol
-        self._memo = None
+        self._memo = self._last_in = None
 
     def _propagation_cov(self, Sigma, k):
         return risk_sensitive_cov(Sigma, self._theta, self._Q_chol, k)

@@ -568,3 +568,39 @@ def test_carried_covariances_stay_symmetric_positive_definite(n, p, seed, fracti
         assert run.prediction.shape == (T, n) and run.P_pred.shape == (T, n, n)
         assert not any(np.any(np.isnan(getattr(run, a))) for a in
                        ('x', 'P', 'x_pred', 'P_pred', 'innovation', 'nis', 'prediction'))
+
+
+@pytest.mark.parametrize('cls, theta', [(KalmanFilter, None), (RiskSensitiveFilter, 0.5)])
+def test_a_periodic_pattern_of_rows_runs_from_the_memo_bit_for_bit(cls, theta, monkeypatch):
+    """Two sensors, the second every 7th step, and every 5th step lost: the Riccati reaches a
+    cycle of transitions (period 35). Once there, no step recomputes a covariance (before,
+    the memo held one transition and a periodic pattern recomputed every step), and every
+    state equals a filter that recomputes every step (its memo cleared) bit for bit."""
+    from rs_estimator import filters as filters_module
+    m = LinearGaussianModel(A=[[1.0, 0.1], [0.0, 0.95]], B=[[0.05, 0.0], [0.0, 0.2]],
+                            C=np.eye(2), D=[[0.5, 0.0], [0.0, 0.3]])
+    kw = {} if theta is None else {'theta': theta, 'Q': np.diag([1.0, 0.1])}
+    Y = simulate(m, 700, seed=4).y
+    pattern = [None if k % 5 == 4 else ((0, 1) if k % 7 == 0 else (0,)) for k in range(700)]
+    calls = []
+    real = filters_module.kernels.time_update
+    monkeypatch.setattr(filters_module.kernels, 'time_update',
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+
+    def run(clear):
+        f, states, late = cls(m, **kw), [], None
+        for k, rows in enumerate(pattern):
+            if k == 600:
+                late = len(calls)
+            if clear:
+                f._memo = None
+            f.step(None) if rows is None else f.step(Y[k, list(rows)], rows=rows)
+            states.append(f.state)
+        return states, len(calls) - late
+    memo_states, memo_calls = run(False)
+    fresh_states, fresh_calls = run(True)
+    assert memo_calls == 0 and fresh_calls >= 100
+    for a, b in zip(memo_states, fresh_states):
+        for u, v in zip(a.__dict__.values(), b.__dict__.values()):
+            if isinstance(u, np.ndarray):
+                np.testing.assert_array_equal(u, v)
