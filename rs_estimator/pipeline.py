@@ -31,6 +31,7 @@ switching, the estimates and the diagnostics.
 from __future__ import annotations
 
 import copy
+from collections import OrderedDict
 from typing import Dict, List, NamedTuple, Optional
 
 import numpy as np
@@ -141,7 +142,9 @@ class Pipeline:
     # -- state of one run (since start or the last reset) ------------------------------------
     def _init_run(self):
         self._steps.reset_run()
-        self._snapshots: Dict[int, tuple] = {}    # step k -> the state before step k
+        # step k -> the state before step k, in increasing k (steps are stored in order and a
+        # re-run overwrites in place), so the steps leaving the history are at the front
+        self._snapshots: OrderedDict = OrderedDict()
         self._gated_steps: Dict[int, int] = {}    # step k -> samples its gate refused
         self._last_step_ns: Optional[int] = None
         self._watch.reset()
@@ -243,8 +246,11 @@ class Pipeline:
                 self._snapshots[step.k] = self._snapshot()
             est = self._step(step, i == last)
         if keep is not None:
-            for k in [k for k in self._snapshots if k < keep]:
-                del self._snapshots[k]
+            # from the front only: a scan of every stored step cost O(history / Δt) per
+            # message (10^4 steps at 10 kHz with a 1 s history: 0.16 ms of each message)
+            snapshots = self._snapshots
+            while snapshots and next(iter(snapshots)) < keep:
+                k, _ = snapshots.popitem(last=False)
                 self._gated_steps.pop(k, None)
         return [] if est is None else [est]
 
@@ -285,7 +291,7 @@ class Pipeline:
         estimator statistics, the consistency window, the counters."""
         return ({m: self._filters[m].state for m in self._stepped_modes()}, self._mode,
                 self._rs.theta, self._model, None if self._loop is None else
-                copy.deepcopy(self._loop), self._watch.copy(), dict(self._counters),
+                self._loop.copy(), self._watch.copy(), dict(self._counters),
                 self._refusing, self._last_nis, self._adaptation_error)
 
     def _restore(self, snap: tuple):
@@ -300,7 +306,7 @@ class Pipeline:
         for m, st in states.items():
             self._filters[m].state = st
         if loop is not None:
-            self._loop = copy.deepcopy(loop)
+            self._loop = loop.copy()
         self._watch = watch.copy()
         self._counters = dict(counters)
         self._refusing, self._last_nis, self._adaptation_error = refusing, last_nis, err

@@ -51,6 +51,7 @@ filter side only sees the :class:`StepPlan` records it returns.
 from __future__ import annotations
 
 from collections import deque
+from itertools import islice
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
@@ -360,7 +361,8 @@ class StepAssembler:
             self._accept(sensor, rec, k, stamp, values)
             if k < self._latest:
                 self.counters['late_refiltered'] += 1
-            return StepPlan(k, [self._step_of(r) for r in self._records if r.k >= k])
+            return StepPlan(k, [self._step_of(r) for r in
+                                islice(self._records, k - self._records[0].k, None)])
         # a new latest step: predict-only steps between, then step k
         first = 0 if self._latest is None else self._latest + 1
         new = []

@@ -266,6 +266,31 @@ def test_samples_late_by_1_to_20_steps_equal_the_in_order_run(mode, theta):
     np.testing.assert_allclose(s_got.x, X_ref[-1], rtol=0, atol=1e-10)
 
 
+def test_the_stored_states_are_exactly_the_steps_of_the_history():
+    """The pipeline keeps one stored state per step of the history, in step order, through
+    late samples, duplicates, a jump back (reset) and a restart: what leaves the history is
+    dropped from the front (the pruning relies on that order; memory stays bounded)."""
+    cfg, pipe = pipeline(TWO, time__history=0.1, **{'measurements.vel.divisor': 5})
+    sim = simulate(cfg.model, 300, seed=2)
+    msgs = schedule(sim.y, loss=0.2, divisor=(1, 5), seed=5)
+    rng = np.random.default_rng(6)
+    order = [msgs[i] for _, i in sorted((m[0] + (int(rng.integers(1, 15))
+                                                 if rng.uniform() < 0.3 else 0), i)
+                                        for i, m in enumerate(msgs))]
+    order = order[:200] + [(k - 150, i, v) for k, i, v in order[200:260]] + order[260:]
+    seen = 0
+    for k, i, v in order:
+        values = (v, 0.0) if i == 0 else (0.0, v)
+        pipe.on_measurement(('/pos', '/vel')[i], stamped_vector(T0_NS + k * DT_NS, *values))
+        steps = pipe._steps
+        if steps.latest_k is not None:
+            assert list(pipe._snapshots) == list(range(steps.oldest_k, steps.latest_k + 1))
+            assert len(pipe._snapshots) <= 11
+            seen += 1
+    d = pipe.diagnostics()
+    assert seen > 250 and d['late_refiltered'] > 20 and d['resets'] >= 1, d
+
+
 def test_adaptive_estimator_is_restored_exactly_on_a_refilter():
     params = dict(TWO, **{'adaptation.enabled': True, 'adaptation.driver': 'kf',
                           'adaptation.estimate': 'A', 'adaptation.warmup': 5})
