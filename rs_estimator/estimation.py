@@ -394,6 +394,17 @@ class AdaptiveEstimator:
         self.__dict__.update(state)
         self._bind_views()
 
+    def copy(self) -> 'AdaptiveEstimator':
+        """An independent copy, as ``copy.deepcopy`` gives, at a fraction of its cost (the
+        pipeline's history stores one per step): the statistics buffers are copied and their
+        views rebound; the rest (the model, settings, index tuples) is never changed in place
+        and is shared."""
+        new = object.__new__(AdaptiveEstimator)
+        new.__dict__.update({k: v.copy() if isinstance(v, np.ndarray) else v
+                             for k, v in self.__getstate__().items()})
+        new._bind_views()
+        return new
+
     # read-only views
     @property
     def A_hat(self) -> np.ndarray:
@@ -811,6 +822,14 @@ class AdaptationLoop:
         self.last_reason = ''
         self._gap = False
         self._last: Optional[FilterState] = None   # 'exact': the state the statistics sit on
+
+    def copy(self) -> 'AdaptationLoop':
+        """An independent copy (:meth:`AdaptiveEstimator.copy`; the filter states it holds
+        are immutable)."""
+        new = object.__new__(AdaptationLoop)
+        new.__dict__.update(self.__dict__)
+        new.estimator = self.estimator.copy()
+        return new
 
     def reset(self, model0: Optional[LinearGaussianModel] = None):
         """Estimator back to Â_0, Ĉ_0; a new run starts (no pair with the last one)."""

@@ -636,18 +636,27 @@ def test_conditioning_guard_one_state():
     assert est.last_reason == 'A: estimate would be non-finite; not updated'
 
 
-def test_deepcopy_and_pickle_keep_the_statistics_working():
+@pytest.mark.parametrize('statistics', ['plugin', 'covariance', 'exact'])
+def test_copy_deepcopy_and_pickle_keep_the_statistics_working(statistics):
+    """Each copy evolves exactly as the original on the same data, and independently of it
+    (``copy()`` is what the pipeline's history stores per step)."""
     import copy
     import pickle
     hist = _filtered_history(TWO, 30, 0.0)
-    est = AdaptiveEstimator(TWO, estimate='both', statistics='covariance', warmup=3)
+    est = AdaptiveEstimator(TWO, estimate='both', statistics=statistics, warmup=3)
     for h in hist[:15]:
         est.update(**h)
-    twins = [copy.deepcopy(est), pickle.loads(pickle.dumps(est))]
-    for h in hist[15:]:
+    twins = [copy.deepcopy(est), pickle.loads(pickle.dumps(est)), est.copy()]
+    for h in hist[15:-1]:
         for e in [est] + twins:
             e.update(**h)
+    frozen = {k: v.copy() for k, v in est.statistics_arrays.items()}
+    est.update(**hist[-1])                  # the original moves on, its copies do not
+    assert any(not np.array_equal(v, est.statistics_arrays[k]) for k, v in frozen.items())
     for t in twins:
+        for key, value in t.statistics_arrays.items():
+            np.testing.assert_array_equal(value, frozen[key])
+        t.update(**hist[-1])
         np.testing.assert_array_equal(t.A_hat, est.A_hat)
         np.testing.assert_array_equal(t.C_hat, est.C_hat)
         for key, value in t.statistics_arrays.items():
