@@ -2,8 +2,8 @@
 node, in the same run, on the same input stream (issue 6, item 5). Prints numbers and
 ratios; asserts nothing.
 
-Processes (one ROS domain, loopback): a *source* publishes Vector3Stamped (stamped with the
-wall clock at publish) to one of three paths, each answering to this process:
+Processes (one ROS domain, loopback): a *source* publishes Vector3Stamped to one of three
+paths, each answering to this process:
 
 - ``echo``: a trivial rclpy node that republishes each message unchanged (typed messages);
 - ``echo_raw``: the same with CDR bytes in and out (``raw=True``), the least a Python node
@@ -30,11 +30,18 @@ and other tenants come and go.
 - throughput: the source publishes at each rate (10 kHz ...), reliable QoS, depth 1000;
   received count (loss).
 
-The source writes the stamps it sent to a file; a message missing from a latency phase is
-reported by its position in the stream. The echoes spin as the nodes do (in
-``spin_until_future_complete`` slices); the receiver keeps one executor for the whole run
-(an EventsExecutor removed and re-added forgets a message that arrived in between, which
-once showed here as a lost last message of every phase).
+The source writes the stamps it sent, and the wall time it sent each, to a file; a latency is
+the wall time of an answer minus the send time of the stamp it carries, and a message missing
+from a latency phase is reported by its position in the stream. The stamps are on the
+estimator's grid (``model.dt`` = 100 µs), one step per message and continuous per path across
+the phases, so that the node filters one step per message as a sensor on its own period does:
+stamped with the wall clock, the pauses between phases (seconds) were gaps the node predicted
+through (issue 13) -- 10^4 steps a second -- before the first message of a phase.
+
+The echoes spin as the nodes do (in ``spin_until_future_complete`` slices); the receiver
+keeps one executor for the whole run (an EventsExecutor removed and re-added forgets a
+message that arrived in between, which once showed here as a lost last message of every
+phase).
 
 The source paces itself by sleeping (above 2 kHz it does not spin between messages: a
 spinning source took a whole core from the paths it measures) and publishes in bursts when
@@ -59,6 +66,7 @@ import numpy as np
 
 BIN = os.path.dirname(sys.executable)
 DEPTH = 1000
+GRID_NS = 100_000     # the estimators' model.dt, 100 µs
 
 
 def _qos():
@@ -113,10 +121,13 @@ def run_echo(raw: bool = False):
     return 0
 
 
-def run_source(rate: float, count: int, topics: Sequence[str], stamps_out: str = ''):
+def run_source(rate: float, count: int, topics: Sequence[str], stamps_out: str = '',
+               stamp_base: int = 0, stamp_step: int = 0):
     """Publish ``count`` messages at ``rate`` on each of ``topics`` once each has matched a
     subscriber; with several topics the same message goes to each in turn, staggered by
-    1/(rate * len(topics)), so that a stall of the machine falls on all of them alike."""
+    1/(rate * len(topics)), so that a stall of the machine falls on all of them alike.
+    Message i is stamped ``stamp_base + i * stamp_step`` (the wall clock if ``stamp_step``
+    is 0); ``stamps_out`` receives the stamps and the wall times they were sent."""
     import rclpy
     from geometry_msgs.msg import Vector3Stamped
     from rclpy.serialization import serialize_message
@@ -142,7 +153,7 @@ def run_source(rate: float, count: int, topics: Sequence[str], stamps_out: str =
         frames.append(bytearray(serialize_message(msg)))
     stamp_at = struct.Struct('<iI')     # header.stamp: right after the encapsulation
     period = 1.0 / (rate * len(pubs))
-    sent = []
+    sent, sent_ns = [], []
     t0 = time.perf_counter()
     spin = rate * len(pubs) <= 5000.0
     for i in range(count * len(pubs)):
@@ -157,8 +168,9 @@ def run_source(rate: float, count: int, topics: Sequence[str], stamps_out: str =
                 while time.perf_counter() < target:
                     pass
         frame = frames[i // len(pubs)]
-        stamp = time.time_ns()
+        stamp = stamp_base + (i // len(pubs)) * stamp_step if stamp_step else time.time_ns()
         stamp_at.pack_into(frame, 4, *divmod(stamp, 1_000_000_000))
+        sent_ns.append(time.time_ns())
         pubs[i % len(pubs)].publish(bytes(frame))
         sent.append(stamp)
     elapsed = time.perf_counter() - t0
@@ -166,7 +178,8 @@ def run_source(rate: float, count: int, topics: Sequence[str], stamps_out: str =
           f'({count / elapsed:.0f} msg/s each)', flush=True)
     if stamps_out:
         with open(stamps_out, 'w') as f:
-            json.dump([sent[i::len(pubs)] for i in range(len(pubs))], f)
+            json.dump({'stamps': [sent[i::len(pubs)] for i in range(len(pubs))],
+                       'sent_ns': [sent_ns[i::len(pubs)] for i in range(len(pubs))]}, f)
     time.sleep(2.0)     # keep the writers alive while reliable samples drain
     node.destroy_node()
     rclpy.try_shutdown()
@@ -251,12 +264,10 @@ def _write_config(path):
 
 
 def _estimator_section(name, topic, decimation):
-    # model.dt: the grid of the fastest phase (10 kHz), so no phase's stamps share a step; a
-    # slower phase predicts through the steps between its samples (issue 13), which the
-    # per-message costs of this bench include
+    # model.dt: the grid the source stamps on (GRID_NS), one step per message at every rate
     return f'''{name}:
   ros__parameters:
-    model.dt: 0.0001
+    model.dt: {GRID_NS / 1e9}
     model.A: [1.0, 0.01, 0.0, 1.0]
     model.B: [0.0005, 0.0, 0.0, 0.05]
     model.C: [1.0, 0.0]
@@ -342,6 +353,10 @@ def main(argv=None) -> int:
     parser.add_argument('--rate', type=float, default=1000.0)
     parser.add_argument('--count', type=int, default=1000)
     parser.add_argument('--topic', default='/bench/in', help='comma-separated for several')
+    parser.add_argument('--stamp-base', type=int, default=0,
+                        help='role source: the first stamp (ns); with --stamp-step')
+    parser.add_argument('--stamp-step', type=int, default=0,
+                        help='role source: ns between stamps (0: the wall clock)')
     parser.add_argument('--stamps-out', default='',
                         help='role source: write the stamps sent on each topic (JSON)')
     parser.add_argument('--executor', default='events', choices=('events', 'single'))
@@ -349,7 +364,8 @@ def main(argv=None) -> int:
     if args.role in ('echo', 'echo_raw'):
         return run_echo(raw=args.role == 'echo_raw')
     if args.role == 'source':
-        return run_source(args.rate, args.count, args.topic.split(','), args.stamps_out)
+        return run_source(args.rate, args.count, args.topic.split(','), args.stamps_out,
+                          args.stamp_base, args.stamp_step)
     if args.role == 'callback':
         return run_callback(args.config)
 
@@ -397,8 +413,7 @@ def main(argv=None) -> int:
 
         def cb(raw):
             sec, nanosec = stamp_at.unpack_from(raw, 4)
-            stamp = sec * 1_000_000_000 + nanosec
-            lst.append((time.time_ns() - stamp, stamp))
+            lst.append((time.time_ns(), sec * 1_000_000_000 + nanosec))
         return cb
 
     subs = [node.create_subscription(JointState if pkg == 'sensor_msgs' else Vector3Stamped,
@@ -422,11 +437,20 @@ def main(argv=None) -> int:
             for r in args.rates.split(',') if r]
         # Warm-up, not measured: the estimator runs its reference step until the Riccati
         # (2.15) converges (~700 steps here), then the fixed gain the phases measure.
+        # each path's stamps: continuous on the 100 µs grid, in the past of the node clock
+        next_stamp = {path: time.time_ns() - 10**9 for path, _, _, _ in PATHS}
+
+        def stamps_for(group, count):
+            base = max(next_stamp[p] for p, _, _, _ in group)
+            for p, _, _, _ in group:
+                next_stamp[p] = base + count * GRID_NS
+            return ['--stamp-base', str(base), '--stamp-step', str(GRID_NS)]
         for path, topic, _, _ in PATHS:
             got[path].clear()
             src = spawn(f'source-warmup-{path}', [sys.executable, me, '--role', 'source',
                                                   '--rate', '2000', '--count', '2000',
-                                                  '--topic', topic])
+                                                  '--topic', topic] +
+                        stamps_for([(path, topic, None, None)], 2000))
             _drain(node, got[path], 2000 // DECIMATION.get(path, 1), src, 60.0)
             src.wait(timeout=30)
         runs = {}       # (phase, rate, path) -> [(latencies, path CPU, receiver CPU)]
@@ -444,14 +468,23 @@ def main(argv=None) -> int:
                     src = spawn(f'source-{phase}-{int(rate)}-{tag}-{rep}',
                                 [sys.executable, me, '--role', 'source', '--rate', str(rate),
                                  '--count', str(count), '--stamps-out', stamps_file,
-                                 '--topic', ','.join(t for _, t, _, _ in group)])
+                                 '--topic', ','.join(t for _, t, _, _ in group)] +
+                                stamps_for(group, count))
                     for path, _, _, _ in group:
                         _drain(node, got[path], count // DECIMATION.get(path, 1), src,
                                count / rate + 60.0)
                     src.wait(timeout=30)
                     with open(stamps_file) as f:
-                        sent = json.load(f)
+                        record = json.load(f)
+                    sent = record['stamps']
                     for j, (path, _, _, _) in enumerate(group):
+                        when = dict(zip(sent[j], record['sent_ns'][j]))
+                        foreign = sum(st not in when for _, st in got[path])
+                        if foreign:
+                            print(f'note: {foreign} answers on {path} carried a stamp this '
+                                  f'phase did not send (not counted)')
+                        got[path][:] = [(t - when[st], st) for t, st in got[path]
+                                        if st in when]
                         # which messages went missing, by their stamps
                         d = DECIMATION.get(path, 1)
                         if d == 1:
