@@ -7,7 +7,9 @@ length, so a plain rclpy consumer reads each entry by name, without this package
 - ``~/state`` / ``~/prediction``: ``name = [s_0..s_N-1, 'P[0,0]', 'P[0,1]', ..., 'P[N-1,N-1]']``,
   ``position = [x_0..x_N-1, P row-major]`` (``velocity``, ``effort`` empty).
 - ``~/model``: ``name = ['A[0,0]', ..., 'A[N-1,N-1]', 'C[0,0]', ..., 'C[P-1,N-1]']``,
-  ``position`` = Â then Ĉ, both row-major.
+  ``position`` = Â then Ĉ, both row-major. In the multiple-model mode (``filter.mode: mm``)
+  followed by ``'probability[<name>]'`` per bank model (``mm.models.names`` order): the
+  posterior model probabilities μ_k, summing to 1 (Â, Ĉ: Σ μ_i A_i, Σ μ_i C_i).
 - ground truth (simulator): ``name = [s_0..s_N-1]``, ``position = x_k``.
 
 Functions take the message *class* (or instance) so they work with rclpy classes, classes
@@ -73,18 +75,30 @@ class VectorCovLayout:
         return msg
 
 
-class ModelLayout:
-    """Names and writer for the model estimates Â (N x N) and Ĉ (P x N)."""
+def probability_names(models: Sequence[str]):
+    return [f'probability[{m}]' for m in models]
 
-    def __init__(self, n_states: int, n_outputs: int, frame_id: str = ''):
+
+class ModelLayout:
+    """Names and writer for the model estimates Â (N x N) and Ĉ (P x N), and with
+    ``models`` (the bank's names) the layout ``mm_names`` that adds their probabilities."""
+
+    def __init__(self, n_states: int, n_outputs: int, frame_id: str = '',
+                 models: Sequence[str] = ()):
         self.names = matrix_names('A', n_states, n_states) + \
             matrix_names('C', n_outputs, n_states)
+        self.mm_names = self.names + probability_names(models)
         self.frame_id = frame_id
 
-    def fill(self, msg, stamp_ns: int, A, C):
+    def fill(self, msg, stamp_ns: int, A, C, probabilities=None):
         set_stamp(msg, stamp_ns, self.frame_id)
-        msg.name = self.names
-        msg.position = _as_double_array(np.concatenate((np.ravel(A), np.ravel(C))))
+        parts = (np.ravel(A), np.ravel(C))
+        if probabilities is None:
+            msg.name = self.names
+        else:
+            msg.name = self.mm_names
+            parts += (np.ravel(probabilities),)
+        msg.position = _as_double_array(np.concatenate(parts))
         return msg
 
 
@@ -126,6 +140,20 @@ def decode_indexed(msg) -> Dict[str, np.ndarray]:
         for (i, j), v in cells.items():
             M[i, j] = v
         out[sym] = M
+    return out
+
+
+_PROBABILITY = re.compile(r'^probability\[(?P<model>[^\]]+)\]$')
+
+
+def decode_probabilities(msg) -> Dict[str, float]:
+    """The model probabilities of a ``~/model`` message by bank model name ({} outside
+    the multiple-model mode)."""
+    out = {}
+    for name, value in zip(msg.name, msg.position):
+        m = _PROBABILITY.match(name)
+        if m is not None:
+            out[m.group('model')] = float(value)
     return out
 
 

@@ -94,9 +94,10 @@ MODEL_PARAMS = (
 )
 
 ESTIMATOR_PARAMS = MODEL_PARAMS + (
-    ParamSpec('filter.mode', 'string', 'rs', 'kf (Kalman, 2.4) or rs (risk-sensitive, '
-              'Theorem 1); switchable at run time, the state carries over',
-              choices=('kf', 'rs'), dynamic=True),
+    ParamSpec('filter.mode', 'string', 'rs', 'kf (Kalman, 2.4), rs (risk-sensitive, '
+              'Theorem 1) or mm (the Bayesian multiple-model bank over mm.models); '
+              'switchable at run time from the next step on, the estimate carries over',
+              choices=('kf', 'rs', 'mm'), dynamic=True),
     # Open upper end: Theorem 1 bounds θ (checked on every set), and a parameter GUI maps
     # an open range by atan (rqt_reconfigure), a slider usable at θ ~ 0.1..10; a finite
     # [0, 1e12] would be 100 steps of 1e10.
@@ -107,6 +108,14 @@ ESTIMATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('filter.x0', 'double_array', [], 'prior mean of x_0 (N); empty: zeros'),
     ParamSpec('filter.P0', 'double_array', [],
               'prior covariance of x_0 (N x N; RS: R_0), row-major; empty: identity'),
+    ParamSpec('mm.models.names', 'string_array', [], 'the models of filter.mode mm: one '
+              'Kalman filter per name, each model.* with the fields mm.models.<name>.* set '
+              'over it; empty: no bank (mode mm refused)'),
+    ParamSpec('mm.prior', 'double_array', [], 'prior model probabilities P_𝒜, one per '
+              'mm.models.names entry (>= 0, summing to 1); empty: uniform'),
+    ParamSpec('mm.switching', 'double_array', [], 'IMM switching matrix Π (M x M, row-major, '
+              'rows summing to 1; Π_ij = P(model j at k | model i at k-1)); empty: the static '
+              'Bayesian bank'),
     ParamSpec('measurements.names', 'string_array', ['sensor'],
               'sensors in the order their fields form y; each has measurements.<name>.*'),
     ParamSpec('control.topic', 'string', '', 'known-input topic (u_k via model.G); empty: none'),
@@ -241,6 +250,17 @@ def simulator_specs(raw: Mapping[str, Any]) -> Tuple[ParamSpec, ...]:
     return tuple(specs)
 
 
+MM_MODEL_FIELDS = ('A', 'B', 'C', 'D')
+
+
+def mm_model_params(name: str) -> Tuple[ParamSpec, ...]:
+    """``mm.models.<name>.A/B/C/D``: the fields bank model ``name`` sets over model.*."""
+    p = f'mm.models.{name}.'
+    return tuple(ParamSpec(p + f, 'double_array', [], f'{f} of bank model {name!r} '
+                           f'(row-major, the shape of model.{f}); empty: model.{f}')
+                 for f in MM_MODEL_FIELDS)
+
+
 def measurement_params(name: str) -> Tuple[ParamSpec, ...]:
     p = f'measurements.{name}.'
     return (
@@ -355,6 +375,17 @@ class FilterConfig:
 
 
 @dataclass(frozen=True)
+class MultipleModelConfig:
+    """``mm.*``: the bank of filter.mode mm (rs_estimator.multiple_model.ModelBank)."""
+
+    names: Tuple[str, ...]
+    overrides: Tuple[Mapping[str, np.ndarray], ...]   # per model: the fields it sets
+    models: Tuple[LinearGaussianModel, ...]           # model.* with the overrides
+    prior: np.ndarray                                 # P_𝒜
+    switching: Optional[np.ndarray] = None            # Π (IMM); None: the static bank
+
+
+@dataclass(frozen=True)
 class AdaptationConfig:
     enabled: bool
     driver: str
@@ -438,6 +469,7 @@ class EstimatorConfig:
     output: OutputConfig
     params: Mapping[str, Any] = field(repr=False, compare=False, default_factory=dict)
     state_units: Tuple[str, ...] = ()
+    mm: Optional[MultipleModelConfig] = None          # None: no bank configured
 
 
 @dataclass(frozen=True)
@@ -837,24 +869,102 @@ def measurement_names(raw: Mapping[str, Any]) -> List[str]:
     return names
 
 
-def estimator_specs(names: Iterable[str]) -> Tuple[ParamSpec, ...]:
+def mm_model_names(raw: Mapping[str, Any]) -> List[str]:
+    """``mm.models.names`` (empty: no bank); distinct alphanumeric names."""
+    names = raw.get('mm.models.names', [])
+    if isinstance(names, str) or not isinstance(names, (list, tuple)) or not all(
+            isinstance(n, str) for n in names):
+        raise ConfigError(f'parameter mm.models.names must be a list of strings, got '
+                          f'{names!r}')
+    names = list(names)
+    if len(set(names)) != len(names):
+        raise ConfigError(f'parameter mm.models.names must be distinct, got {names!r}')
+    for n in names:
+        if not n or not n.replace('_', '').isalnum():
+            raise ConfigError(f'parameter mm.models.names: model name {n!r} must be '
+                              f'alphanumeric (and _)')
+    return names
+
+
+def estimator_specs(names: Iterable[str], mm_names: Iterable[str] = ()
+                    ) -> Tuple[ParamSpec, ...]:
     specs = list(ESTIMATOR_PARAMS)
     for n in names:
         specs.extend(measurement_params(n))
+    for n in mm_names:
+        specs.extend(mm_model_params(n))
     return tuple(specs)
+
+
+def mm_config(values: Mapping[str, Any], model: LinearGaussianModel
+              ) -> Optional[MultipleModelConfig]:
+    """The validated bank of ``mm.*`` over ``model`` (None when mm.models.names is empty)."""
+    names = list(values['mm.models.names'])
+    prior_flat, pi_flat = values['mm.prior'], values['mm.switching']
+    if not names:
+        for key, v in (('mm.prior', prior_flat), ('mm.switching', pi_flat)):
+            if v:
+                raise ConfigError(f'parameter {key}={v!r} is set but mm.models.names is empty')
+        return None
+    M = len(names)
+    dims = {'A': (model.n_states, model.n_states), 'B': (model.n_states, None),
+            'C': (model.n_outputs, model.n_states), 'D': (model.n_outputs, None)}
+    overrides, models = [], []
+    for name in names:
+        o = {}
+        for f in MM_MODEL_FIELDS:
+            key = f'mm.models.{name}.{f}'
+            if values[key]:
+                rows, cols = dims[f]
+                o[f] = _matrix(key, values[key], rows, cols)
+        try:
+            models.append(model.replace(**o) if o else model)
+        except ModelError as exc:
+            raise ConfigError(f'bank model {name!r} (mm.models.{name}.*): {exc}') from exc
+        overrides.append(o)
+    if prior_flat:
+        prior = np.asarray(prior_flat, dtype=float)
+        if prior.size != M:
+            raise ConfigError(f'parameter mm.prior={prior_flat!r} has {prior.size} entries, '
+                              f'mm.models.names has {M} models')
+        if np.any(prior < 0) or abs(prior.sum() - 1.0) > 1e-9:
+            raise ConfigError(f'parameter mm.prior={prior_flat!r} must be non-negative and sum '
+                              f'to 1 (sum {prior.sum():.12g})')
+    else:
+        prior = np.full(M, 1.0 / M)
+    switching = None
+    if pi_flat:
+        switching = _matrix('mm.switching', pi_flat, M, M)
+        bad = np.abs(switching.sum(axis=1) - 1.0) > 1e-9
+        if np.any(switching < 0) or np.any(bad):
+            raise ConfigError(f'parameter mm.switching={pi_flat!r} is not row-stochastic: '
+                              f'entries must be >= 0 and every row sum to 1 (row sums '
+                              f'{switching.sum(axis=1).tolist()})')
+    prior.setflags(write=False)
+    return MultipleModelConfig(names=tuple(names), overrides=tuple(overrides),
+                               models=tuple(models), prior=prior, switching=switching)
 
 
 def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorConfig:
     """The validated :class:`EstimatorConfig` from a YAML file or a flat/nested mapping."""
     raw = read_parameters(path_or_mapping, node_name)
     names = measurement_names(raw)
-    values = _resolve(raw, estimator_specs(names), 'estimator')
+    mm_names = mm_model_names(raw)
+    values = _resolve(raw, estimator_specs(names, mm_names), 'estimator')
     values['measurements.names'] = names
     model = build_model(values)
     n, p = model.n_states, model.n_outputs
+    mm = mm_config(values, model)
 
     mode = values['filter.mode']
     theta = values['filter.theta']
+    if mode == 'mm' and mm is None:
+        raise ConfigError("parameter filter.mode='mm' needs a bank: mm.models.names is empty")
+    if mm is not None and values['adaptation.enabled']:
+        raise ConfigError(f'parameters mm.models.names={list(mm.names)!r} and '
+                          f'adaptation.enabled=True together are not supported: the bank '
+                          f'weighs fixed models; estimate A, C with the kf or rs filter, '
+                          f'without a bank')
     Q = _matrix('filter.Q', values['filter.Q'], n, n, default=np.eye(n))
     P0 = _matrix('filter.P0', values['filter.P0'], n, n, default=np.eye(n))
     x0 = np.asarray(values['filter.x0'], dtype=float).reshape(-1)
@@ -976,7 +1086,7 @@ def load_config(path_or_mapping, node_name: str = 'rs_estimator') -> EstimatorCo
             diagnostics_period_ns=int(round(values['diagnostics.period'] * 1e9)),
             decimation=values['output.decimation'], rate=values['output.rate'],
             typed=typed_output_config(values, n)),
-        params=values)
+        params=values, mm=mm)
 
 
 def typed_output_config(values: Mapping[str, Any], n: int) -> Optional[TypedOutputConfig]:

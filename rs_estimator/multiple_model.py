@@ -24,15 +24,16 @@ W(φ) (2.5) of the bank sits beside the KF's and the RS filter's on the same noi
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, replace
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import numpy as np
 
 from rs_estimator import kernels
 from rs_estimator.errors import RsEstimatorError
-from rs_estimator.filters import KalmanFilter
+from rs_estimator.filters import FilterState, KalmanFilter
 from rs_estimator.model import LinearGaussianModel, ModelError, ModelSet
 
 _LOG2PI = math.log(2.0 * math.pi)
@@ -98,11 +99,33 @@ class MMRun:
     probabilities: np.ndarray  # (T, M)
 
 
+class MMState(NamedTuple):
+    """Everything the bank carries between steps (what a snapshot restores): the filters'
+    states, μ_k, the combined x̂_k, P_k and the mixture innovation of the latest step."""
+
+    k: int
+    x: np.ndarray
+    P: np.ndarray
+    mu: np.ndarray
+    states: tuple
+    innovation: Optional[np.ndarray] = None
+    S: Optional[np.ndarray] = None
+
+
 class MultipleModelFilter:
     """The bank over ``models`` (a ModelSet: models and prior probabilities), optionally IMM
-    with ``switching`` Π. ``x0``/``P0``: every filter's prior. ``step(y, u)`` as the filters'
-    (u = u_k-1; ``step(None, u)`` predicts only and leaves μ unchanged but for the mixing);
-    atomic: a bad y raises ValueError and changes nothing."""
+    with ``switching`` Π. ``x0``/``P0``: every filter's prior. ``step(y, u, rows)`` as the
+    filters' (u = u_k-1; ``step(None, u)`` predicts only and leaves μ unchanged but for the
+    mixing; ``rows``: y holds only those rows of y_k, each filter updates with C[rows] and the
+    likelihood is that of those rows); atomic: a bad y raises ValueError and changes nothing.
+
+    ``innovation``/``S``/``nis``: the moment-matched mixture of the filters' one-step output
+    predictions under the weights before the update, ν̄ = Σ μ⁻_i ν_i, S̄ = Σ μ⁻_i (S_i +
+    (ν_i - ν̄)(ν_i - ν̄)'), NIS = ν̄'S̄⁻¹ν̄ (for equal filters: the filter's own NIS).
+    ``prediction(u)``/``prediction_cov()``: the same mixture of x̂_i,k+1|k (after IMM
+    mixing with the predicted weights μΠ)."""
+
+    theta = 0.0          # a bank of Kalman filters (the pipeline reads a filter's θ)
 
     def __init__(self, models: ModelSet, x0=None, P0=None, switching=None):
         if isinstance(models, LinearGaussianModel):
@@ -120,6 +143,7 @@ class MultipleModelFilter:
         self._mu = np.array(self.models.probabilities, dtype=float)
         self._x, self._P = _combine(self._mu, np.stack([f.x for f in self._filters]),
                                     np.stack([f.P for f in self._filters]))
+        self._nu = self._S = None
 
     @property
     def filters(self):
@@ -142,7 +166,89 @@ class MultipleModelFilter:
     def k(self) -> int:
         return self._filters[0].k
 
-    def step(self, y=None, u=None) -> np.ndarray:
+    @property
+    def innovation(self) -> Optional[np.ndarray]:
+        return self._nu
+
+    @property
+    def nis(self) -> Optional[float]:
+        if self._nu is None:
+            return None
+        return float(kernels.nis(self._nu, self._S))
+
+    @property
+    def state(self) -> MMState:
+        return MMState(self.k, self._x, self._P, self._mu,
+                       tuple(f.state for f in self._filters), self._nu, self._S)
+
+    @state.setter
+    def state(self, s: MMState):
+        for f, fs in zip(self._filters, s.states):
+            f.state = fs
+        self._mu, self._x, self._P, self._nu, self._S = s.mu, s.x, s.P, s.innovation, s.S
+
+    def set_models(self, models: Sequence[LinearGaussianModel]):
+        """Swap the bank's models (same N, P) and keep every filter's estimate and μ."""
+        models = tuple(models)
+        if len(models) != len(self._filters):
+            raise MultipleModelError(f'{len(models)} models for a bank of '
+                                     f'{len(self._filters)}')
+        for f, m in zip(self._filters, models):
+            f.set_model(m)
+        self.models = ModelSet(models, probabilities=self.models.probabilities,
+                               names=self.models.names)
+
+    def start_from(self, s: FilterState):
+        """Every filter from one estimate (x̂_k, Σ_k at step k, e.g. the KF's or the RS
+        filter's when the bank is switched to), μ from the prior: one estimate carries no
+        evidence between the models. Before the first step (k < 0): :meth:`reset`."""
+        if s.k < 0:
+            self.reset()
+            return
+        for f in self._filters:
+            f.state = FilterState(k=s.k, x=s.x, P=s.P, P_prop=s.P, z=f.model.A @ s.x,
+                                  x_pred=s.x_pred, P_pred=s.P_pred)
+        self._mu = np.array(self.models.probabilities, dtype=float)
+        self._x, self._P = _combine(self._mu, np.stack([f.x for f in self._filters]),
+                                    np.stack([f.P for f in self._filters]))
+        self._nu = self._S = None
+
+    def combined_state(self) -> FilterState:
+        """x̂_k, P_k (the mixture) as one filter's state: what a KF or RS filter switched to
+        from the bank starts from."""
+        fs = [f.state for f in self._filters]
+        x_pred, P_pred = _combine(self._mu, np.stack([s.x_pred for s in fs]),
+                                  np.stack([s.P_pred for s in fs]))
+        return FilterState(k=self.k, x=self._x, P=self._P, P_prop=self._P,
+                           z=self.prediction(), x_pred=x_pred, P_pred=P_pred)
+
+    def _predicted(self, u=None):
+        """(weights, x̂_i,k+1|k, P_i,k+1|k): after IMM mixing with μΠ, else μ_k."""
+        filters = self._filters
+        if self.switching is None or self.k < 0:
+            return (self._mu, np.stack([f.prediction(u) for f in filters]),
+                    np.stack([f.prediction_cov() for f in filters]))
+        c, x0, P0 = _mix(self._mu, self.switching, np.stack([f.x for f in filters]),
+                         np.stack([f.P for f in filters]))
+        xp, Pp = [], []
+        for f, xj, Pj in zip(filters, x0, P0):
+            m = f.model
+            Gu = m.input_term(u)
+            xp.append(m.A @ xj if Gu is None else m.A @ xj + Gu)
+            Pp.append(kernels.time_update(Pj, m.A, m.BBt))
+        return c, np.stack(xp), np.stack(Pp)
+
+    def prediction(self, u=None) -> np.ndarray:
+        """x̂_k+1|k of the mixture given u_k."""
+        c, xp, Pp = self._predicted(u)
+        return np.einsum('i,in->n', c, xp)
+
+    def prediction_cov(self) -> np.ndarray:
+        """The covariance of the mixture's one-step prediction (moment-matched)."""
+        c, xp, Pp = self._predicted(None)
+        return _combine(c, xp, Pp)[1]
+
+    def step(self, y=None, u=None, rows=None) -> np.ndarray:
         filters = self._filters
         states = [f.state for f in filters]
         mu = self._mu
@@ -153,19 +259,32 @@ class MultipleModelFilter:
                 for f, s, xj, Pj in zip(filters, states, x0, P0):
                     f.state = replace(s, x=xj, P=Pj, P_prop=Pj, z=f.model.A @ xj)
             for f in filters:
-                f.step(y, u)
+                f.step(y, u, rows)
         except Exception:
             for f, s in zip(filters, states):          # atomic: every filter back
                 f.state = s
             raise
+        nu_bar = S_bar = None
         if y is not None:
+            nus = np.stack([f.innovation for f in filters])
+            Ss = np.stack([f.state.S for f in filters])
             ll = np.array([_log_likelihood(f.innovation, f.state.S) for f in filters])
+            nu_bar, S_bar = _combine(mu, nus, Ss)          # the weights before the update
             with np.errstate(divide='ignore'):
                 mu = _normalise(np.log(mu) + ll)
         self._mu = mu
+        self._nu, self._S = nu_bar, S_bar
         self._x, self._P = _combine(mu, np.stack([f.x for f in filters]),
                                     np.stack([f.P for f in filters]))
         return self.x
+
+    def __copy__(self):
+        """An independent bank in the same state (a filter's step never edits its state in
+        place, so the states are shared, not copied)."""
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new._filters = [copy.copy(f) for f in self._filters]
+        return new
 
     def filter(self, Y, U=None) -> MMRun:
         """Reset, then :meth:`step` over Y (T, P); U[k] = u_k."""
@@ -181,6 +300,42 @@ class MultipleModelFilter:
             X[k] = self.step(Y[k], None if U is None or k == 0 else U[k - 1])
             P[k], MU[k] = self._P, self._mu
         return MMRun(x=X, P=P, probabilities=MU)
+
+
+class ModelBank(MultipleModelFilter):
+    """The bank as the estimator pipeline's filter (``filter.mode: mm``): bank model i is the
+    pipeline's model with the fields ``overrides[i]`` (``mm.models.<name>.*``) over it, so a
+    run-time change of ``model.*`` reaches every field a bank model does not set itself.
+    ``reference`` is the bank itself (the pipeline's prediction copies it)."""
+
+    def __init__(self, base: LinearGaussianModel, overrides: Sequence[dict], prior,
+                 names: Sequence[str], x0=None, P0=None, switching=None):
+        self._base = base
+        self._overrides = tuple(dict(o) for o in overrides)
+        models = [base.replace(**o) if o else base for o in self._overrides]
+        super().__init__(ModelSet(models, probabilities=prior, names=tuple(names)), x0=x0,
+                         P0=P0, switching=switching)
+
+    @property
+    def model(self) -> LinearGaussianModel:
+        """The pipeline's model the bank is built over."""
+        return self._base
+
+    @property
+    def reference(self) -> 'ModelBank':
+        return self
+
+    def set_model(self, base: LinearGaussianModel):
+        if base is self._base:
+            return
+        self.set_models([base.replace(**o) if o else base for o in self._overrides])
+        self._base = base
+
+    def mean_model(self):
+        """(Σ μ_i A_i, Σ μ_i C_i): the posterior mean of A and C over the bank."""
+        A = np.einsum('i,inm->nm', self._mu, np.stack([m.A for m in self.models.models]))
+        C = np.einsum('i,inm->nm', self._mu, np.stack([m.C for m in self.models.models]))
+        return A, C
 
 
 def _stack(models: Sequence[LinearGaussianModel]):

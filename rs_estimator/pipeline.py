@@ -25,7 +25,22 @@ The pipeline is four parts, each readable alone:
   model itself, lowers θ below that step's bound (``theta_clamped``).
 
 What is left here is the filter step itself (:meth:`Pipeline._step`), the filters' KF <-> RS
-switching, the estimates and the diagnostics.
+<-> MM switching, the estimates and the diagnostics.
+
+**The multiple-model mode** (``filter.mode: mm``, the bank ``mm.*`` of
+:mod:`rs_estimator.config`): the filter is a :class:`rs_estimator.multiple_model.ModelBank`,
+the library's :class:`~rs_estimator.multiple_model.MultipleModelFilter` over model.* with each
+bank model's own fields, stepped through the same seam as the KF and the RS filter
+(predict-only steps, partial rows, late re-filtering from the stored states). ``x``/``P`` are
+the probability-weighted estimate and covariance, ``probabilities`` μ_k, ``A_hat``/``C_hat``
+the posterior means Σ μ_i A_i, Σ μ_i C_i, ``nis`` that of the mixture's output prediction.
+
+**Switching at run time** (``filter.mode``, like ``filter.theta`` and the model): a change
+applied after step k takes effect at step k+1, the next step formed; no late sample re-runs a
+step before it (the stored states are of the old parameters: such a sample is ``too_late``).
+The filter switched to starts from the running estimate x̂_k, Σ_k; the bank starts every
+model's filter from it with μ = ``mm.prior`` (one estimate carries no evidence between the
+models), and a filter switched to from the bank starts from the mixture x̂_k, P_k.
 """
 
 from __future__ import annotations
@@ -42,10 +57,11 @@ from rs_estimator.fast import FastStepper
 from rs_estimator.filters import (ExistenceError, FilterState, KalmanFilter,
                                   RiskSensitiveFilter)
 from rs_estimator.model import LinearGaussianModel
+from rs_estimator.multiple_model import ModelBank
 from rs_estimator.steps import MAX_ABS, Step, StepAssembler, StepPlan
 from rs_estimator.tuning import ThetaBound, parse_changes
 
-MODES = ('kf', 'rs')
+MODES = ('kf', 'rs', 'mm')
 
 __all__ = ('Estimate', 'MAX_ABS', 'MODES', 'Pipeline', 'Step', 'chi2_cdf', 'chi2_ppf',
            'chi2_sf')
@@ -68,7 +84,8 @@ class Estimate(NamedTuple):
     along the path, which parameter sets are checked against, is :meth:`Pipeline.max_theta`).
     ``gated``: the measurement failed the NIS gate and only the prediction was used.
     ``rows``: the rows of y_k this step was updated with (``y`` and ``innovation`` hold
-    those), None for all of them.
+    those), None for all of them. ``probabilities``: μ_k of the bank's models (mode mm, in the
+    order of ``mm.models.names``), else None.
     """
 
     stamp_ns: int
@@ -89,6 +106,7 @@ class Estimate(NamedTuple):
     max_theta_step: Optional[float]
     gated: bool = False
     rows: Optional[tuple] = None
+    probabilities: Optional[np.ndarray] = None
 
 
 class Pipeline:
@@ -111,6 +129,12 @@ class Pipeline:
         self._rs = FastStepper(RiskSensitiveFilter(config.model, theta=fc.theta, Q=fc.Q,
                                                    x0=fc.x0, R0=fc.P0))
         self._filters = {'kf': self._kf, 'rs': self._rs}
+        mm = config.mm
+        self._mm: Optional[ModelBank] = None
+        if mm is not None:
+            self._mm = ModelBank(config.model, mm.overrides, mm.prior, mm.names, x0=fc.x0,
+                                 P0=fc.P0, switching=mm.switching)
+            self._filters['mm'] = self._mm
         self._mode = fc.mode
         self._Q = fc.Q
         self._steps = StepAssembler(config, on_time_jump=self.reset)
@@ -171,6 +195,11 @@ class Pipeline:
         """The active filter (a :class:`~rs_estimator.fast.FastStepper` over the KF or RS
         filter; its ``state`` is the running estimate)."""
         return self._filters[self._mode]
+
+    @property
+    def bank(self) -> Optional[ModelBank]:
+        """The multiple-model bank (None when ``mm.models.names`` is empty)."""
+        return self._mm
 
     @property
     def estimator(self) -> Optional[AdaptiveEstimator]:
@@ -276,9 +305,11 @@ class Pipeline:
         if done == 0:
             return est
         s = filt.state
+        mu = filt.probabilities if self._mode == 'mm' else None
         return est._replace(stamp_ns=est.stamp_ns + done * dt_ns, k=s.k, x=s.x, P=s.P,
                             x_pred=filt.prediction(u), P_pred=filt.prediction_cov(),
-                            nis=None, innovation=None, y=None, u=u, rows=None)
+                            nis=None, innovation=None, y=None, u=u, rows=None,
+                            probabilities=mu)
 
     def _snapshot(self) -> tuple:
         """Everything a step changes: filter states of the stepped modes, mode, θ, model,
@@ -443,8 +474,12 @@ class Pipeline:
         if self._mode == 'rs':
             margin = filt.existence_margin()
             max_theta_step = filt.max_theta_now()
+        mu = None
         if self._loop is not None:
             A_hat, C_hat = self._loop.estimator.A_hat, self._loop.estimator.C_hat
+        elif self._mode == 'mm':
+            A_hat, C_hat = filt.mean_model()
+            mu = filt.probabilities
         else:
             A_hat, C_hat = self._model.A, self._model.C
         # the stepper's accessors, not its FilterState: in the steady state they read the
@@ -454,7 +489,8 @@ class Pipeline:
                        C_hat=C_hat, mode=self._mode, theta=filt.theta,
                        nis=None if gated else nis, innovation=filt.innovation, y=y, u=u,
                        existence_margin=margin,
-                       max_theta_step=max_theta_step, gated=gated, rows=rows)
+                       max_theta_step=max_theta_step, gated=gated, rows=rows,
+                       probabilities=mu)
         self._last_estimate = est
         self._last_nis = est.nis
         return est
@@ -488,9 +524,17 @@ class Pipeline:
         self.last_reset_reason = reason
         self.last_event = f'reset: {reason}'
 
+    def _state_of(self, filt) -> FilterState:
+        """A filter's state as one filter's (the bank: its mixture x̂_k, P_k)."""
+        return filt.combined_state() if filt is self._mm else filt.state
+
     def _transfer(self, src: FastStepper, dst: FastStepper):
-        """Carry x̂_k, Σ_k, k from one filter to the other; recompute what (2.15) carries."""
-        s = src.state
+        """Carry x̂_k, Σ_k, k from one filter to the other; recompute what (2.15) carries.
+        The bank starts every model's filter from it, μ from ``mm.prior``."""
+        s = self._state_of(src)
+        if dst is self._mm:
+            dst.start_from(s)
+            return
         if s.k < 0:
             dst.reset()
             return
@@ -514,7 +558,7 @@ class Pipeline:
         src = self._rs if 'rs' in self._stepped_modes() else self._filters[self._mode]
         if src.k < 0:
             return -1, self.config.filter.P0, None
-        s = src.state
+        s = self._state_of(src)
         return s.k, s.P_pred, s.P
 
     @property
@@ -544,8 +588,8 @@ class Pipeline:
             # The bound caps θ at the one-step bound of Σ_k, so this holds; it is what
             # set_risk needs, checked here so that a round-off case is a ConfigError.
             trial = RiskSensitiveFilter(model, theta=0.0, Q=Q)
-            s = self._filters[self._mode].state if 'rs' not in self._stepped_modes() \
-                else self._rs.state
+            s = self._state_of(self._filters[self._mode]) if 'rs' not in \
+                self._stepped_modes() else self._rs.state
             trial.state = FilterState(**{**s.__dict__, 'P_prop': s.P})
             try:
                 trial.set_risk(theta)
@@ -566,8 +610,13 @@ class Pipeline:
         """
         c = parse_changes(changes, mode=self._mode, theta=self._rs.theta, Q=self._Q,
                           model=self._model, action=self._action)
+        if c.mode == 'mm' and self._mm is None:
+            raise ConfigError("parameter filter.mode='mm' needs a bank: mm.models.names was "
+                              'empty at start')
         self._check_model_admissible(c.model, c.theta, c.Q)
-        # Everything validated: apply.
+        # Everything validated: apply. From the next step on: no late sample re-runs a step
+        # before the change from a state stored under the old parameters (or the old mode).
+        self._steps.forget_history()
         if c.model is not self._model:
             for f in self._filters.values():
                 f.set_model(c.model)
@@ -639,6 +688,9 @@ class Pipeline:
         d: Dict[str, object] = {
             'mode': self._mode, 'theta': float(self._rs.theta), 'k': filt.k,
         }
+        if self._mode == 'mm':
+            for name, p in zip(self._mm.models.names, filt.probabilities):
+                d[f'mm.probability.{name}'] = float(p)
         if self._mode == 'rs' and filt.k >= 0:
             d['existence_margin'] = filt.existence_margin()
             d['max_theta_step'] = filt.max_theta_now()

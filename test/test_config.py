@@ -102,7 +102,7 @@ def test_defaults_shapes_and_rows():
     ({'model.C': [1.0, 0.0, 0.0, 1.0], 'model.D': [0.5, 0.1, 0.2]},
      'model.D has 3 entries, not a multiple of 2'),
     ({'model.D': [0.0]}, 'positive definite'),
-    ({'filter.mode': 'ukf'}, "filter.mode must be one of kf, rs, got 'ukf'"),
+    ({'filter.mode': 'ukf'}, "filter.mode must be one of kf, rs, mm, got 'ukf'"),
     ({'filter.theta': -1.0}, 'filter.theta=-1.0 is below its minimum'),
     ({'filter.theta': 'big'}, "filter.theta must be a number, got 'big'"),
     ({'filter.theta': True}, 'filter.theta must be a number'),

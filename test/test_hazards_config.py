@@ -93,7 +93,7 @@ def test_code_in_strings_is_data(tmp_path):
     marker = tmp_path / 'pwned2'
     code = f"__import__('pathlib').Path('{marker}').touch()"
     with pytest.raises(ConfigError,
-                       match=r"filter\.mode must be one of kf, rs, got .*__import__"):
+                       match=r"filter\.mode must be one of kf, rs, mm, got .*__import__"):
         load_config(with_(filter__mode=code))
     # Where a free string is allowed it stays a string: a state name.
     cfg = load_config(with_(model__state_names=[code, 'velocity']))
@@ -149,7 +149,7 @@ def test_shape_mismatches(over, pattern):
 
 
 def test_unknown_mode():
-    with pytest.raises(ConfigError, match=r"filter\.mode must be one of kf, rs, got 'ukf'"):
+    with pytest.raises(ConfigError, match=r"filter\.mode must be one of kf, rs, mm, got 'ukf'"):
         load_config(with_(filter__mode='ukf'))
     with pytest.raises(ConfigError, match=r"consistency\.action must be one of .*got 'panic'"):
         load_config(with_(consistency__action='panic'))
@@ -174,7 +174,7 @@ def test_run_time_change_is_validated_the_same_way():
     p = Pipeline(load_config(with_(filter__theta=1.0)))
     with pytest.raises(ConfigError, match=r'filter\.Q must be positive definite'):
         p.apply({'filter.Q': [1.0, 0.0, 0.0, -1.0]})
-    with pytest.raises(ConfigError, match=r"filter\.mode must be one of kf, rs, got 'ukf'"):
+    with pytest.raises(ConfigError, match=r"filter\.mode must be one of kf, rs, mm, got 'ukf'"):
         p.apply({'filter.mode': 'ukf'})
     with pytest.raises(ConfigError, match=r'filter\.theta must be a number'):
         p.apply({'filter.theta': 'abc'})
@@ -221,7 +221,7 @@ def test_theta_violating_existence_at_start_gives_the_bound():
 BAD_FILES = {
     'type': ('    filter.theta: abc\n',
              r"filter\.theta.*'abc'.*expecting type 'DOUBLE'"),
-    'mode': ('    filter.mode: ukf\n', r"filter\.mode must be one of kf, rs, got 'ukf'"),
+    'mode': ('    filter.mode: ukf\n', r"filter\.mode must be one of kf, rs, mm, got 'ukf'"),
     'shape': ('    filter.Q: [1.0, 0.0, 0.0]\n', r'filter\.Q has 3 entries, expected 2x2=4'),
     'definite': ('    filter.P0: [1.0, 2.0, 2.0, 1.0]\n', r'filter\.P0 must be positive '
                  r'definite'),

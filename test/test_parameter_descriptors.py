@@ -111,7 +111,7 @@ def test_descriptors_read_back_over_the_parameter_service(ros_domain, tmp_path):
         for name in LIVE:
             d = desc[name]
             assert not d.read_only, name
-        assert desc['filter.mode'].additional_constraints == 'one of: kf, rs'
+        assert desc['filter.mode'].additional_constraints == 'one of: kf, rs, mm'
         assert desc['consistency.action'].additional_constraints == \
             'one of: none, fallback_kf, reset'
         # θ's slider is usable at the scale of real θ (the default config's bound is 3.35):

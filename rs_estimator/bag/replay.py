@@ -18,9 +18,11 @@ Two engines give the same estimates:
 
 The output bag holds every input message unchanged plus, per filter, ``/<label>/state``,
 ``/<label>/prediction`` and ``/<label>/model`` (``sensor_msgs/JointState``, the layouts of
-:mod:`msg_adapters.outputs`), stamped -- and logged -- at the grid time of the step each
-estimate is of. Header stamps, not the bag's order, decide the step (the pipeline's grid);
-a late message re-filters as it does in the node. With ground truth in the bag (the
+:mod:`msg_adapters.outputs`; in ``filter.mode`` mm ``/<label>/model`` carries the model
+probabilities as the node's ``~/model`` does), stamped -- and logged -- at the grid time of
+the step each estimate is of. The multiple-model mode runs on the step engine. Header
+stamps, not the bag's order, decide the step (the pipeline's grid); a late message
+re-filters as it does in the node. With ground truth in the bag (the
 simulator's ``/ground_truth``), the measured cost W^m (2.7) and the output error are reported
 per filter.
 """
@@ -100,6 +102,7 @@ class FilterResult:
     diagnostics: Dict[str, object] = field(default_factory=dict)
     cost: Optional[float] = None
     output_error: Optional[float] = None
+    probabilities: Optional[np.ndarray] = None    # (T, M) μ_k of the bank, NaN outside mm
 
 
 def variants(config_path, compare: Optional[Sequence[str]] = None,
@@ -143,15 +146,20 @@ def output_columns(state_names, frame_id, stamps, x, P):
     return cols
 
 
-def model_columns(frame_id, stamps, A, C):
-    from msg_adapters import matrix_names
+def model_columns(frame_id, stamps, A, C, probabilities=None, models=()):
+    """The ``~/model`` layout; with ``probabilities`` (T, M) the multiple-model one."""
+    from msg_adapters import matrix_names, probability_names
     n = A.shape[-1]
     p = C.shape[-2]
     cols = stamp_columns(np.asarray(stamps, dtype=np.int64), frame_id)
     cols['name'] = matrix_names('A', n, n) + matrix_names('C', p, n)
     T = len(stamps)
-    cols['position'] = np.concatenate([np.broadcast_to(A, (T, n, n)).reshape(T, -1),
-                                       np.broadcast_to(C, (T, p, n)).reshape(T, -1)], axis=1)
+    parts = [np.broadcast_to(A, (T, n, n)).reshape(T, -1),
+             np.broadcast_to(C, (T, p, n)).reshape(T, -1)]
+    if probabilities is not None:
+        cols['name'] = cols['name'] + probability_names(models)
+        parts.append(np.asarray(probabilities, dtype=float).reshape(T, -1))
+    cols['position'] = np.concatenate(parts, axis=1)
     return cols
 
 
@@ -163,6 +171,8 @@ def _topics_for(label):
 
 def batch_eligible(config) -> Optional[str]:
     """None if the batch engine applies to the config, else the reason it does not."""
+    if config.filter.mode == 'mm':
+        return 'filter.mode is mm (the bank runs on the step engine)'
     if config.adaptation.enabled:
         return 'adaptation is enabled'
     if config.gating.enabled:
@@ -698,6 +708,11 @@ def _result_from_estimates(v: Variant, ests, diag) -> FilterResult:
         _stack(ests, 'x', (n,)), _stack(ests, 'P', (n, n)), _stack(ests, 'x_pred', (n,)),
         _stack(ests, 'P_pred', (n, n)), _stack(ests, 'A_hat', (n, n)),
         _stack(ests, 'C_hat', (p, n)), _full_y(ests, p), diagnostics=dict(diag))
+    if c.mm is not None:
+        r.probabilities = np.full((len(ests), len(c.mm.names)), np.nan)
+        for i, e in enumerate(ests):
+            if e.probabilities is not None:
+                r.probabilities[i] = e.probabilities
     r.diagnostics['state_names'] = list(c.state_names)
     r.diagnostics['frame_id'] = c.output.frame_id
     return r
@@ -714,8 +729,20 @@ def _write_estimates(writer, v: Variant, ests):
     writer.write_columns(t['prediction'], st, output_columns(
         c.state_names, frame, st, np.stack([e.x_pred for e in ests]),
         np.stack([e.P_pred for e in ests])))
-    writer.write_columns(t['model'], st, model_columns(
-        frame, st, np.stack([e.A_hat for e in ests]), np.stack([e.C_hat for e in ests])))
+    # one block per run of estimates with the same ~/model layout (a mode switch changes it)
+    lo = 0
+    while lo < len(ests):
+        mm = ests[lo].probabilities is not None
+        hi = lo + 1
+        while hi < len(ests) and (ests[hi].probabilities is not None) == mm:
+            hi += 1
+        part = ests[lo:hi]
+        writer.write_columns(t['model'], st[lo:hi], model_columns(
+            frame, st[lo:hi], np.stack([e.A_hat for e in part]),
+            np.stack([e.C_hat for e in part]),
+            np.stack([e.probabilities for e in part]) if mm else None,
+            c.mm.names if mm else ()))
+        lo = hi
 
 
 def _join_truth(parts):

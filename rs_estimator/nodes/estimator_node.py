@@ -6,7 +6,9 @@ No filter mathematics here.
 
 Topics: the configured sensors (``measurements.<name>.topic``) and optional control topic in;
 ``~/state``, ``~/prediction``, ``~/model`` (sensor_msgs/JointState, layouts in
-:mod:`msg_adapters.outputs`; each published while it has a subscriber, for every
+:mod:`msg_adapters.outputs`; in ``filter.mode`` mm ``~/state`` is the bank's
+probability-weighted estimate and ``~/model`` adds the model probabilities, every step;
+each published while it has a subscriber, for every
 ``output.decimation``-th step; with ``output.rate`` > 0, ``~/state`` instead at that rate on
 the node clock, predicted to the grid time t_k + m Δt by :meth:`Pipeline.predict_to`) and
 ``/diagnostics`` out (on wall time while ``use_sim_time`` waits for /clock). Service
@@ -34,7 +36,7 @@ from std_srvs.srv import Trigger
 
 from msg_adapters import fill_diagnostics, ModelLayout, VectorCovLayout
 from rs_estimator.config import (ConfigError, ESTIMATOR_PARAMS, estimator_specs, load_config,
-                                 measurement_names)
+                                 measurement_names, mm_model_names)
 from rs_estimator.nodes.common import (declare, guard_transitions, message_class,
                                        parameter_value, qos_profile, run, strict_parameters)
 from rs_estimator.nodes.typed_outputs import TypedOutputs
@@ -68,12 +70,18 @@ class _EstimatorMixin:
     _typed = None               # nodes.typed_outputs.TypedOutputs, when configured
 
     def _declare_all(self):
-        names_spec = next(s for s in ESTIMATOR_PARAMS if s.name == 'measurements.names')
-        names = declare(self, [names_spec])['measurements.names']
-        specs = [s for s in estimator_specs(names) if s.name != 'measurements.names']
-        declare(self, specs)
+        # the names that make parameters first: each sensor's and each bank model's
+        lists = declare(self, [s for s in ESTIMATOR_PARAMS
+                               if s.name in ('measurements.names', 'mm.models.names')])
+        names = lists['measurements.names']
+        try:
+            mm_names = mm_model_names(lists)
+        except ConfigError:
+            mm_names = []           # load_config reports it (with the node's other errors)
+        all_specs = estimator_specs(names, mm_names)
+        declare(self, [s for s in all_specs if s.name not in lists])
         self._names = names
-        self._specs = {s.name: s for s in estimator_specs(names)}
+        self._specs = {s.name: s for s in all_specs}
         # Read-only, read once: nothing at run time can unlock it.
         self._locked = bool(self.get_parameter('tuning.locked').value)
         self._refused_locked = 0
@@ -109,7 +117,8 @@ class _EstimatorMixin:
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         frame = cfg.output.frame_id
         self._state_layout = VectorCovLayout(cfg.state_names, frame)
-        self._model_layout = ModelLayout(cfg.model.n_states, cfg.model.n_outputs, frame)
+        self._model_layout = ModelLayout(cfg.model.n_states, cfg.model.n_outputs, frame,
+                                         () if cfg.mm is None else cfg.mm.names)
         # Outputs are written as CDR bytes (rs_estimator.wire) where the message definitions
         # are installed, else filled as messages: one instance per topic, reused.
         self._state_msg, self._pred_msg, self._model_msg = JointState(), JointState(), \
@@ -117,9 +126,10 @@ class _EstimatorMixin:
         try:
             self._state_wire = RawVectorWriter(self._state_layout.names, frame)
             self._model_wire = RawVectorWriter(self._model_layout.names, frame)
+            self._mm_model_wire = RawVectorWriter(self._model_layout.mm_names, frame)
         except (Unsupported, CdrError) as exc:
             self.get_logger().info(f'outputs published as messages ({exc})')
-            self._state_wire = self._model_wire = None
+            self._state_wire = self._model_wire = self._mm_model_wire = None
         self._subs = []
         for mc in cfg.measurements:
             cls = message_class(mc.type)
@@ -266,10 +276,11 @@ class _EstimatorMixin:
             pred.publish(self._vector_out(self._pred_msg, est.stamp_ns, est.x_pred,
                                           est.P_pred))
         if self._model_pub is not None:
-            # Â, Ĉ change every step only while the adaptive estimator runs; otherwise they
-            # are published when they change (a parameter set) and with the diagnostics.
-            if self._adapting or self._model_dirty:
-                self._publish_model(est.stamp_ns, est.A_hat, est.C_hat)
+            # Â, Ĉ change every step only while the adaptive estimator runs (and the bank's
+            # probabilities in mode mm); otherwise they are published when they change (a
+            # parameter set) and with the diagnostics.
+            if self._adapting or self._model_dirty or est.probabilities is not None:
+                self._publish_model(est.stamp_ns, est.A_hat, est.C_hat, est.probabilities)
 
     def _publish_fixed_rate(self):
         """``output.rate``: ~/state (and the typed outputs) predicted to the grid time of the
@@ -301,11 +312,15 @@ class _EstimatorMixin:
             return self._state_wire.encode(stamp_ns, x, P)
         return self._state_layout.fill(msg, stamp_ns, x, P, True)
 
-    def _publish_model(self, stamp_ns, A, C):
+    def _publish_model(self, stamp_ns, A, C, probabilities=None):
         if self._model_subs.n:
-            self._model_pub.publish(
-                self._model_wire.encode(stamp_ns, A, C) if self._model_wire is not None
-                else self._model_layout.fill(self._model_msg, stamp_ns, A, C))
+            if self._model_wire is None:
+                msg = self._model_layout.fill(self._model_msg, stamp_ns, A, C, probabilities)
+            elif probabilities is None:
+                msg = self._model_wire.encode(stamp_ns, A, C)
+            else:
+                msg = self._mm_model_wire.encode(stamp_ns, A, C, probabilities)
+            self._model_pub.publish(msg)
             self._model_dirty = False
 
     def _publish_diagnostics(self):
@@ -330,7 +345,11 @@ class _EstimatorMixin:
         self._diag_pub.publish(msg)
         est = self.pipeline.last_estimate
         if self._model_pub is not None and not self._adapting and est is not None:
-            self._publish_model(est.stamp_ns, self.pipeline.model.A, self.pipeline.model.C)
+            if est.probabilities is not None:
+                self._publish_model(est.stamp_ns, est.A_hat, est.C_hat, est.probabilities)
+            else:
+                self._publish_model(est.stamp_ns, self.pipeline.model.A,
+                                    self.pipeline.model.C)
 
     # -- services and parameters ------------------------------------------------------------
     def _on_reset(self, request, response):
@@ -469,7 +488,7 @@ def _autostarted():
 
 
 def _estimator_specs(raw):
-    return estimator_specs(measurement_names(raw))
+    return estimator_specs(measurement_names(raw), mm_model_names(raw))
 
 
 if __name__ == '__main__':
