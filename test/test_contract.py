@@ -5,8 +5,10 @@ The reference is the step loop, ``KalmanFilter.run_steps`` / ``RiskSensitiveFilt
 steady-state stepper (vector map and scalar kernel), the batch records, the batched step,
 the elementwise scalar batch, the Monte Carlo cost loop, the multiple-model bank's filters
 (two copies of the model: the mixture of equal filters is that filter), the replay's batch
-engine and the node's pipeline — is listed in IMPLEMENTATIONS below and must give the
-same x̂, covariances, prediction and NIS on every case to TOL (relative to the data scale),
+engine and the node's pipeline, in its KF/RS modes and in the multiple-model mode over two
+copies of the model (``filter.mode: mm``; KF cases) — is listed in IMPLEMENTATIONS below and
+must give the same x̂, covariances, prediction and NIS on every case to TOL (relative to the
+data scale),
 and follow the same policy for a NaN sample and for a θ that becomes inadmissible along
 the path:
 
@@ -236,6 +238,33 @@ def pipeline(m, theta, Q, Y, U):
     return {k: np.array(v) for k, v in out.items()}
 
 
+def as_mm(cfg):
+    """The configuration in the multiple-model mode over two copies of its model."""
+    return load_config({**cfg.params, 'filter.mode': 'mm', 'mm.models.names': ['a', 'b']})
+
+
+def pipeline_mm(m, theta, Q, Y, U):
+    """The pipeline's bank (filter.mode mm) over two copies of the model."""
+    cfg = config(m, theta, Q)           # refuses an inadmissible θ as the pipeline does
+    if theta != 0.0:
+        pytest.skip('the bank is made of Kalman filters')
+    pipe = Pipeline(as_mm(cfg))
+    out = {k: [] for k in ('x', 'P', 'held_prediction', 'P_next', 'nis')}
+    for k in range(T):
+        stamp = 10 ** 9 + k * DT_NS
+        (est,) = pipe.on_measurement('/sens', Msg(Y[k]), stamp)
+        if U is not None:
+            pipe.on_control('/u', Msg(U[k]), stamp)
+        assert est.mode == 'mm' and np.array_equal(est.probabilities, [0.5, 0.5])
+        out['x'].append(est.x)
+        out['P'].append(est.P)
+        out['held_prediction'].append(est.x_pred)
+        out['P_next'].append(est.P_pred)
+        out['nis'].append(est.nis)
+    assert pipe.rejected_total == 0, pipe.rejected
+    return {k: np.array(v) for k, v in out.items()}
+
+
 IMPLEMENTATIONS = {
     'run': run_vectorised,
     'filter': filter_only,
@@ -247,6 +276,7 @@ IMPLEMENTATIONS = {
     'multiple_model.batch_mm_filter': mm_bank,
     'replay.batch_filter_run': replay_batch,
     'Pipeline': pipeline,
+    'Pipeline(mm)': pipeline_mm,
 }
 
 
@@ -321,7 +351,7 @@ def nan_case():
 @pytest.mark.parametrize('name', list(IMPLEMENTATIONS))
 def test_a_nan_sample_is_refused_by_every_implementation(name):
     m, theta, Q, Y, U = nan_case()
-    if name == 'Pipeline':
+    if name in ('Pipeline', 'Pipeline(mm)'):
         pytest.skip('on the grid: test_a_nan_sample_in_the_pipeline_is_a_predict_only_step')
     if name in STEPWISE:
         # refused and skipped: the run goes on as if the sample had never arrived
@@ -434,9 +464,11 @@ def rows_config(m, theta, Q):
     return load_config(params)
 
 
-def missing_pipeline(m, theta, Q, Y, U, masks, nan_at=None):
-    """The pipeline fed one message per delivered row (a lost step: no message at all)."""
-    pipe = Pipeline(rows_config(m, theta, Q) if m.n_outputs > 1 else config(m, theta, Q))
+def missing_pipeline(m, theta, Q, Y, U, masks, nan_at=None, mm=False):
+    """The pipeline fed one message per delivered row (a lost step: no message at all);
+    ``mm``: in the multiple-model mode over two copies of the model."""
+    cfg = rows_config(m, theta, Q) if m.n_outputs > 1 else config(m, theta, Q)
+    pipe = Pipeline(as_mm(cfg) if mm else cfg)
     out = {k: [] for k in ('x', 'P', 'nis', 'P_next')}
     for k in range(T):
         stamp = 10 ** 9 + k * DT_NS
@@ -462,10 +494,12 @@ def missing_pipeline(m, theta, Q, Y, U, masks, nan_at=None):
     return {k: np.array(v) for k, v in out.items()}
 
 
-@pytest.mark.parametrize('name', ['FastStepper', 'Pipeline'])
+@pytest.mark.parametrize('name', ['FastStepper', 'Pipeline', 'Pipeline(mm)'])
 @pytest.mark.parametrize('m,frac', cases())
 def test_missing_rows_every_stepwise_implementation_equals_the_reference(
         m, frac, name, request):
+    if name == 'Pipeline(mm)' and frac != 0.0:
+        pytest.skip('the bank is made of Kalman filters')
     marker = request.node.get_closest_marker('tolerance')
     tol = TOL if marker is None else marker.args[0]
     # Predict-only and partial steps raise R_k above the full-data path: θ is halved from
@@ -485,7 +519,7 @@ def test_missing_rows_every_stepwise_implementation_equals_the_reference(
     if name == 'FastStepper':
         got = missing_stepper(m, theta, Q, Y, U, masks)
     else:
-        got = missing_pipeline(m, theta, Q, Y, U, masks)
+        got = missing_pipeline(m, theta, Q, Y, U, masks, mm=name == 'Pipeline(mm)')
         # the pipeline reports the steps that had a sample (a lost step has no estimate)
         have = [k for k in range(T) if masks[k] is not None]
         ref = {k: v[have] for k, v in ref.items()}
@@ -531,7 +565,7 @@ def test_theta_inadmissible_along_the_path_fails_at_the_same_step_everywhere(nam
         reference(m, theta, Q, Y, U)
     k_star = ref.value.k
     assert 0 < k_star < T
-    if name in ('Pipeline', 'replay.batch_filter_run'):
+    if name in ('Pipeline', 'Pipeline(mm)', 'replay.batch_filter_run'):
         # configured paths: the configuration is refused with the bound along the path
         with pytest.raises(ConfigError, match='largest admissible'):
             IMPLEMENTATIONS[name](m, theta, Q, Y, U)
