@@ -8,9 +8,8 @@ the elementwise scalar batch, the Monte Carlo cost loop, the multiple-model bank
 engine and the node's pipeline, in its KF/RS modes and in the multiple-model mode over two
 copies of the model (``filter.mode: mm``; KF cases) — is listed in IMPLEMENTATIONS below and
 must give the same x̂, covariances, prediction and NIS on every case to TOL (relative to the
-data scale),
-and follow the same policy for a NaN sample and for a θ that becomes inadmissible along
-the path:
+data scale), and follow the same policy for a NaN sample and for a θ that becomes
+inadmissible along the path:
 
 * NaN: refused, never filtered. A step-at-a-time path raises ValueError and keeps its state
   (so the run continues as if the sample had never come); the pipeline counts it
