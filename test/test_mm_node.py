@@ -1,7 +1,9 @@
 """The estimator node in the multiple-model mode, across processes: a real rclpy client sets
 filter.mode mm through the parameter service while data flow, and reads ~/state and the
 model probabilities on ~/model; both equal the library's bank run on the same messages from
-the step the switch took effect at."""
+the step the switch took effect at. The messages and the node's own /parameter_events,
+written to a bag by rosbags' writer, replay (rs-bag replay's step engine, following the
+recorded change) to the node's numbers bit for bit, probabilities included."""
 
 import time
 
@@ -37,6 +39,9 @@ def test_mode_mm_set_at_run_time_publishes_the_bank_and_its_probabilities(ros_do
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
+    from rcl_interfaces.msg import ParameterEvent
+    from rclpy.serialization import serialize_message
+
     from msg_adapters import decode_probabilities, decode_vector_cov
     from ros_helpers import NodeProcess, spin_until, wait_matched
 
@@ -58,8 +63,9 @@ def test_mode_mm_set_at_run_time_publishes_the_bank_and_its_probabilities(ros_do
                 node.create_subscription(JointState, '/rs_estimator/model',
                                          lambda m: models.__setitem__(_stamp(m), m), qos)]
         pub = node.create_publisher(Vector3Stamped, '/mm_test/y', qos)
-        diags = []
+        diags, events = [], []
         node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+        node.create_subscription(ParameterEvent, '/parameter_events', events.append, qos)
         for s in subs:
             wait_matched(node, s, 1, 30.0, [est])
         wait_matched(node, pub, 1, 30.0, [est])
@@ -67,6 +73,7 @@ def test_mode_mm_set_at_run_time_publishes_the_bank_and_its_probabilities(ros_do
         # subscriber: two diagnostics periods of its executor have run those events.
         spin_until(node, lambda: len(diags) >= 2, 15.0, what='two /diagnostics')
         y = simulate(DAMAGED, N_KF + N_MM, seed=4).y[:, 0]
+        sent = []
         t0 = (time.time_ns() // 10 ** 9 - 5) * 10 ** 9       # in the past: never future
         stamps = [t0 + k * 10 ** 7 for k in range(N_KF + N_MM)]
 
@@ -75,6 +82,7 @@ def test_mode_mm_set_at_run_time_publishes_the_bank_and_its_probabilities(ros_do
             m.header.stamp.sec, m.header.stamp.nanosec = divmod(stamps[k], 10 ** 9)
             m.vector.x = float(y[k])
             pub.publish(m)
+            sent.append(serialize_message(m))
             spin_until(node, lambda: stamps[k] in states, 15.0, what=f'the estimate {k}')
 
         for k in range(N_KF):
@@ -84,6 +92,9 @@ def test_mode_mm_set_at_run_time_publishes_the_bank_and_its_probabilities(ros_do
         future = client.set_parameters([Parameter('filter.mode', value='mm')])
         spin_until(node, future.done, 15.0, what='set filter.mode')
         assert future.result().results[0].successful, future.result()
+        spin_until(node, lambda: any(e.node == '/rs_estimator' and any(
+            p.name == 'filter.mode' for p in e.changed_parameters) for e in events),
+            15.0, what='the parameter event of filter.mode')
         for k in range(N_KF, N_KF + N_MM):
             publish(k)
         spin_until(node, lambda: all(s in models for s in stamps[N_KF:]), 15.0,
@@ -114,3 +125,59 @@ def test_mode_mm_set_at_run_time_publishes_the_bank_and_its_probabilities(ros_do
         np.testing.assert_allclose(list(mu.values()), bank.probabilities, rtol=1e-10,
                                    atol=1e-13)
     assert bank.probabilities[1] > 0.9          # the data are the damaged model's
+
+    # rs-bag replay of the same messages and the node's recorded change: bit for bit.
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from rs_estimator.bag.replay import replay, variants
+    event = next(e for e in events if e.node == '/rs_estimator' and any(
+        p.name == 'filter.mode' for p in e.changed_parameters))
+    bag = tmp_path / 'mm_bag'
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        cy = w.add_connection('/mm_test/y', 'geometry_msgs/msg/Vector3Stamped',
+                              typestore=_typestore())
+        ce = w.add_connection('/parameter_events', 'rcl_interfaces/msg/ParameterEvent',
+                              typestore=_typestore())
+        for k, raw in enumerate(sent):
+            if k == N_KF:
+                w.write(ce, stamps[k] - 5_000_000, serialize_message(event))
+            w.write(cy, stamps[k], raw)
+    out = tmp_path / 'replayed'
+    res = replay(str(bag), variants(str(path)), output=str(out), progress=False)
+    assert res.engine == 'step' and res.warnings == [] and res.error is None
+    (r,) = res.results
+    assert np.array_equal(r.stamps, stamps)
+    for k, s in enumerate(stamps):
+        _, x, P = decode_vector_cov(states[s])
+        assert np.array_equal(r.x[k], x) and np.array_equal(r.P[k], P), k
+        if k >= N_KF:
+            assert np.array_equal(r.probabilities[k], list(
+                decode_probabilities(models[s]).values())), k
+        else:
+            assert np.all(np.isnan(r.probabilities[k]))
+    # and the output bag's /rs_estimator/model carries them, read back by rosbags
+    got = _read_model(out, '/rs_estimator/model')
+    assert [s for s, _ in got] == stamps
+    for (s, mu), k in zip(got, range(len(stamps))):
+        if k >= N_KF:
+            assert mu == decode_probabilities(models[s])
+        else:
+            assert mu == {}
+
+
+def _typestore():
+    from rosbags.typesys import Stores, get_typestore
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def _read_model(path, topic):
+    from rosbags.highlevel import AnyReader
+
+    from msg_adapters import decode_probabilities
+    out = []
+    with AnyReader([path], default_typestore=_typestore()) as r:
+        conns = [c for c in r.connections if c.topic == topic]
+        for c, t, raw in r.messages(connections=conns):
+            m = r.deserialize(raw, c.msgtype)
+            out.append((t, decode_probabilities(m)))
+    return out
