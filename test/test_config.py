@@ -24,7 +24,7 @@ BASE = {
 
 
 def test_shipped_configs_load_for_both_nodes():
-    names = ('default.yaml', 'example1.yaml', 'example2.yaml', 'damage.yaml')
+    names = ('default.yaml', 'example1.yaml', 'example2.yaml', 'damage.yaml', 'mm.yaml')
     paths = sorted(glob.glob(os.path.join(REPO, 'config', '*.yaml')))
     assert {os.path.basename(p) for p in paths} >= set(names)
     for path in (os.path.join(REPO, 'config', n) for n in names):

@@ -264,7 +264,7 @@ def test_shipped_configs_start_both_nodes(ros_domain):
     import time
     from ros_helpers import CONFIG_DIR
     procs = []
-    for name in ('default', 'example1', 'example2', 'damage'):
+    for name in ('default', 'example1', 'example2', 'damage', 'mm'):
         path = f'{CONFIG_DIR}/{name}.yaml'
         procs.append((NodeProcess('estimator_node', ros_domain, ['--params-file', path]),
                       'filter, N='))
