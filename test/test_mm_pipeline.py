@@ -246,3 +246,27 @@ def test_mode_mm_at_run_time_without_a_bank_is_refused_and_nothing_changes():
     with pytest.raises(ConfigError, match=r"filter.mode='mm' needs a bank"):
         pipe.apply({'filter.mode': 'mm'})
     assert pipe.mode == 'kf'
+
+
+def test_switching_mm_to_rs_starts_the_rs_filter_from_the_mixture():
+    """θ is checked against the bound from the bank's mixture (x̂_k, P_k), and the RS filter
+    switched to continues from it: (Σ_k^-1 - θQ)^-1 recomputed, as from the KF."""
+    from rs_estimator.filters import FilterState, RiskSensitiveFilter
+    y = simulate(DAMAGED, 60, seed=8).y[:, 0]
+    pipe = Pipeline(load_config(params(**{'filter.theta': 2.0})))
+    ests = feed(pipe, y, range(30))
+    d = pipe.diagnostics()
+    assert d['mode'] == 'mm' and d['mm.probability.nominal'] == ests[29].probabilities[0]
+    mixture = pipe.bank.combined_state()
+    with pytest.raises(ConfigError, match='largest admissible'):
+        pipe.apply({'filter.mode': 'rs', 'filter.theta': 1e6})
+    assert pipe.mode == 'mm'
+    pipe.set_mode('rs')
+    ests.update(feed(pipe, y, range(30, 60)))
+    rs = RiskSensitiveFilter(NOMINAL, theta=2.0, Q=np.eye(1))
+    rs.state = FilterState(**{**mixture.__dict__, 'P_prop': mixture.P})
+    rs.set_risk(2.0)
+    for k in range(30, 60):
+        rs.step([y[k]])
+        assert ests[k].mode == 'rs' and ests[k].probabilities is None
+        np.testing.assert_allclose(ests[k].x, rs.x, rtol=1e-13, atol=1e-15)
