@@ -245,7 +245,7 @@ def point_marker(marker, stamp_ns: int, frame_id: str, ns: str, x, fmap: FrameMa
                        (diameter, diameter, diameter))
 
 
-MODE_VALUE = {'kf': 0.0, 'rs': 1.0}
+MODE_VALUE = {'kf': 0.0, 'rs': 1.0, 'mm': 2.0}
 
 
 class PlotChannels:
@@ -255,7 +255,8 @@ class PlotChannels:
     ``[s, s.lower, s.upper]`` for each state s (x̂ ± k·sqrt(P_ss), so state i is at 3i, 3i+1,
     3i+2), then ``nis``, ``nis.lower``, ``nis.upper`` (the NIS of the step and the two-sided
     χ²_P quantiles at the consistency probability; NaN on a step without a NIS), ``theta``,
-    ``mode`` (0 kf, 1 rs), ``existence_margin`` (NaN in kf), then Â row-major (``A[i,j]``).
+    ``mode`` (0 kf, 1 rs, 2 mm), ``existence_margin`` (NaN in kf, mm), then Â row-major
+    (``A[i,j]``).
     """
 
     def __init__(self, state_names: Sequence[str], sigma: float,

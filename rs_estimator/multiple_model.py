@@ -135,6 +135,7 @@ class MultipleModelFilter:
         self.models = models
         self.switching = check_switching(switching, len(models))
         self._filters = [KalmanFilter(m, x0=x0, P0=P0) for m in models.models]
+        self._pred_cache = None
         self.reset()
 
     def reset(self):
@@ -195,6 +196,7 @@ class MultipleModelFilter:
                                      f'{len(self._filters)}')
         for f, m in zip(self._filters, models):
             f.set_model(m)
+        self._pred_cache = None
         self.models = ModelSet(models, probabilities=self.models.probabilities,
                                names=self.models.names)
 
@@ -222,30 +224,38 @@ class MultipleModelFilter:
         return FilterState(k=self.k, x=self._x, P=self._P, P_prop=self._P,
                            z=self.prediction(), x_pred=x_pred, P_pred=P_pred)
 
-    def _predicted(self, u=None):
-        """(weights, x̂_i,k+1|k, P_i,k+1|k): after IMM mixing with μΠ, else μ_k."""
+    def _predicted(self):
+        """(weights, x̂_i,k+1|k before G u_k, P_i,k+1|k): after IMM mixing with μΠ, else
+        with μ_k; computed once per state (the pipeline asks for both moments each step)."""
+        state = (self._mu, self._filters[0].state)
+        cached = self._pred_cache
+        if cached is not None and cached[0][0] is state[0] and cached[0][1] is state[1]:
+            return cached[1]
         filters = self._filters
         if self.switching is None or self.k < 0:
-            return (self._mu, np.stack([f.prediction(u) for f in filters]),
-                    np.stack([f.prediction_cov() for f in filters]))
-        c, x0, P0 = _mix(self._mu, self.switching, np.stack([f.x for f in filters]),
-                         np.stack([f.P for f in filters]))
-        xp, Pp = [], []
-        for f, xj, Pj in zip(filters, x0, P0):
-            m = f.model
-            Gu = m.input_term(u)
-            xp.append(m.A @ xj if Gu is None else m.A @ xj + Gu)
-            Pp.append(kernels.time_update(Pj, m.A, m.BBt))
-        return c, np.stack(xp), np.stack(Pp)
+            out = (self._mu, np.stack([f.prediction(None) for f in filters]),
+                   np.stack([f.prediction_cov() for f in filters]))
+        else:
+            c, x0, P0 = _mix(self._mu, self.switching, np.stack([f.x for f in filters]),
+                             np.stack([f.P for f in filters]))
+            out = (c, np.stack([f.model.A @ xj for f, xj in zip(filters, x0)]),
+                   np.stack([kernels.time_update(Pj, f.model.A, f.model.BBt)
+                             for f, Pj in zip(filters, P0)]))
+        self._pred_cache = (state, out)
+        return out
 
     def prediction(self, u=None) -> np.ndarray:
-        """x̂_k+1|k of the mixture given u_k."""
-        c, xp, Pp = self._predicted(u)
+        """x̂_k+1|k of the mixture given u_k: Σ_j c_j (A_j x̂⁰_j + G_j u_k)."""
+        c, xp, _ = self._predicted()
+        if u is not None:
+            Gu = [f.model.input_term(u) for f in self._filters]
+            if Gu[0] is not None:
+                xp = xp + np.stack(Gu)
         return np.einsum('i,in->n', c, xp)
 
     def prediction_cov(self) -> np.ndarray:
         """The covariance of the mixture's one-step prediction (moment-matched)."""
-        c, xp, Pp = self._predicted(None)
+        c, xp, Pp = self._predicted()
         return _combine(c, xp, Pp)[1]
 
     def step(self, y=None, u=None, rows=None) -> np.ndarray:
@@ -333,9 +343,13 @@ class ModelBank(MultipleModelFilter):
 
     def mean_model(self):
         """(Σ μ_i A_i, Σ μ_i C_i): the posterior mean of A and C over the bank."""
-        A = np.einsum('i,inm->nm', self._mu, np.stack([m.A for m in self.models.models]))
-        C = np.einsum('i,inm->nm', self._mu, np.stack([m.C for m in self.models.models]))
-        return A, C
+        stacks = self.__dict__.get('_stacks')
+        if stacks is None or stacks[0] is not self.models:
+            ms = self.models.models
+            stacks = self._stacks = (self.models, np.stack([m.A for m in ms]),
+                                     np.stack([m.C for m in ms]))
+        return (np.einsum('i,inm->nm', self._mu, stacks[1]),
+                np.einsum('i,inm->nm', self._mu, stacks[2]))
 
 
 def _stack(models: Sequence[LinearGaussianModel]):

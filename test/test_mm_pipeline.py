@@ -3,6 +3,7 @@ MultipleModelFilter (bit for bit) and against a bank written here from the missi
 filter of conftest (lost steps, partial rows, late samples); run-time switching kf <-> mm at
 a stated step; the configuration errors, each named."""
 
+import copy
 import math
 
 import numpy as np
@@ -65,6 +66,11 @@ def test_the_pipeline_in_mm_mode_is_the_library_bank_bit_for_bit(switching):
         np.testing.assert_array_equal(e.P, bank.P)
         np.testing.assert_array_equal(e.probabilities, bank.probabilities)
         assert math.isclose(e.probabilities.sum(), 1.0, rel_tol=1e-12)
+        # ~/prediction: the bank's own predict-only step (IMM: after mixing with μΠ)
+        ahead = copy.copy(bank)
+        ahead.step(None)
+        np.testing.assert_allclose(e.x_pred, ahead.x, rtol=1e-15, atol=1e-17)
+        np.testing.assert_allclose(e.P_pred, ahead.P, rtol=1e-15, atol=1e-17)
         # Â, Ĉ of ~/model: the posterior means over the bank
         np.testing.assert_allclose(e.A_hat, [[0.6 * bank.probabilities[0]
                                               + 0.97 * bank.probabilities[1]]], rtol=1e-15)
