@@ -276,3 +276,11 @@ def test_switching_mm_to_rs_starts_the_rs_filter_from_the_mixture():
         rs.step([y[k]])
         assert ests[k].mode == 'rs' and ests[k].probabilities is None
         np.testing.assert_allclose(ests[k].x, rs.x, rtol=1e-13, atol=1e-15)
+
+
+def test_a_prior_or_switching_matrix_without_a_bank_is_refused():
+    p = params(**{'filter.mode': 'kf', 'mm.models.names': []})
+    del p['mm.models.damaged.A']
+    with pytest.raises(ConfigError, match=r'mm.prior=\[0.7, 0.3\] is set but mm.models.names '
+                                          r'is empty'):
+        load_config(p)
