@@ -284,3 +284,22 @@ def test_a_prior_or_switching_matrix_without_a_bank_is_refused():
     with pytest.raises(ConfigError, match=r'mm.prior=\[0.7, 0.3\] is set but mm.models.names '
                                           r'is empty'):
         load_config(p)
+
+
+def test_the_model_layout_with_probabilities_reads_back_by_name():
+    """~/model filled as a message (where the CDR writer is not used): A, C, then
+    probability[<name>]; decode_indexed still finds A and C, decode_probabilities μ."""
+    from types import SimpleNamespace as NS
+
+    from msg_adapters import ModelLayout, decode_indexed, decode_probabilities
+    layout = ModelLayout(2, 1, 'map', ('nominal', 'damaged'))
+    msg = NS(header=NS(stamp=NS(sec=0, nanosec=0), frame_id=''), name=[], position=[])
+    A, C = np.array([[0.9, 0.1], [0.0, 0.8]]), np.array([[1.0, 0.5]])
+    layout.fill(msg, 3 * 10 ** 9 + 5, A, C, np.array([0.25, 0.75]))
+    assert msg.name == ['A[0,0]', 'A[0,1]', 'A[1,0]', 'A[1,1]', 'C[0,0]', 'C[0,1]',
+                        'probability[nominal]', 'probability[damaged]']
+    assert decode_probabilities(msg) == {'nominal': 0.25, 'damaged': 0.75}
+    got = decode_indexed(msg)
+    assert np.array_equal(got['A'], A) and np.array_equal(got['C'], C)
+    layout.fill(msg, 3 * 10 ** 9 + 5, A, C)
+    assert decode_probabilities(msg) == {} and len(msg.name) == 6
