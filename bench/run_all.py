@@ -1,6 +1,6 @@
 """Run every bench and write bench/results.md (the table the README includes).
 
-    .venv/bin/python bench/run_all.py [--quick] [--only filters,montecarlo,estimation,node,replay]
+    .venv/bin/python bench/run_all.py [--quick] [--only filters,montecarlo,estimation,node,replay,mm]
 
 Each bench runs in its own process with ``--json PATH`` (and ``--quick``). bench_filters.py
 and bench_montecarlo.py are rendered here. Other benches (bench_node.py, bench_replay.py)
@@ -24,7 +24,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 BENCHES = (('filters', 'bench_filters.py'), ('montecarlo', 'bench_montecarlo.py'),
            ('estimation', 'bench_estimation.py'), ('node', 'bench_node.py'),
-           ('replay', 'bench_replay.py'))
+           ('replay', 'bench_replay.py'), ('mm', 'bench_mm.py'))
 
 
 def run_bench(script: str, quick: bool, timeout: float):
