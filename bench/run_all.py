@@ -1,6 +1,6 @@
 """Run every bench and write bench/results.md (the table the README includes).
 
-    .venv/bin/python bench/run_all.py [--quick] \
+    .venv/bin/python bench/run_all.py [--quick]
         [--only filters,montecarlo,estimation,node,replay,mm]
 
 Each bench runs in its own process with ``--json PATH`` (and ``--quick``). bench_filters.py
