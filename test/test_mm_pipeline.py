@@ -303,3 +303,32 @@ def test_the_model_layout_with_probabilities_reads_back_by_name():
     assert np.array_equal(got['A'], A) and np.array_equal(got['C'], C)
     layout.fill(msg, 3 * 10 ** 9 + 5, A, C)
     assert decode_probabilities(msg) == {} and len(msg.name) == 6
+
+
+def test_the_nis_gate_in_mm_mode_predicts_through_an_outlier():
+    """The gate tests the mixture's NIS (ν̄'S̄⁻¹ν̄, the weights before the update): an outlier
+    is refused (counted gated) and its step is the bank's predict-only step."""
+    y = simulate(DAMAGED, 60, seed=6).y[:, 0].copy()
+    y[30] = 50.0
+    pipe = Pipeline(load_config(params(**{'gating.enabled': True,
+                                          'gating.probability': 0.999})))
+    ests = feed(pipe, y)
+    assert pipe.rejected == {'gated': 1} and ests[30].gated and ests[30].nis is None
+    bank = library_bank()
+    for k in range(60):
+        if k == 30:
+            ahead = copy.copy(bank)
+            ahead.step([y[k]])
+            assert ahead.nis > 10.83                 # χ²_1 at 0.999: the mixture's NIS
+            bank.step(None)
+        else:
+            w = bank.probabilities                   # the weights before the update
+            bank.step([y[k]])
+            assert ests[k].nis == bank.nis
+            nu = [f.innovation[0] for f in bank.filters]
+            S = [f.state.S[0, 0] for f in bank.filters]
+            nu_bar = w @ nu
+            S_bar = sum(wi * (Si + (ni - nu_bar) ** 2) for wi, Si, ni in zip(w, S, nu))
+            assert math.isclose(ests[k].nis, nu_bar ** 2 / S_bar, rel_tol=1e-12)
+        np.testing.assert_array_equal(ests[k].x, bank.x)
+        np.testing.assert_array_equal(ests[k].probabilities, bank.probabilities)
