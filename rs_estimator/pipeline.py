@@ -193,7 +193,8 @@ class Pipeline:
     @property
     def filter(self) -> FastStepper:
         """The active filter (a :class:`~rs_estimator.fast.FastStepper` over the KF or RS
-        filter; its ``state`` is the running estimate)."""
+        filter, or in mode mm the :class:`~rs_estimator.multiple_model.ModelBank`; its
+        ``state`` is the running estimate)."""
         return self._filters[self._mode]
 
     @property
@@ -606,7 +607,9 @@ class Pipeline:
 
         Keys: the ``dynamic`` entries of the ParamSpec table (:data:`rs_estimator.tuning.
         RUNTIME_SPECS`: ``filter.mode``, ``filter.theta``, ``filter.Q``, ``model.A/B/C/D/G``,
-        ``consistency.action``). Raises :class:`ConfigError` (nothing changed) otherwise.
+        ``consistency.action``). Raises :class:`ConfigError` (nothing changed) otherwise, and
+        for ``filter.mode`` mm without a bank. A change takes effect at the next step: the
+        steps before it are no longer re-run by a late sample (``too_late``).
         """
         c = parse_changes(changes, mode=self._mode, theta=self._rs.theta, Q=self._Q,
                           model=self._model, action=self._action)

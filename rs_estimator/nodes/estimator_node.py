@@ -13,8 +13,9 @@ each published while it has a subscriber, for every
 the node clock, predicted to the grid time t_k + m Δt by :meth:`Pipeline.predict_to`) and
 ``/diagnostics`` out (on wall time while ``use_sim_time`` waits for /clock). Service
 ``~/reset`` (std_srvs/Trigger).
-Run-time parameters: ``filter.mode``, ``filter.theta``, ``filter.Q``, ``model.A/B/C/D/G``,
-``consistency.action``; an inadmissible change is rejected with its reason, nothing changes.
+Run-time parameters: ``filter.mode`` (kf, rs, mm), ``filter.theta``, ``filter.Q``,
+``model.A/B/C/D/G``, ``consistency.action``; an inadmissible change is rejected with its
+reason, nothing changes; an accepted one takes effect at the next step.
 """
 
 from __future__ import annotations
