@@ -625,7 +625,11 @@ class Pipeline:
         self._check_model_admissible(c.model, c.theta, c.Q)
         # Everything validated: apply. From the next step on: no late sample re-runs a step
         # before the change from a state stored under the old parameters (or the old mode).
-        self._steps.forget_history()
+        # A change to the values already in force is none (replay applies the node's own
+        # write-backs of an automatic change, which the node's history did not forget).
+        if c.model is not self._model or c.theta != self._rs.theta or c.Q is not self._Q \
+                or c.mode != self._mode or c.action != self._action:
+            self._steps.forget_history()
         if c.model is not self._model:
             for f in self._filters.values():
                 f.set_model(c.model)

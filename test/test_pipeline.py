@@ -357,3 +357,25 @@ def test_unstamped_messages_within_one_clock_tick_share_one_step():
     stamped.on_measurement('/pos', vec_msg(t, 0.5))
     assert stamped.on_measurement('/pos', vec_msg(t, 0.7)) == []
     assert stamped.diagnostics()['rejected.duplicate'] == 1
+
+
+def test_a_change_to_the_values_in_force_keeps_the_history(data):
+    """Replay applies the node's own write-back of an automatic change (filter.mode after
+    fallback_kf, filter.theta after the last-resort clamp), values the pipeline already
+    runs: the history stays, so a late sample is re-filtered as it was live. A real change
+    makes the steps before it too_late."""
+    model, Y, _ = data
+    _, in_order = make(filter__mode='rs', filter__theta=0.5)
+    _, pipe = make(filter__mode='rs', filter__theta=0.5)
+    for k in range(30):
+        if k != 20:
+            in_order.on_measurement('/pos', vec_msg(T0_NS + k * DT_NS, float(Y[k, 0])))
+        if k not in (20, 25):
+            pipe.on_measurement('/pos', vec_msg(T0_NS + k * DT_NS, float(Y[k, 0])))
+    pipe.apply({'filter.theta': 0.5, 'filter.mode': 'rs'})
+    est = pipe.on_measurement('/pos', vec_msg(T0_NS + 25 * DT_NS, float(Y[25, 0])))
+    assert len(est) == 1 and pipe.diagnostics()['late_refiltered'] == 1 and not pipe.rejected
+    np.testing.assert_array_equal(est[0].x, in_order.filter.state.x)
+    pipe.apply({'filter.theta': 0.4})
+    assert pipe.on_measurement('/pos', vec_msg(T0_NS + 20 * DT_NS, float(Y[20, 0]))) == []
+    assert pipe.rejected == {'too_late': 1}
