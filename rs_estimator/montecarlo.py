@@ -73,6 +73,7 @@ def _to_float(num: int, den: int = 1) -> float:
 # chunks pay more for fresh pages than they save in calls (bench_montecarlo).
 CHUNK_RUNS = 1024
 MIN_CHUNK_RUNS = 128
+_COST_BLOCK = 64     # steps per block of the N = 1 cost loop (3 (block, runs) buffers, in L2)
 _BLOCK = 64          # seeds drawn seed-major into a cache-sized block, then copied time-major
 _WORKSPACE = threading.local()
 
@@ -199,6 +200,13 @@ def draw_noise(seeds: Sequence[int], T: int, n_noise: int, N: int = 0, prior=Non
         Fp = covariance_factor('prior covariance', prior[1])
         X0 = np.empty((S, N))
     blk = _buffer('block', (min(S, _BLOCK), T, n_noise), reuse)
+    if not runs_last and T and S:
+        # a step's n_noise doubles as one opaque item: the transposing copy then moves
+        # 8 n_noise bytes per item, where float items gave numpy an inner loop of length
+        # n_noise (5x slower for L + M = 2, bench_montecarlo); the bytes are the same
+        item = np.dtype(f'V{8 * n_noise}')
+        noise_items = noise.view(item)[..., 0]                 # (T, S)
+        blk_items = blk.view(item)[..., 0]                     # (block, T)
     gens = _generators(seeds)
     for lo in range(0, S, _BLOCK):
         hi = min(S, lo + _BLOCK)
@@ -210,7 +218,7 @@ def draw_noise(seeds: Sequence[int], T: int, n_noise: int, N: int = 0, prior=Non
         if runs_last:
             noise[:, :, lo:hi] = blk[:hi - lo].transpose(1, 2, 0)
         else:
-            noise[:, lo:hi] = blk[:hi - lo].transpose(1, 0, 2)
+            noise_items[:, lo:hi] = blk_items[:hi - lo].T
     return X0, noise
 
 
@@ -976,6 +984,10 @@ def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
     if seq.error is not None and T1 > seq.n:
         raise seq.error
     n_tv = min(T1, seq.n - 1 if seq.steady else seq.n)
+    if N == 1 and P == 1:
+        acc, acc_o, acc_n = _scalar_sums(model, Y[:, :, 0], seq, n_tv, x0, Xt[:, :, 0],
+                                         output_error, None if U is None else U[:, 0, 0])
+        return _finish_costs(acc, acc_o, acc_n, T1 - 1)
     Ft = np.ascontiguousarray(seq.F.transpose(0, 2, 1))
     Kt = np.ascontiguousarray(seq.K.transpose(0, 2, 1))               # (n, P, N)
     Ct = np.ascontiguousarray(model.C.T)
@@ -1014,18 +1026,90 @@ def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
             np.subtract(Y[k], eo, out=eo)
             eo *= eo
             acc_o += eo
-    T = T1 - 1
-    cost = (acc[:, 0] if N == 1 else acc.sum(axis=1)) / T
+    return _finish_costs(acc.sum(axis=1), None if acc_o is None else acc_o.sum(axis=1),
+                         None if acc_n is None else acc_n.sum(axis=1), T1 - 1)
+
+
+def _scalar_sums(model, y, seq, n_tv, x0, xt, output_error, u):
+    """The sums of :func:`_costs` for N = P = 1 over (T+1, R) records y and truth xt.
+
+    The same arithmetic in the same order as the general loop (x̂_k = f_k x̂_k-1 + K_k y_k,
+    then the squared errors added over k = 1..T in order), with fewer numpy calls per step:
+    a 1 x 1 product is a multiply by a float (one rounding either way, and 5x cheaper than
+    matmul's call), K_k y_k and the errors are computed for a block of steps at once, and
+    the sums of a block are one ``add.reduce`` over its rows (see ``add_rows``: in order).
+    Two numpy calls per step remain; the (block, R) buffers stay in cache."""
+    T1, R = y.shape
+    f_all, k_all = seq.F[:, 0, 0], seq.K[:, 0, 0]
+    c = float(model.C[0, 0])
+    x = np.array(np.broadcast_to(np.asarray(x0, dtype=float), (R, 1))[:, 0])
+    B = min(_COST_BLOCK, T1)
+    xh_buf = _buffer('cost_xh', (B, R), True)
+    ky_buf = _buffer('cost_ky', (B, R), True)
+    d_buf = _buffer('cost_d', (B, R), True)
+    acc = np.zeros(R)
+    acc_o = np.zeros(R) if output_error else None
+    acc_n = np.zeros(R) if u is not None else None
+
+    def add_rows(d, into):
+        # into + d_0 + d_1 + ... in this order, per run. add.reduce over the rows adds them
+        # one after the other (its inner loop runs along the runs), 3x cheaper than a row
+        # loop here; with one run the reduction axis would be its inner loop, summed
+        # pairwise, so one run is added row by row. (add.accumulate is sequential too but
+        # strides down the columns: 20x slower.)
+        if R == 1:
+            for row in d:
+                into += row
+            return
+        d[0] += into
+        np.add.reduce(d, axis=0, out=into)
+
+    for k0 in range(0, T1, B):
+        k1 = min(T1, k0 + B)
+        nb = k1 - k0
+        i = np.arange(k0, k1)
+        i[i >= n_tv] = seq.n - 1
+        ky, xh = ky_buf[:nb], xh_buf[:nb]
+        np.multiply(y[k0:k1], k_all[i][:, None], out=ky)
+        for j, f in enumerate(f_all[i].tolist()):
+            o = xh[j]
+            np.multiply(x, f, out=o)
+            o += ky[j]
+            x = o
+        x = x.copy() if k1 < T1 else x        # the next block overwrites the buffer
+        s = 1 if k0 == 0 else 0                # the costs start at k = 1
+        if nb == s:
+            continue
+        d = d_buf[:nb - s]
+        np.subtract(xt[k0 + s:k1], xh[s:], out=d)
+        if u is not None:                      # NEES: (e_k u_k)² = e_k Σ_k^-1 e_k
+            z = ky[:nb - s]                    # K y is spent: reuse its rows
+            np.multiply(d, u[i[s:]][:, None], out=z)
+            z *= z
+            add_rows(z, acc_n)
+        d *= d
+        add_rows(d, acc)
+        if output_error:
+            np.multiply(xh[s:], c, out=d)
+            np.subtract(y[k0 + s:k1], d, out=d)
+            d *= d
+            add_rows(d, acc_o)
+    return acc, acc_o, acc_n
+
+
+def _finish_costs(acc, acc_o, acc_n, T):
+    """(W^m, output error or None, NEES or None) per run from the sums over k = 1..T."""
+    cost = acc / T
     if not np.all(np.isfinite(cost)):
         # a non-finite sample reaches every later x̂, so the sums show it at no extra cost:
         # the step's policy (a NaN is refused, never filtered) holds here too
         bad = np.flatnonzero(~np.isfinite(cost))
         raise ValueError(f'Monte Carlo: non-finite entries in the records or the states of '
                          f'runs {bad[:5].tolist()} (an unstable or overflowing true model?)')
-    nees = None if U is None else (acc_n[:, 0] if N == 1 else acc_n.sum(axis=1)) / T
-    if not output_error:
+    nees = None if acc_n is None else acc_n / T
+    if acc_o is None:
         return cost, None, nees
-    return cost, (acc_o[:, 0] if P == 1 else acc_o.sum(axis=1)) / T, nees
+    return cost, acc_o / T, nees
 
 
 __all__ = ['CHUNK_RUNS', 'MIN_CHUNK_RUNS', 'ExistenceError', 'SweepIncomplete', 'SweepResult',

@@ -108,6 +108,43 @@ def test_per_run_costs_equal_serial_filters():
     np.testing.assert_array_equal(r.rs_better_fraction(), better)
 
 
+def test_scalar_costs_are_the_step_recursion_summed_in_order_whatever_the_chunk():
+    """N = P = 1: W^m, output error and NEES of each run are those of a plain float loop over
+    k (x̂_k = F_k x̂_k-1 + K_k y_k from the sweep's gain sequence, squared errors added for
+    k = 1..T in order), bit for bit, in chunks of 1, 2, 5 runs and all of them."""
+    from rs_estimator.fast import gain_sequence
+    T, seeds, thetas = 90, range(11), [0.0, 0.4]
+    true = ModelSet([BASE.replace(A=0.8), LinearGaussianModel(0.95, 1.3, 0.7, 1.1)])
+    kw = dict(filter_x0=0.3, filter_P0=3.0, nees=True)
+    whole = run_sweep(ASSUMED, true, thetas, seeds, T, **kw)
+    for c in (1, 2, 5):
+        assert_same_sweep(run_sweep(ASSUMED, true, thetas, seeds, T, chunk_runs=c, **kw), whole)
+    c = float(ASSUMED.C[0, 0])
+    for t, theta in enumerate(thetas):
+        seq = gain_sequence(ASSUMED, theta, None, 3.0, max_steps=T + 1)
+        n_tv = seq.n - 1 if seq.steady else seq.n
+        u = montecarlo._nees_factor(seq)[:, 0, 0].tolist()
+        for m, (_, tm, _) in enumerate(true):
+            nees_runs = []
+            for s in seeds:
+                sim = simulate(tm, T + 1, seed=s)
+                xh, wm, oe, nees = 0.3, 0.0, 0.0, 0.0
+                for k in range(T + 1):
+                    i = k if k < n_tv else seq.n - 1
+                    xh = float(seq.F[i, 0, 0]) * xh + float(seq.K[i, 0, 0]) * sim.y[k, 0]
+                    if k:
+                        e = sim.x[k, 0] - xh
+                        z = e * u[i]
+                        nees += z * z
+                        wm += e * e
+                        o = sim.y[k, 0] - c * xh
+                        oe += o * o
+                assert whole.wm[0, t, m, s] == wm / T
+                assert whole.oe[0, t, m, s] == oe / T
+                nees_runs.append(nees / T)
+            assert whole.stats.nees1[0, t, m] == exact_sum(nees_runs)
+
+
 def test_expected_cost_equals_metrics_expected_cost():
     seeds = range(40)
     T = 100
