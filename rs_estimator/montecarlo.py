@@ -346,6 +346,10 @@ def _simulate_runs_last(model, eps, X0, x0, Gu, reuse):
     return X, Y
 
 
+def _is_scalar(model: LinearGaussianModel) -> bool:
+    return all(m.shape == (1, 1) for m in (model.A, model.B, model.C, model.D))
+
+
 def _is_one(M: np.ndarray) -> bool:
     return M.shape == (1, 1) and M[0, 0] == 1.0
 
@@ -722,14 +726,24 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
                                           spec.prior, reuse=True,
                                           runs_last=true_model.n_states > 1 and
                                           not spec.exact)}
-        X, Y = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
-                             exact=spec.exact, noise=noises[L, Mw], reuse=True)
-        t1, c1 = time.perf_counter(), time.thread_time()
+        U = spec.nees_U
+        keys = [(a, t) for a in range(A_) for t in [None] + list(range(TH))
+                if t is None or (spec.admissible[a, t] and spec.thetas[t] != 0.0)]
+        if not spec.exact and _is_scalar(true_model):
+            # simulated and filtered a block of steps at a time: the simulation's time is
+            # all but what the filters' blocks took (fw, fc)
+            costs, (fw, fc) = _fused_scalar(spec, true_model, noises[L, Mw], keys)
+            sim_w = time.perf_counter() - t0 - fw
+            sim_c = time.thread_time() - c0 - fc
+        else:
+            X, Y = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
+                                 exact=spec.exact, noise=noises[L, Mw], reuse=True)
+            sim_w, sim_c = time.perf_counter() - t0, time.thread_time() - c0
+            costs = {(a, t): _costs(spec.assumed[a], Y, spec.seqs[a, t], spec.fx0, X,
+                                    spec.output_error, None if U is None else U[a, t])
+                     for a, t in keys}
         for a, model in enumerate(spec.assumed):
-            U = spec.nees_U
-            kf_cost, kf_out, kf_nees = _costs(model, Y, spec.seqs[a, None], spec.fx0, X,
-                                              spec.output_error,
-                                              None if U is None else U[a, None])
+            kf_cost, kf_out, kf_nees = costs[a, None]
             kf_cost = kf_cost[:R]
             stats.kf_n[a, m] += R
             stats.kf_wm1[a, m] += exact_sum(kf_cost)
@@ -748,9 +762,7 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
                 if spec.thetas[t] == 0.0:
                     cost, out, nees = kf_cost, kf_out, kf_nees
                 else:
-                    cost, out, nees = _costs(model, Y, spec.seqs[a, t], spec.fx0, X,
-                                             spec.output_error,
-                                             None if U is None else U[a, t])
+                    cost, out, nees = costs[a, t]
                     run_steps += R * (T + 1)
                 if nees is not None:
                     nees = nees[:R]
@@ -770,15 +782,46 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
                     wm[a, t, m] = cost
                     if out is not None:
                         oe[a, t, m] = out
-        t_sim += t1 - t0
-        t_filt += time.perf_counter() - t1
-        c_sim += c1 - c0
-        c_filt += time.thread_time() - c1
+        t_sim += sim_w
+        t_filt += time.perf_counter() - t0 - sim_w
+        c_sim += sim_c
+        c_filt += time.thread_time() - c0 - sim_c
     # wall and CPU seconds: on a shared machine the CPU time is the cost of the work itself
     return _Chunk(stats, wm, oe, wm_kf, {'simulate_s': t_sim, 'filter_s': t_filt,
                                          'simulate_cpu_s': c_sim, 'filter_cpu_s': c_filt,
                                          'filter_run_steps': run_steps,
                                          'simulate_run_steps': (m_hi - m_lo) * R * (T + 1)})
+
+
+def _fused_scalar(spec: _SweepSpec, true_model, noise, keys):
+    """The costs (:func:`_costs`) of every filter ``keys`` = (assumed, θ index or None for
+    the KF) on the scalar plant's records, simulated and filtered together a block of
+    :data:`_COST_BLOCK` steps at a time (:class:`_ScalarPlant`, :class:`_ScalarCost`): one
+    pass over the records while they are in cache, and no (T, runs) array of them at all
+    (a chunk's x and y were 16 MB of memory to map afresh and stream through per filter).
+    The numbers are those of simulate_runs + _costs, bit for bit. Returns the costs and
+    the (wall, CPU) seconds of the filters' blocks."""
+    T1, R = spec.T + 1, noise[1].shape[1]
+    plant = _ScalarPlant(true_model, noise, spec.x0)
+    U = spec.nees_U
+    sums = {(a, t): _ScalarCost(spec.assumed[a], spec.seqs[a, t], T1, spec.fx0, R,
+                                spec.output_error, None if U is None else U[a, t][:, 0, 0])
+            for a, t in keys}
+    B = min(_COST_BLOCK, T1)
+    Xb, Yb = _buffer('plant_x', (B, R), True), _buffer('plant_y', (B, R), True)
+    fw = fc = 0.0
+    for k0 in range(0, T1, B):
+        nb = min(B, T1 - k0)
+        X, Y = Xb[:nb], Yb[:nb]
+        plant.block(k0, X, Y)
+        w, c = time.perf_counter(), time.thread_time()
+        for s in sums.values():
+            s.add(k0, Y, X)
+        fw += time.perf_counter() - w
+        fc += time.thread_time() - c
+    w, c = time.perf_counter(), time.thread_time()
+    costs = {key: s.result(T1 - 1) for key, s in sums.items()}
+    return costs, (fw + time.perf_counter() - w, fc + time.thread_time() - c)
 
 
 def _inside(values: np.ndarray, bounds) -> int:
@@ -985,9 +1028,11 @@ def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
         raise seq.error
     n_tv = min(T1, seq.n - 1 if seq.steady else seq.n)
     if N == 1 and P == 1:
-        acc, acc_o, acc_n = _scalar_sums(model, Y[:, :, 0], seq, n_tv, x0, Xt[:, :, 0],
-                                         output_error, None if U is None else U[:, 0, 0])
-        return _finish_costs(acc, acc_o, acc_n, T1 - 1)
+        sums = _ScalarCost(model, seq, T1, x0, R, output_error,
+                           None if U is None else U[:, 0, 0])
+        for k0 in range(0, T1, _COST_BLOCK):
+            sums.add(k0, Y[k0:k0 + _COST_BLOCK, :, 0], Xt[k0:k0 + _COST_BLOCK, :, 0])
+        return sums.result(T1 - 1)
     Ft = np.ascontiguousarray(seq.F.transpose(0, 2, 1))
     Kt = np.ascontiguousarray(seq.K.transpose(0, 2, 1))               # (n, P, N)
     Ct = np.ascontiguousarray(model.C.T)
@@ -1030,71 +1075,130 @@ def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
                          None if acc_n is None else acc_n.sum(axis=1), T1 - 1)
 
 
-def _scalar_sums(model, y, seq, n_tv, x0, xt, output_error, u):
-    """The sums of :func:`_costs` for N = P = 1 over (T+1, R) records y and truth xt.
+class _ScalarCost:
+    """The sums of :func:`_costs` for N = P = 1, fed a block of steps at a time (``add``).
 
     The same arithmetic in the same order as the general loop (x̂_k = f_k x̂_k-1 + K_k y_k,
     then the squared errors added over k = 1..T in order), with fewer numpy calls per step:
     a 1 x 1 product is a multiply by a float (one rounding either way, and 5x cheaper than
     matmul's call), K_k y_k and the errors are computed for a block of steps at once, and
-    the sums of a block are one ``add.reduce`` over its rows (see ``add_rows``: in order).
-    Two numpy calls per step remain; the (block, R) buffers stay in cache."""
-    T1, R = y.shape
-    f_all, k_all = seq.F[:, 0, 0], seq.K[:, 0, 0]
-    c = float(model.C[0, 0])
-    x = np.array(np.broadcast_to(np.asarray(x0, dtype=float), (R, 1))[:, 0])
-    B = min(_COST_BLOCK, T1)
-    xh_buf = _buffer('cost_xh', (B, R), True)
-    ky_buf = _buffer('cost_ky', (B, R), True)
-    d_buf = _buffer('cost_d', (B, R), True)
-    acc = np.zeros(R)
-    acc_o = np.zeros(R) if output_error else None
-    acc_n = np.zeros(R) if u is not None else None
+    the sums of a block are one ``add.reduce`` over its rows (see :func:`_add_rows`: in
+    order). Two numpy calls per step remain; the (block, R) buffers stay in cache and are
+    this thread's workspace, shared by every instance (only x̂ is carried between blocks).
+    """
 
-    def add_rows(d, into):
-        # into + d_0 + d_1 + ... in this order, per run. add.reduce over the rows adds them
-        # one after the other (its inner loop runs along the runs), 3x cheaper than a row
-        # loop here; with one run the reduction axis would be its inner loop, summed
-        # pairwise, so one run is added row by row. (add.accumulate is sequential too but
-        # strides down the columns: 20x slower.)
-        if R == 1:
-            for row in d:
-                into += row
-            return
-        d[0] += into
-        np.add.reduce(d, axis=0, out=into)
+    def __init__(self, model, seq, T1, x0, R, output_error, u):
+        if seq.error is not None and T1 > seq.n:
+            raise seq.error
+        self.n_tv = min(T1, seq.n - 1 if seq.steady else seq.n)
+        self.last = seq.n - 1
+        self.f, self.k = seq.F[:, 0, 0], seq.K[:, 0, 0]
+        self.c = float(model.C[0, 0])
+        self.u = u
+        self.x = np.array(np.broadcast_to(np.asarray(x0, dtype=float), (R, 1))[:, 0])
+        self.acc = np.zeros(R)
+        self.acc_o = np.zeros(R) if output_error else None
+        self.acc_n = np.zeros(R) if u is not None else None
 
-    for k0 in range(0, T1, B):
-        k1 = min(T1, k0 + B)
-        nb = k1 - k0
-        i = np.arange(k0, k1)
-        i[i >= n_tv] = seq.n - 1
-        ky, xh = ky_buf[:nb], xh_buf[:nb]
-        np.multiply(y[k0:k1], k_all[i][:, None], out=ky)
-        for j, f in enumerate(f_all[i].tolist()):
+    def add(self, k0: int, y: np.ndarray, xt: np.ndarray):
+        """Steps k0 .. k0 + len(y) - 1: y and the true x of those steps, (nb, R) each."""
+        nb, R = y.shape
+        i = np.arange(k0, k0 + nb)
+        i[i >= self.n_tv] = self.last
+        ky = _buffer('cost_ky', (nb, R), True)
+        xh = _buffer('cost_xh', (nb, R), True)
+        np.multiply(y, self.k[i][:, None], out=ky)
+        x = self.x
+        for j, f in enumerate(self.f[i].tolist()):
             o = xh[j]
             np.multiply(x, f, out=o)
             o += ky[j]
             x = o
-        x = x.copy() if k1 < T1 else x        # the next block overwrites the buffer
-        s = 1 if k0 == 0 else 0                # the costs start at k = 1
+        self.x[...] = x                         # the next user of the buffer overwrites it
+        s = 1 if k0 == 0 else 0                 # the costs start at k = 1
         if nb == s:
-            continue
-        d = d_buf[:nb - s]
-        np.subtract(xt[k0 + s:k1], xh[s:], out=d)
-        if u is not None:                      # NEES: (e_k u_k)² = e_k Σ_k^-1 e_k
-            z = ky[:nb - s]                    # K y is spent: reuse its rows
-            np.multiply(d, u[i[s:]][:, None], out=z)
+            return
+        d = _buffer('cost_d', (nb - s, R), True)
+        np.subtract(xt[s:], xh[s:], out=d)
+        if self.u is not None:                  # NEES: (e_k u_k)² = e_k Σ_k^-1 e_k
+            z = ky[:nb - s]                     # K y is spent: reuse its rows
+            np.multiply(d, self.u[i[s:]][:, None], out=z)
             z *= z
-            add_rows(z, acc_n)
+            _add_rows(z, self.acc_n)
         d *= d
-        add_rows(d, acc)
-        if output_error:
-            np.multiply(xh[s:], c, out=d)
-            np.subtract(y[k0 + s:k1], d, out=d)
+        _add_rows(d, self.acc)
+        if self.acc_o is not None:
+            np.multiply(xh[s:], self.c, out=d)
+            np.subtract(y[s:], d, out=d)
             d *= d
-            add_rows(d, acc_o)
-    return acc, acc_o, acc_n
+            _add_rows(d, self.acc_o)
+
+    def result(self, T: int):
+        return _finish_costs(self.acc, self.acc_o, self.acc_n, T)
+
+
+def _add_rows(d: np.ndarray, into: np.ndarray):
+    """into + d_0 + d_1 + ... in this order, per run (column). add.reduce over the rows adds
+    them one after the other (its inner loop runs along the runs), 3x cheaper than a row
+    loop here; with one run the reduction axis would be its inner loop, summed pairwise,
+    so one run is added row by row. (add.accumulate is sequential too but strides down
+    the columns: 20x slower.)"""
+    if d.shape[1] == 1:
+        for row in d:
+            into += row
+        return
+    d[0] += into
+    np.add.reduce(d, axis=0, out=into)
+
+
+class _ScalarPlant:
+    """x_k and y_k of (2.1) for a scalar plant, a block of steps at a time (``block``),
+    from :func:`draw_noise`'s (X0, (T, S, 2)) pair: :func:`simulate_runs`' arithmetic
+    (x_k+1 = a x_k + b w_k+1, y_k = c x_k + d v_k, each product one rounding), so the
+    records of ``simulate``, bit for bit, without holding more than a block of them."""
+
+    def __init__(self, model, noise, x0=None):
+        X0, eps = noise
+        self.T, S, _ = eps.shape
+        self.a, self.b, self.c, self.d = (float(M[0, 0]) for M in
+                                          (model.A, model.B, model.C, model.D))
+        self.V, self.W = eps[:, :, 0], eps[:, :, 1]
+        if X0 is not None:
+            self.x = np.array(X0[:, 0])
+        elif x0 is not None:
+            self.x = np.full(S, float(np.asarray(x0, dtype=float).reshape(1)[0]))
+        else:
+            self.x = np.zeros(S)
+
+    def block(self, k0: int, X: np.ndarray, Y: np.ndarray):
+        """Fill X and Y (nb, S) with x_k, y_k for k = k0 .. k0 + nb - 1."""
+        nb = X.shape[0]
+        k1 = k0 + nb
+        a = self.a
+        bw = self.W[k0:k1] if self.b == 1.0 else np.multiply(
+            self.W[k0:k1], self.b, out=_buffer('plant_bw', (nb, X.shape[1]), True))
+        X[0] = self.x
+        rows = list(X)
+        for j in range(1, nb):
+            if a != 1.0:                        # 1.0 * x is x: skip the multiply
+                np.multiply(rows[j - 1], a, out=rows[j])
+                rows[j] += bw[j - 1]
+            else:
+                np.add(rows[j - 1], bw[j - 1], out=rows[j])
+        if k1 < self.T:                         # x_k1 = a x_k1-1 + b w_k1, the next block's
+            if a != 1.0:
+                np.multiply(rows[-1], a, out=self.x)
+                self.x += bw[nb - 1]
+            else:
+                np.add(rows[-1], bw[nb - 1], out=self.x)
+        V = self.V[k0:k1]
+        dv = V if self.d == 1.0 else np.multiply(V, self.d, out=_buffer(
+            'plant_dv', X.shape, True))
+        if self.c == 1.0:
+            np.add(X, dv, out=Y)               # C x + D v in one pass when C x is x
+        else:
+            np.multiply(X, self.c, out=Y)
+            Y += dv
 
 
 def _finish_costs(acc, acc_o, acc_n, T):
