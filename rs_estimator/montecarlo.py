@@ -1108,11 +1108,10 @@ class _ScalarCost:
         ky = _buffer('cost_ky', (nb, R), True)
         xh = _buffer('cost_xh', (nb, R), True)
         np.multiply(y, self.k[i][:, None], out=ky)
-        x = self.x
-        for j, f in enumerate(self.f[i].tolist()):
-            o = xh[j]
-            np.multiply(x, f, out=o)
-            o += ky[j]
+        x, mul = self.x, np.multiply
+        for o, kyj, f in zip(list(xh), list(ky), self.f[i].tolist()):
+            mul(x, f, out=o)
+            o += kyj
             x = o
         self.x[...] = x                         # the next user of the buffer overwrites it
         s = 1 if k0 == 0 else 0                 # the costs start at k = 1
@@ -1178,19 +1177,20 @@ class _ScalarPlant:
         bw = self.W[k0:k1] if self.b == 1.0 else np.multiply(
             self.W[k0:k1], self.b, out=_buffer('plant_bw', (nb, X.shape[1]), True))
         X[0] = self.x
-        rows = list(X)
-        for j in range(1, nb):
+        rows, bws = list(X), list(bw)
+        mul, add = np.multiply, np.add
+        for prev, nxt, w in zip(rows, rows[1:], bws):
             if a != 1.0:                        # 1.0 * x is x: skip the multiply
-                np.multiply(rows[j - 1], a, out=rows[j])
-                rows[j] += bw[j - 1]
+                mul(prev, a, out=nxt)
+                nxt += w
             else:
-                np.add(rows[j - 1], bw[j - 1], out=rows[j])
+                add(prev, w, out=nxt)
         if k1 < self.T:                         # x_k1 = a x_k1-1 + b w_k1, the next block's
             if a != 1.0:
-                np.multiply(rows[-1], a, out=self.x)
-                self.x += bw[nb - 1]
+                mul(rows[-1], a, out=self.x)
+                self.x += bws[-1]
             else:
-                np.add(rows[-1], bw[nb - 1], out=self.x)
+                add(rows[-1], bws[-1], out=self.x)
         V = self.V[k0:k1]
         dv = V if self.d == 1.0 else np.multiply(V, self.d, out=_buffer(
             'plant_dv', X.shape, True))
