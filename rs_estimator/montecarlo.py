@@ -311,11 +311,12 @@ def simulate_runs(model: LinearGaussianModel, T: int, seeds: Sequence[int], x0=N
     return X, Y
 
 
-def _simulate_runs_last(model, eps, X0, x0, Gu, reuse):
+def _simulate_runs_last(model, eps, X0, x0, Gu, reuse, time_major=True):
     """The N > 1 recursion with the runs along the last axis: a step is A (N, N) times the
     (N, S) states, one BLAS product whose long dimension is the runs (4x faster here than
     (S, N) @ (N, N), bench_montecarlo), then B w the same way; X and Y are copied to the
-    time-major (T, S, .) layout of the filter at the end."""
+    time-major (T, S, .) layout at the end (``time_major=False``: XT (T, N, S) and
+    YT (T, P, S) as they are, for :func:`_costs_runs_last`)."""
     T, _, S = eps.shape
     N, L, P = model.n_states, model.D.shape[1], model.n_outputs
     VT, WT = eps[:, :L], eps[:, L:]
@@ -335,15 +336,36 @@ def _simulate_runs_last(model, eps, X0, x0, Gu, reuse):
         if Gu is not None:
             XT[k + 1] += Gu[k][:, None]
     YT = _buffer('YT', (T, P, S), reuse)
-    np.matmul(model.C, XT, out=YT)
     DV = _buffer('DVT', (T, P, S), reuse)
-    np.matmul(model.D, VT, out=DV)
+    if P == 1:
+        _row_product(model.C[0], XT, YT[:, 0], DV[:, 0])
+        _row_product(model.D[0], VT, DV[:, 0])
+    else:
+        np.matmul(model.C, XT, out=YT)
+        np.matmul(model.D, VT, out=DV)
     YT += DV
+    if not time_major:
+        return XT, YT
     X = _buffer('X', (T, S, N), reuse)
     X[...] = XT.transpose(0, 2, 1)
     Y = _buffer('Y', (T, S, P), reuse)
     Y[...] = YT.transpose(0, 2, 1)
     return X, Y
+
+
+def _row_product(c: np.ndarray, Z: np.ndarray, out: np.ndarray,
+                 tmp: Optional[np.ndarray] = None) -> np.ndarray:
+    """c' z for every run, Z (..., n, S) -> out (..., S): c_0 z_0 + c_1 z_1 + ... in this
+    order, each term one rounding. A (1, n) @ (n, S) product would go through BLAS's
+    matrix-vector kernel, whose rounding of a run depends on its place in the chunk (so on
+    the chunk size); this does not. ``tmp``: scratch of out's shape (allocated if None)."""
+    np.multiply(Z[..., 0, :], c[0], out=out)
+    if c.shape[0] > 1:
+        tmp = np.empty_like(out) if tmp is None else tmp
+        for j in range(1, c.shape[0]):
+            np.multiply(Z[..., j, :], c[j], out=tmp)
+            out += tmp
+    return out
 
 
 def _is_scalar(model: LinearGaussianModel) -> bool:
@@ -735,6 +757,16 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
             costs, (fw, fc) = _fused_scalar(spec, true_model, noises[L, Mw], keys)
             sim_w = time.perf_counter() - t0 - fw
             sim_c = time.thread_time() - c0 - fc
+        elif not spec.exact and true_model.n_states > 1:
+            X0, eps = noises[L, Mw]
+            x0 = None if spec.x0 is None else spec.x0.reshape(true_model.n_states)
+            XT, YT = _simulate_runs_last(true_model, eps, X0, x0, None, True,
+                                         time_major=False)
+            sim_w, sim_c = time.perf_counter() - t0, time.thread_time() - c0
+            costs = {(a, t): _costs_runs_last(spec.assumed[a], YT, spec.seqs[a, t], spec.fx0,
+                                              XT, spec.output_error,
+                                              None if U is None else U[a, t])
+                     for a, t in keys}
         else:
             X, Y = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
                                  exact=spec.exact, noise=noises[L, Mw], reuse=True)
@@ -1043,6 +1075,7 @@ def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
     acc = np.zeros((R, N))
     acc_o = np.zeros((R, P)) if output_error else None
     eo = np.empty((R, P))
+    otmp = np.empty(R)
     acc_n = np.zeros((R, N)) if U is not None else None
     zn = np.empty((R, N))
     for k in range(T1):
@@ -1067,12 +1100,69 @@ def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
         tmp *= tmp
         acc += tmp
         if output_error:
-            np.matmul(x, Ct, out=eo)
+            if P == 1:                  # c x̂ term by term: see _row_product
+                _row_product(Ct[:, 0], x.T, eo[:, 0], otmp)
+            else:
+                np.matmul(x, Ct, out=eo)
             np.subtract(Y[k], eo, out=eo)
             eo *= eo
             acc_o += eo
     return _finish_costs(acc.sum(axis=1), None if acc_o is None else acc_o.sum(axis=1),
                          None if acc_n is None else acc_n.sum(axis=1), T1 - 1)
+
+
+def _costs_runs_last(model, YT, seq, x0, XT, output_error=True, U=None):
+    """:func:`_costs` for N > 1 on records with the runs along the last axis, YT (T+1, P, R)
+    and XT (T+1, N, R), as :func:`_simulate_runs_last` leaves them: x̂ is (N, R), so each
+    step's products F_k x̂, K_k y_k, C x̂ (and U_k' e for the NEES) are (N, N) times (N, R),
+    the runs the long dimension (20 against 34 ns per run-step for N = 6 in the time-major
+    layout here, bench_montecarlo), and the simulation skips its copies to the time-major
+    layout. Every product is per run (column), so a run's cost does not depend on the
+    others of the chunk (a lone run is padded to two: a one-column product takes BLAS's
+    matrix-vector path)."""
+    T1, P, R = YT.shape
+    N = model.n_states
+    if seq.error is not None and T1 > seq.n:
+        raise seq.error
+    n_tv = min(T1, seq.n - 1 if seq.steady else seq.n)
+    F, K, C = seq.F, seq.K, model.C
+    Ut = None if U is None else np.ascontiguousarray(U.transpose(0, 2, 1))
+    x = np.array(np.broadcast_to(np.asarray(x0, dtype=float).reshape(N, 1), (N, R)))
+    nxt, tmp = np.empty((N, R)), np.empty((N, R))
+    acc = np.zeros((N, R))
+    acc_o = np.zeros((P, R)) if output_error else None
+    eo = np.empty((P, R))
+    ztmp = np.empty(R)
+    acc_n = np.zeros((N, R)) if U is not None else None
+    zn = np.empty((N, R))
+    for k in range(T1):
+        i = k if k < n_tv else seq.n - 1
+        np.matmul(F[i], x, out=nxt)
+        if P == 1:
+            np.multiply(K[i], YT[k], out=tmp)          # (N, 1) x (1, R): one rounding each
+        else:
+            np.matmul(K[i], YT[k], out=tmp)
+        nxt += tmp
+        x, nxt = nxt, x
+        if k == 0:
+            continue
+        np.subtract(XT[k], x, out=tmp)
+        if Ut is not None:          # NEES: |U_k' e_k|² = e_k' Σ_k^-1 e_k
+            np.matmul(Ut[i], tmp, out=zn)
+            zn *= zn
+            acc_n += zn
+        tmp *= tmp
+        acc += tmp
+        if output_error:
+            if P == 1:
+                _row_product(C[0], x, eo[0], ztmp)
+            else:
+                np.matmul(C, x, out=eo)
+            np.subtract(YT[k], eo, out=eo)
+            eo *= eo
+            acc_o += eo
+    return _finish_costs(acc.sum(axis=0), None if acc_o is None else acc_o.sum(axis=0),
+                         None if acc_n is None else acc_n.sum(axis=0), T1 - 1)
 
 
 class _ScalarCost:

@@ -244,15 +244,18 @@ def assert_same_sweep(a, b):
         np.testing.assert_array_equal(x, y)
 
 
-def test_six_state_sweep_does_not_depend_on_the_chunks():
-    """Chunks of 1, 2, 3 and all runs: a lone run is padded (one-row products round apart)."""
-    model = model6(4, P=2)
+@pytest.mark.parametrize('P,exact', [(2, False), (1, False), (1, True)])
+def test_six_state_sweep_does_not_depend_on_the_chunks(P, exact):
+    """Chunks of 1, 2, 3 and all runs: a lone run is padded (one-row products round apart);
+    with one output, c x is summed term by term (a (1, N) product's BLAS kernel rounds a
+    run by its place in the chunk)."""
+    model = model6(4, P=P)
     true = ModelSet([model, model.replace(A=0.97 * model.A)])
     args = (model, true, [0.0, 0.01], range(7), 40)
-    whole = run_sweep(*args, Q=np.eye(6))
+    whole = run_sweep(*args, Q=np.eye(6), exact_simulation=exact)
     assert whole.timing['chunks'] == 1
     for c in (1, 2, 3):
-        part = run_sweep(*args, Q=np.eye(6), chunk_runs=c)
+        part = run_sweep(*args, Q=np.eye(6), chunk_runs=c, exact_simulation=exact)
         assert part.timing['chunks'] == -(-7 // c)
         assert_same_sweep(part, whole)
 
