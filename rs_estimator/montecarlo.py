@@ -3,12 +3,21 @@
 A sweep filters every run of a chunk of seeds at once. The Riccati recursion (2.15) depends
 only on the assumed model, θ, Q and the prior, so each (assumed model, θ) pair has one gain
 sequence (:func:`rs_estimator.fast.gain_sequence`) shared by all seeds and true models, and
-the state recursion (2.14) runs on (runs, N) arrays, one array operation per time step.
+the state recursion (2.14) runs over all the runs, one array operation per time step.
 The chunks (S / 8 seeds each, between :data:`MIN_CHUNK_RUNS` and :data:`CHUNK_RUNS`) run on
 an executor (:mod:`rs_estimator.executor`: in process by default, or Dask workers); memory
-per worker is one chunk, at most :func:`run_bytes` per run (56 KB per run for T = 1000,
-N = 1: 57 MB for a chunk of 1024; 176 KB, 172 MB for N = 6 with 6 noise inputs), kept
+per worker is one chunk, at most :func:`run_bytes` per run (20 KB per run for T = 1000,
+N = 1: 20 MB for a chunk of 1024; 120 KB, 117 MB for N = 6 with 6 noise inputs), kept
 between that worker's chunks.
+
+Own loops where numpy's general ones cost most (bench_montecarlo, issue 18 item 5): the
+scalar plant is simulated and filtered together a block of 64 steps at a time
+(:class:`_ScalarPlant`, :class:`_ScalarCost`, with floats for the 1 x 1 products, whose
+matmul call cost 5x a multiply), so its records never exist whole -- a chunk's x and y
+were 16 MB to map afresh and stream through once per filter; for N > 1 the filters run in
+the simulation's runs-last layout (:func:`_costs_runs_last`: (N, N) @ (N, runs) products,
+1.7x faster than (runs, N) @ (N, N), and no transposing copies). What is left of N = 1 is
+mostly numpy's normal draws (21 of 27 ns per seed-step), which the seeding contract fixes.
 
 Simulation (:func:`simulate_runs`) draws each seed's noise with its own generator in the
 order :func:`rs_estimator.plant.simulate` uses (the prior draw, then v_k and w_k+1 per
@@ -866,14 +875,20 @@ def _nees_factor(seq) -> np.ndarray:
     return np.ascontiguousarray(np.swapaxes(np.linalg.inv(L), -1, -2))
 
 
-def run_bytes(model: LinearGaussianModel, T: int) -> int:
+def run_bytes(model: LinearGaussianModel, T: int, exact: bool = False) -> int:
     """An upper bound of the bytes one run of a chunk holds while it is simulated and
-    filtered (T + 1 samples): its noise (L + M per step), x twice (N > 1: the runs-last
-    recursion and the filter's layout), y three times (C x, D v, their sum) and a cost
-    per filter. A worker holds one chunk: ``chunk_runs * run_bytes`` plus a block of 64
-    seeds' noise and the gain sequences."""
+    filtered (T + 1 samples): its noise (L + M per step) and a cost per filter, plus
+    for the scalar plant (not ``exact``) a few blocks of :data:`_COST_BLOCK` steps (its
+    records are never stored whole); for N > 1 x, y and D v in the runs-last layout the
+    filter reads; otherwise (``exact``, or N = 1 with P > 1) x, y, C x and D v time-major.
+    A worker holds one chunk: ``chunk_runs * run_bytes`` plus a block of 64 seeds' noise
+    and the gain sequences."""
     L, M = model.D.shape[1], model.B.shape[1]
     N, P = model.n_states, model.n_outputs
+    if not exact and _is_scalar(model):
+        return 8 * (T + 1) * (L + M) + 8 * 8 * _COST_BLOCK + 64
+    if not exact and N > 1:
+        return 8 * (T + 1) * (L + M + N + 2 * P) + 64
     return 8 * (T + 1) * (L + M + 2 * N + 3 * P) + 64
 
 
@@ -901,9 +916,9 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     :data:`MIN_CHUNK_RUNS` and :data:`CHUNK_RUNS`, fewer if they do not fit ``max_bytes`` at
     :func:`run_bytes` each) and the chunks run on
     ``executor`` (default in process, :mod:`rs_estimator.executor`). The result does not
-    depend on where the chunks ran, bit for bit; nor on the chunk size, except for the last
-    bits of the output error when N > 1 and P = 1 (``_costs``' one-column product goes
-    through BLAS's matrix-vector kernel, whose rounding depends on the row's place).
+    depend on where the chunks ran, nor on the chunk size, bit for bit (a one-output c x
+    is summed term by term, :func:`_row_product`, since BLAS's matrix-vector kernel rounds
+    a run by its place in the chunk).
     ``models_per_chunk`` also cuts the true models into groups (default: every chunk runs
     all of them, drawing each seed's noise once), so that a large ModelSet gives enough
     chunks for many workers without making the chunks small in runs.
@@ -960,7 +975,7 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
         none = np.zeros((0, 0, 0))
         seqs = {k: replace(q, Sigma=none, P_pred=none, P_prop=none, S=none)
                 for k, q in seqs.items()}
-    per_run = max(run_bytes(m, T) for m in mset.models)
+    per_run = max(run_bytes(m, T, bool(exact_simulation)) for m in mset.models)
     if chunk_runs is None:
         # never from the executor: the same chunks in process and on any cluster; at least
         # 8 chunks once there are 8 x 128 seeds, so that a few workers all get some
