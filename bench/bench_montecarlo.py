@@ -9,12 +9,15 @@ sum simulation + filtering per run-step is set against issue 18's targets (25 ns
 150 for N = 6); wall and thread-CPU times are both kept (the machine is shared: CPU time is
 the work's own cost). The worker rows run the same Example 1 sweep in process, on a
 LocalCluster of 1 and of 2 workers (results checked bit-identical), and time a no-op task.
+``--repeat K`` measures simulation + filtering per run-step K times (issue 18 item 5) beside
+a serial C loop that simulates and filters the same noise (``--sim-only``: nothing else).
 ``--json PATH`` for bench/run_all.py. Not a test: no timing asserts.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import sys
@@ -35,7 +38,8 @@ from bench_filters import bench_model, c64, c_library, timed  # noqa: E402
 from rs_estimator.fast import gain_sequence  # noqa: E402
 from rs_estimator.filters import existence_bound  # noqa: E402
 from rs_estimator.model import LinearGaussianModel, ModelSet  # noqa: E402
-from rs_estimator.montecarlo import run_bytes, run_sweep, simulate_runs  # noqa: E402
+from rs_estimator.montecarlo import (draw_noise, run_bytes, run_sweep,  # noqa: E402
+                                     simulate_runs)
 
 
 def example1():
@@ -69,6 +73,35 @@ def c_per_run_step(model, true_model, T, runs):
                  float(model.DDt[0, 0]), 0.0, 1.0, Yr, Xr, work, wm]
         scalar = timed(lambda: lib.mc_scalar(runs, T, *sargs), 3)[0] / (runs * T) * 1e9
     return full / (runs * T) * 1e9, fixed / (runs * T) * 1e9, scalar
+
+
+def c_sim_per_run_step(assumed, true_model, T, runs):
+    """The scalar plant simulated and filtered by one serial C loop (mc_sim_scalar: the
+    steady-gain KF, W^m accumulated) from the engine's own noise, ns per run-step, and the
+    noise draws themselves (draw_noise, numpy), CPU ns per seed-step: the part no loop
+    avoids (the seeding contract fixes the generator and its normal sampler)."""
+    lib = c_library()
+    d = ctypes.c_double
+    lib.mc_sim_scalar.argtypes = [ctypes.c_int, ctypes.c_int] + [d] * 6 + [
+        np.ctypeslib.ndpointer(dtype=np.float64, flags='C_CONTIGUOUS')] * 2
+    seeds = list(range(runs))
+    draws = []
+    for _ in range(3):
+        c0 = time.thread_time()
+        _, noise = draw_noise(seeds, T, 2)
+        draws.append(time.thread_time() - c0)
+    E = c64(noise.transpose(1, 0, 2))                      # (runs, T, 2), run after run
+    seq = gain_sequence(assumed, 0.0, None, None, max_steps=100000)
+    wm = np.empty(runs)
+    m = true_model
+    args = [float(M[0, 0]) for M in (m.A, m.B, m.C, m.D)]
+    args += [float(seq.F[-1, 0, 0]), float(seq.K[-1, 0, 0]), E, wm]
+    loops = []
+    for _ in range(3):                     # thread CPU time, as the engine's
+        c0 = time.thread_time()
+        lib.mc_sim_scalar(runs, T, *args)
+        loops.append(time.thread_time() - c0)
+    return min(loops) / (runs * T) * 1e9, min(draws) / (runs * T) * 1e9
 
 
 def sweep_numbers(assumed, true, theta, runs, T, output_error=False, **kw):
@@ -155,12 +188,51 @@ def case6_model():
     return six_state()[0]
 
 
-def run(quick=False):
+def sim_filter_runs(repeat, quick=False):
+    """Issue 18 item 5, ``repeat`` times: simulation + filtering per run-step of the two
+    cases (wall and thread CPU, the load average before and after), beside the serial C
+    loop that simulates and filters the same N = 1 noise (plus numpy's draws, shared by
+    the 3 true models as in the engine)."""
+    rows = []
+    a1, t1, th1 = example1()
+    a6, t6, th6 = six_state()
+    for i in range(repeat):
+        load0 = os.getloadavg()[0]
+        stamp = time.strftime('%H:%M:%S', time.gmtime())
+        s1 = sweep_numbers(a1, t1, th1, 2000 if quick else 10000, 1000)
+        s6 = sweep_numbers(a6, t6, th6, 500 if quick else 4000, 500)
+        c_sim, draw = c_sim_per_run_step(a1, t1.models[0], 1001, 500 if quick else 2000)
+        row = {'utc': stamp, 'load_before': load0, 'load_after': os.getloadavg()[0]}
+        for tag, v in (('n1', s1), ('n6', s6)):
+            row.update({f'{tag}_sim_ns': v['simulate_ns_per_run_step'],
+                        f'{tag}_filter_ns': v['filter_ns_per_run_step'],
+                        f'{tag}_sum_wall_ns': v['simulate_ns_per_run_step'] +
+                        v['filter_ns_per_run_step'],
+                        f'{tag}_sum_cpu_ns': v['simulate_cpu_ns_per_run_step'] +
+                        v['filter_cpu_ns_per_run_step']})
+        row.update({'c_sim_filter_ns': c_sim, 'draw_cpu_ns_per_seed_step': draw,
+                    'c_plus_draws_ns': c_sim + draw / len(t1)})
+        rows.append(row)
+        print(f'run {i + 1}/{repeat} {stamp} UTC, load {row["load_before"]:.2f} / '
+              f'{row["load_after"]:.2f}: N = 1 sim {row["n1_sim_ns"]:.1f} + filter '
+              f'{row["n1_filter_ns"]:.1f} = {row["n1_sum_wall_ns"]:.1f} ns wall, '
+              f'{row["n1_sum_cpu_ns"]:.1f} CPU (target 25); C sim + filter loop '
+              f'{c_sim:.1f} ns + numpy draws {draw:.1f} ns per seed-step / {len(t1)} models '
+              f'= {row["c_plus_draws_ns"]:.1f}; N = 6 {row["n6_sum_wall_ns"]:.1f} wall, '
+              f'{row["n6_sum_cpu_ns"]:.1f} CPU (target 150)', flush=True)
+    return rows
+
+
+def run(quick=False, repeat=0, sim_only=False):
     out = {'cases': [], 'scaling': []}
     # warm-up: imports (scipy.signal for few-run chunks) and first-call costs are not timed
     a, t, th = example1()
     for runs in (4, 200):
         run_sweep(a, t, [th], range(runs), 100, keep_runs=False)
+    if repeat:
+        out['sim_filter_runs'] = sim_filter_runs(repeat, quick)
+    if sim_only:
+        return out
     for name, (assumed, true, theta), runs, T, c_runs in (
             ('N=1 (Example 1)', example1(), 2000 if quick else 10000, 1000,
              500 if quick else 2000),
@@ -221,8 +293,14 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--quick', action='store_true')
     ap.add_argument('--json')
+    ap.add_argument('--repeat', type=int, default=0, metavar='K',
+                    help='issue 18 item 5: simulation + filtering per run-step, K runs')
+    ap.add_argument('--sim-only', action='store_true',
+                    help='only the --repeat runs (no C filter table, scaling, workers)')
     args = ap.parse_args()
-    res = run(args.quick)
+    if args.repeat < 0:
+        ap.error(f'--repeat must be >= 0, got {args.repeat}')
+    res = run(args.quick, args.repeat, args.sim_only)
     if args.json:
         with open(args.json, 'w') as fh:
             json.dump(res, fh, indent=1)

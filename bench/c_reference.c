@@ -7,6 +7,7 @@
  * kf_scalar: kf_full written out for N = P = 1 (the 8.6 ns/step loop of the issue).
  * mc_full / mc_fixed / mc_scalar: a serial Monte Carlo loop, one run after another, each run filtered
  *           as above and its W^m (2.7) accumulated over k = 1..T-1.
+ * mc_sim_scalar: the scalar plant simulated from given noise and filtered in one loop.
  */
 #include <math.h>
 #include <string.h>
@@ -212,5 +213,29 @@ void mc_scalar(int R, int T, double a, double bb, double c, double dd, double x0
     for (int r = 0; r < R; r++) {
         kf_scalar(T, a, bb, c, dd, x0, p0, Y + (long)r * T, work);
         wm[r] = wm_of(T, 1, Xt + (long)r * T, work);
+    }
+}
+
+/* mc_sim_scalar: the scalar plant (2.1) simulated from pre-drawn noise and filtered in the
+ * same loop, one run after another (the C peer of montecarlo's fused N = 1 path): noise
+ * (R, T, 2) holds v_k, w_k+1 per step as draw_noise orders them; y_k = c x_k + d v_k, the
+ * steady-gain filter x^_k = f x^_k-1 + g y_k, W^m (2.7) over k = 1..T-1, x_k+1 = a x_k + b w_k+1.
+ */
+void mc_sim_scalar(int R, int T, double a, double b, double c, double d, double f, double g,
+                   const double *noise, double *wm)
+{
+    for (int r = 0; r < R; r++) {
+        const double *e = noise + (long)r * T * 2;
+        double x = 0.0, xh = 0.0, s = 0.0;
+        for (int k = 0; k < T; k++) {
+            double y = c * x + d * e[2 * k];
+            xh = f * xh + g * y;
+            if (k > 0) {
+                double er = x - xh;
+                s += er * er;
+            }
+            x = a * x + b * e[2 * k + 1];
+        }
+        wm[r] = s / (T - 1);
     }
 }
