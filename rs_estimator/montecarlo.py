@@ -1212,7 +1212,9 @@ class _ScalarCost:
         i[i >= self.n_tv] = self.last
         ky = _buffer('cost_ky', (nb, R), True)
         xh = _buffer('cost_xh', (nb, R), True)
-        np.multiply(y, self.k[i][:, None], out=ky)
+        steady = i[0] == self.last              # one gain for the whole block
+        # a float factor multiplies 3x faster than a broadcast column (bench_montecarlo)
+        np.multiply(y, float(self.k[self.last]) if steady else self.k[i][:, None], out=ky)
         x, mul = self.x, np.multiply
         for o, kyj, f in zip(list(xh), list(ky), self.f[i].tolist()):
             mul(x, f, out=o)
@@ -1226,15 +1228,16 @@ class _ScalarCost:
         np.subtract(xt[s:], xh[s:], out=d)
         if self.u is not None:                  # NEES: (e_k u_k)² = e_k Σ_k^-1 e_k
             z = ky[:nb - s]                     # K y is spent: reuse its rows
-            np.multiply(d, self.u[i[s:]][:, None], out=z)
-            z *= z
+            np.multiply(d, float(self.u[self.last]) if steady else self.u[i[s:]][:, None],
+                        out=z)
+            np.square(z, out=z)                 # z * z, one rounding, a faster loop
             _add_rows(z, self.acc_n)
-        d *= d
+        np.square(d, out=d)
         _add_rows(d, self.acc)
         if self.acc_o is not None:
             np.multiply(xh[s:], self.c, out=d)
             np.subtract(y[s:], d, out=d)
-            d *= d
+            np.square(d, out=d)
             _add_rows(d, self.acc_o)
 
     def result(self, T: int):
