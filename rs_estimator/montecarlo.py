@@ -3,12 +3,21 @@
 A sweep filters every run of a chunk of seeds at once. The Riccati recursion (2.15) depends
 only on the assumed model, θ, Q and the prior, so each (assumed model, θ) pair has one gain
 sequence (:func:`rs_estimator.fast.gain_sequence`) shared by all seeds and true models, and
-the state recursion (2.14) runs on (runs, N) arrays, one array operation per time step.
+the state recursion (2.14) runs over all the runs, one array operation per time step.
 The chunks (S / 8 seeds each, between :data:`MIN_CHUNK_RUNS` and :data:`CHUNK_RUNS`) run on
 an executor (:mod:`rs_estimator.executor`: in process by default, or Dask workers); memory
-per worker is one chunk, at most :func:`run_bytes` per run (56 KB per run for T = 1000,
-N = 1: 57 MB for a chunk of 1024; 176 KB, 172 MB for N = 6 with 6 noise inputs), kept
+per worker is one chunk, at most :func:`run_bytes` per run (20 KB per run for T = 1000,
+N = 1: 20 MB for a chunk of 1024; 120 KB, 117 MB for N = 6 with 6 noise inputs), kept
 between that worker's chunks.
+
+Own loops where numpy's general ones cost most (bench_montecarlo, issue 18 item 5): the
+scalar plant is simulated and filtered together a block of 64 steps at a time
+(:class:`_ScalarPlant`, :class:`_ScalarCost`, with floats for the 1 x 1 products, whose
+matmul call cost 5x a multiply), so its records never exist whole -- a chunk's x and y
+were 16 MB to map afresh and stream through once per filter; for N > 1 the filters run in
+the simulation's runs-last layout (:func:`_costs_runs_last`: (N, N) @ (N, runs) products,
+1.7x faster than (runs, N) @ (N, N), and no transposing copies). What is left of N = 1 is
+mostly numpy's normal draws (21 of 27 ns per seed-step), which the seeding contract fixes.
 
 Simulation (:func:`simulate_runs`) draws each seed's noise with its own generator in the
 order :func:`rs_estimator.plant.simulate` uses (the prior draw, then v_k and w_k+1 per
@@ -73,6 +82,7 @@ def _to_float(num: int, den: int = 1) -> float:
 # chunks pay more for fresh pages than they save in calls (bench_montecarlo).
 CHUNK_RUNS = 1024
 MIN_CHUNK_RUNS = 128
+_COST_BLOCK = 64     # steps per block of the N = 1 cost loop (3 (block, runs) buffers, in L2)
 _BLOCK = 64          # seeds drawn seed-major into a cache-sized block, then copied time-major
 _WORKSPACE = threading.local()
 
@@ -199,6 +209,13 @@ def draw_noise(seeds: Sequence[int], T: int, n_noise: int, N: int = 0, prior=Non
         Fp = covariance_factor('prior covariance', prior[1])
         X0 = np.empty((S, N))
     blk = _buffer('block', (min(S, _BLOCK), T, n_noise), reuse)
+    if not runs_last and T and S:
+        # a step's n_noise doubles as one opaque item: the transposing copy then moves
+        # 8 n_noise bytes per item, where float items gave numpy an inner loop of length
+        # n_noise (5x slower for L + M = 2, bench_montecarlo); the bytes are the same
+        item = np.dtype(f'V{8 * n_noise}')
+        noise_items = noise.view(item)[..., 0]                 # (T, S)
+        blk_items = blk.view(item)[..., 0]                     # (block, T)
     gens = _generators(seeds)
     for lo in range(0, S, _BLOCK):
         hi = min(S, lo + _BLOCK)
@@ -210,7 +227,7 @@ def draw_noise(seeds: Sequence[int], T: int, n_noise: int, N: int = 0, prior=Non
         if runs_last:
             noise[:, :, lo:hi] = blk[:hi - lo].transpose(1, 2, 0)
         else:
-            noise[:, lo:hi] = blk[:hi - lo].transpose(1, 0, 2)
+            noise_items[:, lo:hi] = blk_items[:hi - lo].T
     return X0, noise
 
 
@@ -303,11 +320,12 @@ def simulate_runs(model: LinearGaussianModel, T: int, seeds: Sequence[int], x0=N
     return X, Y
 
 
-def _simulate_runs_last(model, eps, X0, x0, Gu, reuse):
+def _simulate_runs_last(model, eps, X0, x0, Gu, reuse, time_major=True):
     """The N > 1 recursion with the runs along the last axis: a step is A (N, N) times the
     (N, S) states, one BLAS product whose long dimension is the runs (4x faster here than
     (S, N) @ (N, N), bench_montecarlo), then B w the same way; X and Y are copied to the
-    time-major (T, S, .) layout of the filter at the end."""
+    time-major (T, S, .) layout at the end (``time_major=False``: XT (T, N, S) and
+    YT (T, P, S) as they are, for :func:`_costs_runs_last`)."""
     T, _, S = eps.shape
     N, L, P = model.n_states, model.D.shape[1], model.n_outputs
     VT, WT = eps[:, :L], eps[:, L:]
@@ -327,15 +345,40 @@ def _simulate_runs_last(model, eps, X0, x0, Gu, reuse):
         if Gu is not None:
             XT[k + 1] += Gu[k][:, None]
     YT = _buffer('YT', (T, P, S), reuse)
-    np.matmul(model.C, XT, out=YT)
     DV = _buffer('DVT', (T, P, S), reuse)
-    np.matmul(model.D, VT, out=DV)
+    if P == 1:
+        _row_product(model.C[0], XT, YT[:, 0], DV[:, 0])
+        _row_product(model.D[0], VT, DV[:, 0])
+    else:
+        np.matmul(model.C, XT, out=YT)
+        np.matmul(model.D, VT, out=DV)
     YT += DV
+    if not time_major:
+        return XT, YT
     X = _buffer('X', (T, S, N), reuse)
     X[...] = XT.transpose(0, 2, 1)
     Y = _buffer('Y', (T, S, P), reuse)
     Y[...] = YT.transpose(0, 2, 1)
     return X, Y
+
+
+def _row_product(c: np.ndarray, Z: np.ndarray, out: np.ndarray,
+                 tmp: Optional[np.ndarray] = None) -> np.ndarray:
+    """c' z for every run, Z (..., n, S) -> out (..., S): c_0 z_0 + c_1 z_1 + ... in this
+    order, each term one rounding. A (1, n) @ (n, S) product would go through BLAS's
+    matrix-vector kernel, whose rounding of a run depends on its place in the chunk (so on
+    the chunk size); this does not. ``tmp``: scratch of out's shape (allocated if None)."""
+    np.multiply(Z[..., 0, :], c[0], out=out)
+    if c.shape[0] > 1:
+        tmp = np.empty_like(out) if tmp is None else tmp
+        for j in range(1, c.shape[0]):
+            np.multiply(Z[..., j, :], c[j], out=tmp)
+            out += tmp
+    return out
+
+
+def _is_scalar(model: LinearGaussianModel) -> bool:
+    return all(m.shape == (1, 1) for m in (model.A, model.B, model.C, model.D))
 
 
 def _is_one(M: np.ndarray) -> bool:
@@ -714,14 +757,34 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
                                           spec.prior, reuse=True,
                                           runs_last=true_model.n_states > 1 and
                                           not spec.exact)}
-        X, Y = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
-                             exact=spec.exact, noise=noises[L, Mw], reuse=True)
-        t1, c1 = time.perf_counter(), time.thread_time()
+        U = spec.nees_U
+        keys = [(a, t) for a in range(A_) for t in [None] + list(range(TH))
+                if t is None or (spec.admissible[a, t] and spec.thetas[t] != 0.0)]
+        if not spec.exact and _is_scalar(true_model):
+            # simulated and filtered a block of steps at a time: the simulation's time is
+            # all but what the filters' blocks took (fw, fc)
+            costs, (fw, fc) = _fused_scalar(spec, true_model, noises[L, Mw], keys)
+            sim_w = time.perf_counter() - t0 - fw
+            sim_c = time.thread_time() - c0 - fc
+        elif not spec.exact and true_model.n_states > 1:
+            X0, eps = noises[L, Mw]
+            x0 = None if spec.x0 is None else spec.x0.reshape(true_model.n_states)
+            XT, YT = _simulate_runs_last(true_model, eps, X0, x0, None, True,
+                                         time_major=False)
+            sim_w, sim_c = time.perf_counter() - t0, time.thread_time() - c0
+            costs = {(a, t): _costs_runs_last(spec.assumed[a], YT, spec.seqs[a, t], spec.fx0,
+                                              XT, spec.output_error,
+                                              None if U is None else U[a, t])
+                     for a, t in keys}
+        else:
+            X, Y = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
+                                 exact=spec.exact, noise=noises[L, Mw], reuse=True)
+            sim_w, sim_c = time.perf_counter() - t0, time.thread_time() - c0
+            costs = {(a, t): _costs(spec.assumed[a], Y, spec.seqs[a, t], spec.fx0, X,
+                                    spec.output_error, None if U is None else U[a, t])
+                     for a, t in keys}
         for a, model in enumerate(spec.assumed):
-            U = spec.nees_U
-            kf_cost, kf_out, kf_nees = _costs(model, Y, spec.seqs[a, None], spec.fx0, X,
-                                              spec.output_error,
-                                              None if U is None else U[a, None])
+            kf_cost, kf_out, kf_nees = costs[a, None]
             kf_cost = kf_cost[:R]
             stats.kf_n[a, m] += R
             stats.kf_wm1[a, m] += exact_sum(kf_cost)
@@ -740,9 +803,7 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
                 if spec.thetas[t] == 0.0:
                     cost, out, nees = kf_cost, kf_out, kf_nees
                 else:
-                    cost, out, nees = _costs(model, Y, spec.seqs[a, t], spec.fx0, X,
-                                             spec.output_error,
-                                             None if U is None else U[a, t])
+                    cost, out, nees = costs[a, t]
                     run_steps += R * (T + 1)
                 if nees is not None:
                     nees = nees[:R]
@@ -762,15 +823,46 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
                     wm[a, t, m] = cost
                     if out is not None:
                         oe[a, t, m] = out
-        t_sim += t1 - t0
-        t_filt += time.perf_counter() - t1
-        c_sim += c1 - c0
-        c_filt += time.thread_time() - c1
+        t_sim += sim_w
+        t_filt += time.perf_counter() - t0 - sim_w
+        c_sim += sim_c
+        c_filt += time.thread_time() - c0 - sim_c
     # wall and CPU seconds: on a shared machine the CPU time is the cost of the work itself
     return _Chunk(stats, wm, oe, wm_kf, {'simulate_s': t_sim, 'filter_s': t_filt,
                                          'simulate_cpu_s': c_sim, 'filter_cpu_s': c_filt,
                                          'filter_run_steps': run_steps,
                                          'simulate_run_steps': (m_hi - m_lo) * R * (T + 1)})
+
+
+def _fused_scalar(spec: _SweepSpec, true_model, noise, keys):
+    """The costs (:func:`_costs`) of every filter ``keys`` = (assumed, θ index or None for
+    the KF) on the scalar plant's records, simulated and filtered together a block of
+    :data:`_COST_BLOCK` steps at a time (:class:`_ScalarPlant`, :class:`_ScalarCost`): one
+    pass over the records while they are in cache, and no (T, runs) array of them at all
+    (a chunk's x and y were 16 MB of memory to map afresh and stream through per filter).
+    The numbers are those of simulate_runs + _costs, bit for bit. Returns the costs and
+    the (wall, CPU) seconds of the filters' blocks."""
+    T1, R = spec.T + 1, noise[1].shape[1]
+    plant = _ScalarPlant(true_model, noise, spec.x0)
+    U = spec.nees_U
+    sums = {(a, t): _ScalarCost(spec.assumed[a], spec.seqs[a, t], T1, spec.fx0, R,
+                                spec.output_error, None if U is None else U[a, t][:, 0, 0])
+            for a, t in keys}
+    B = min(_COST_BLOCK, T1)
+    Xb, Yb = _buffer('plant_x', (B, R), True), _buffer('plant_y', (B, R), True)
+    fw = fc = 0.0
+    for k0 in range(0, T1, B):
+        nb = min(B, T1 - k0)
+        X, Y = Xb[:nb], Yb[:nb]
+        plant.block(k0, X, Y)
+        w, c = time.perf_counter(), time.thread_time()
+        for s in sums.values():
+            s.add(k0, Y, X)
+        fw += time.perf_counter() - w
+        fc += time.thread_time() - c
+    w, c = time.perf_counter(), time.thread_time()
+    costs = {key: s.result(T1 - 1) for key, s in sums.items()}
+    return costs, (fw + time.perf_counter() - w, fc + time.thread_time() - c)
 
 
 def _inside(values: np.ndarray, bounds) -> int:
@@ -783,14 +875,20 @@ def _nees_factor(seq) -> np.ndarray:
     return np.ascontiguousarray(np.swapaxes(np.linalg.inv(L), -1, -2))
 
 
-def run_bytes(model: LinearGaussianModel, T: int) -> int:
+def run_bytes(model: LinearGaussianModel, T: int, exact: bool = False) -> int:
     """An upper bound of the bytes one run of a chunk holds while it is simulated and
-    filtered (T + 1 samples): its noise (L + M per step), x twice (N > 1: the runs-last
-    recursion and the filter's layout), y three times (C x, D v, their sum) and a cost
-    per filter. A worker holds one chunk: ``chunk_runs * run_bytes`` plus a block of 64
-    seeds' noise and the gain sequences."""
+    filtered (T + 1 samples): its noise (L + M per step) and a cost per filter, plus
+    for the scalar plant (not ``exact``) a few blocks of :data:`_COST_BLOCK` steps (its
+    records are never stored whole); for N > 1 x, y and D v in the runs-last layout the
+    filter reads; otherwise (``exact``, or N = 1 with P > 1) x, y, C x and D v time-major.
+    A worker holds one chunk: ``chunk_runs * run_bytes`` plus a block of 64 seeds' noise
+    and the gain sequences."""
     L, M = model.D.shape[1], model.B.shape[1]
     N, P = model.n_states, model.n_outputs
+    if not exact and _is_scalar(model):
+        return 8 * (T + 1) * (L + M) + 8 * 8 * _COST_BLOCK + 64
+    if not exact and N > 1:
+        return 8 * (T + 1) * (L + M + N + 2 * P) + 64
     return 8 * (T + 1) * (L + M + 2 * N + 3 * P) + 64
 
 
@@ -818,9 +916,9 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
     :data:`MIN_CHUNK_RUNS` and :data:`CHUNK_RUNS`, fewer if they do not fit ``max_bytes`` at
     :func:`run_bytes` each) and the chunks run on
     ``executor`` (default in process, :mod:`rs_estimator.executor`). The result does not
-    depend on where the chunks ran, bit for bit; nor on the chunk size, except for the last
-    bits of the output error when N > 1 and P = 1 (``_costs``' one-column product goes
-    through BLAS's matrix-vector kernel, whose rounding depends on the row's place).
+    depend on where the chunks ran, nor on the chunk size, bit for bit (a one-output c x
+    is summed term by term, :func:`_row_product`, since BLAS's matrix-vector kernel rounds
+    a run by its place in the chunk).
     ``models_per_chunk`` also cuts the true models into groups (default: every chunk runs
     all of them, drawing each seed's noise once), so that a large ModelSet gives enough
     chunks for many workers without making the chunks small in runs.
@@ -877,7 +975,7 @@ def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]]
         none = np.zeros((0, 0, 0))
         seqs = {k: replace(q, Sigma=none, P_pred=none, P_prop=none, S=none)
                 for k, q in seqs.items()}
-    per_run = max(run_bytes(m, T) for m in mset.models)
+    per_run = max(run_bytes(m, T, bool(exact_simulation)) for m in mset.models)
     if chunk_runs is None:
         # never from the executor: the same chunks in process and on any cluster; at least
         # 8 chunks once there are 8 x 128 seeds, so that a few workers all get some
@@ -976,6 +1074,12 @@ def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
     if seq.error is not None and T1 > seq.n:
         raise seq.error
     n_tv = min(T1, seq.n - 1 if seq.steady else seq.n)
+    if N == 1 and P == 1:
+        sums = _ScalarCost(model, seq, T1, x0, R, output_error,
+                           None if U is None else U[:, 0, 0])
+        for k0 in range(0, T1, _COST_BLOCK):
+            sums.add(k0, Y[k0:k0 + _COST_BLOCK, :, 0], Xt[k0:k0 + _COST_BLOCK, :, 0])
+        return sums.result(T1 - 1)
     Ft = np.ascontiguousarray(seq.F.transpose(0, 2, 1))
     Kt = np.ascontiguousarray(seq.K.transpose(0, 2, 1))               # (n, P, N)
     Ct = np.ascontiguousarray(model.C.T)
@@ -986,6 +1090,7 @@ def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
     acc = np.zeros((R, N))
     acc_o = np.zeros((R, P)) if output_error else None
     eo = np.empty((R, P))
+    otmp = np.empty(R)
     acc_n = np.zeros((R, N)) if U is not None else None
     zn = np.empty((R, N))
     for k in range(T1):
@@ -1010,22 +1115,213 @@ def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
         tmp *= tmp
         acc += tmp
         if output_error:
-            np.matmul(x, Ct, out=eo)
+            if P == 1:                  # c x̂ term by term: see _row_product
+                _row_product(Ct[:, 0], x.T, eo[:, 0], otmp)
+            else:
+                np.matmul(x, Ct, out=eo)
             np.subtract(Y[k], eo, out=eo)
             eo *= eo
             acc_o += eo
-    T = T1 - 1
-    cost = (acc[:, 0] if N == 1 else acc.sum(axis=1)) / T
+    return _finish_costs(acc.sum(axis=1), None if acc_o is None else acc_o.sum(axis=1),
+                         None if acc_n is None else acc_n.sum(axis=1), T1 - 1)
+
+
+def _costs_runs_last(model, YT, seq, x0, XT, output_error=True, U=None):
+    """:func:`_costs` for N > 1 on records with the runs along the last axis, YT (T+1, P, R)
+    and XT (T+1, N, R), as :func:`_simulate_runs_last` leaves them: x̂ is (N, R), so each
+    step's products F_k x̂, K_k y_k, C x̂ (and U_k' e for the NEES) are (N, N) times (N, R),
+    the runs the long dimension (20 against 34 ns per run-step for N = 6 in the time-major
+    layout here, bench_montecarlo), and the simulation skips its copies to the time-major
+    layout. Every product is per run (column), so a run's cost does not depend on the
+    others of the chunk (a lone run is padded to two: a one-column product takes BLAS's
+    matrix-vector path)."""
+    T1, P, R = YT.shape
+    N = model.n_states
+    if seq.error is not None and T1 > seq.n:
+        raise seq.error
+    n_tv = min(T1, seq.n - 1 if seq.steady else seq.n)
+    F, K, C = seq.F, seq.K, model.C
+    Ut = None if U is None else np.ascontiguousarray(U.transpose(0, 2, 1))
+    x = np.array(np.broadcast_to(np.asarray(x0, dtype=float).reshape(N, 1), (N, R)))
+    nxt, tmp = np.empty((N, R)), np.empty((N, R))
+    acc = np.zeros((N, R))
+    acc_o = np.zeros((P, R)) if output_error else None
+    eo = np.empty((P, R))
+    ztmp = np.empty(R)
+    acc_n = np.zeros((N, R)) if U is not None else None
+    zn = np.empty((N, R))
+    for k in range(T1):
+        i = k if k < n_tv else seq.n - 1
+        np.matmul(F[i], x, out=nxt)
+        if P == 1:
+            np.multiply(K[i], YT[k], out=tmp)          # (N, 1) x (1, R): one rounding each
+        else:
+            np.matmul(K[i], YT[k], out=tmp)
+        nxt += tmp
+        x, nxt = nxt, x
+        if k == 0:
+            continue
+        np.subtract(XT[k], x, out=tmp)
+        if Ut is not None:          # NEES: |U_k' e_k|² = e_k' Σ_k^-1 e_k
+            np.matmul(Ut[i], tmp, out=zn)
+            zn *= zn
+            acc_n += zn
+        tmp *= tmp
+        acc += tmp
+        if output_error:
+            if P == 1:
+                _row_product(C[0], x, eo[0], ztmp)
+            else:
+                np.matmul(C, x, out=eo)
+            np.subtract(YT[k], eo, out=eo)
+            eo *= eo
+            acc_o += eo
+    return _finish_costs(acc.sum(axis=0), None if acc_o is None else acc_o.sum(axis=0),
+                         None if acc_n is None else acc_n.sum(axis=0), T1 - 1)
+
+
+class _ScalarCost:
+    """The sums of :func:`_costs` for N = P = 1, fed a block of steps at a time (``add``).
+
+    The same arithmetic in the same order as the general loop (x̂_k = f_k x̂_k-1 + K_k y_k,
+    then the squared errors added over k = 1..T in order), with fewer numpy calls per step:
+    a 1 x 1 product is a multiply by a float (one rounding either way, and 5x cheaper than
+    matmul's call), K_k y_k and the errors are computed for a block of steps at once, and
+    the sums of a block are one ``add.reduce`` over its rows (see :func:`_add_rows`: in
+    order). Two numpy calls per step remain; the (block, R) buffers stay in cache and are
+    this thread's workspace, shared by every instance (only x̂ is carried between blocks).
+    """
+
+    def __init__(self, model, seq, T1, x0, R, output_error, u):
+        if seq.error is not None and T1 > seq.n:
+            raise seq.error
+        self.n_tv = min(T1, seq.n - 1 if seq.steady else seq.n)
+        self.last = seq.n - 1
+        self.f, self.k = seq.F[:, 0, 0], seq.K[:, 0, 0]
+        self.c = float(model.C[0, 0])
+        self.u = u
+        self.x = np.array(np.broadcast_to(np.asarray(x0, dtype=float), (R, 1))[:, 0])
+        self.acc = np.zeros(R)
+        self.acc_o = np.zeros(R) if output_error else None
+        self.acc_n = np.zeros(R) if u is not None else None
+
+    def add(self, k0: int, y: np.ndarray, xt: np.ndarray):
+        """Steps k0 .. k0 + len(y) - 1: y and the true x of those steps, (nb, R) each."""
+        nb, R = y.shape
+        i = np.arange(k0, k0 + nb)
+        i[i >= self.n_tv] = self.last
+        ky = _buffer('cost_ky', (nb, R), True)
+        xh = _buffer('cost_xh', (nb, R), True)
+        steady = i[0] == self.last              # one gain for the whole block
+        # a float factor multiplies 3x faster than a broadcast column (bench_montecarlo)
+        np.multiply(y, float(self.k[self.last]) if steady else self.k[i][:, None], out=ky)
+        x, mul = self.x, np.multiply
+        for o, kyj, f in zip(list(xh), list(ky), self.f[i].tolist()):
+            mul(x, f, out=o)
+            o += kyj
+            x = o
+        self.x[...] = x                         # the next user of the buffer overwrites it
+        s = 1 if k0 == 0 else 0                 # the costs start at k = 1
+        if nb == s:
+            return
+        d = _buffer('cost_d', (nb - s, R), True)
+        np.subtract(xt[s:], xh[s:], out=d)
+        if self.u is not None:                  # NEES: (e_k u_k)² = e_k Σ_k^-1 e_k
+            z = ky[:nb - s]                     # K y is spent: reuse its rows
+            np.multiply(d, float(self.u[self.last]) if steady else self.u[i[s:]][:, None],
+                        out=z)
+            np.square(z, out=z)                 # z * z, one rounding, a faster loop
+            _add_rows(z, self.acc_n)
+        np.square(d, out=d)
+        _add_rows(d, self.acc)
+        if self.acc_o is not None:
+            np.multiply(xh[s:], self.c, out=d)
+            np.subtract(y[s:], d, out=d)
+            np.square(d, out=d)
+            _add_rows(d, self.acc_o)
+
+    def result(self, T: int):
+        return _finish_costs(self.acc, self.acc_o, self.acc_n, T)
+
+
+def _add_rows(d: np.ndarray, into: np.ndarray):
+    """into + d_0 + d_1 + ... in this order, per run (column). add.reduce over the rows adds
+    them one after the other (its inner loop runs along the runs), 3x cheaper than a row
+    loop here; with one run the reduction axis would be its inner loop, summed pairwise,
+    so one run is added row by row. (add.accumulate is sequential too but strides down
+    the columns: 20x slower.)"""
+    if d.shape[1] == 1:
+        for row in d:
+            into += row
+        return
+    d[0] += into
+    np.add.reduce(d, axis=0, out=into)
+
+
+class _ScalarPlant:
+    """x_k and y_k of (2.1) for a scalar plant, a block of steps at a time (``block``),
+    from :func:`draw_noise`'s (X0, (T, S, 2)) pair: :func:`simulate_runs`' arithmetic
+    (x_k+1 = a x_k + b w_k+1, y_k = c x_k + d v_k, each product one rounding), so the
+    records of ``simulate``, bit for bit, without holding more than a block of them."""
+
+    def __init__(self, model, noise, x0=None):
+        X0, eps = noise
+        self.T, S, _ = eps.shape
+        self.a, self.b, self.c, self.d = (float(M[0, 0]) for M in
+                                          (model.A, model.B, model.C, model.D))
+        self.V, self.W = eps[:, :, 0], eps[:, :, 1]
+        if X0 is not None:
+            self.x = np.array(X0[:, 0])
+        elif x0 is not None:
+            self.x = np.full(S, float(np.asarray(x0, dtype=float).reshape(1)[0]))
+        else:
+            self.x = np.zeros(S)
+
+    def block(self, k0: int, X: np.ndarray, Y: np.ndarray):
+        """Fill X and Y (nb, S) with x_k, y_k for k = k0 .. k0 + nb - 1."""
+        nb = X.shape[0]
+        k1 = k0 + nb
+        a = self.a
+        bw = self.W[k0:k1] if self.b == 1.0 else np.multiply(
+            self.W[k0:k1], self.b, out=_buffer('plant_bw', (nb, X.shape[1]), True))
+        X[0] = self.x
+        rows, bws = list(X), list(bw)
+        mul, add = np.multiply, np.add
+        for prev, nxt, w in zip(rows, rows[1:], bws):
+            if a != 1.0:                        # 1.0 * x is x: skip the multiply
+                mul(prev, a, out=nxt)
+                nxt += w
+            else:
+                add(prev, w, out=nxt)
+        if k1 < self.T:                         # x_k1 = a x_k1-1 + b w_k1, the next block's
+            if a != 1.0:
+                mul(rows[-1], a, out=self.x)
+                self.x += bws[-1]
+            else:
+                add(rows[-1], bws[-1], out=self.x)
+        V = self.V[k0:k1]
+        dv = V if self.d == 1.0 else np.multiply(V, self.d, out=_buffer(
+            'plant_dv', X.shape, True))
+        if self.c == 1.0:
+            np.add(X, dv, out=Y)               # C x + D v in one pass when C x is x
+        else:
+            np.multiply(X, self.c, out=Y)
+            Y += dv
+
+
+def _finish_costs(acc, acc_o, acc_n, T):
+    """(W^m, output error or None, NEES or None) per run from the sums over k = 1..T."""
+    cost = acc / T
     if not np.all(np.isfinite(cost)):
         # a non-finite sample reaches every later x̂, so the sums show it at no extra cost:
         # the step's policy (a NaN is refused, never filtered) holds here too
         bad = np.flatnonzero(~np.isfinite(cost))
         raise ValueError(f'Monte Carlo: non-finite entries in the records or the states of '
                          f'runs {bad[:5].tolist()} (an unstable or overflowing true model?)')
-    nees = None if U is None else (acc_n[:, 0] if N == 1 else acc_n.sum(axis=1)) / T
-    if not output_error:
+    nees = None if acc_n is None else acc_n / T
+    if acc_o is None:
         return cost, None, nees
-    return cost, (acc_o[:, 0] if P == 1 else acc_o.sum(axis=1)) / T, nees
+    return cost, acc_o / T, nees
 
 
 __all__ = ['CHUNK_RUNS', 'MIN_CHUNK_RUNS', 'ExistenceError', 'SweepIncomplete', 'SweepResult',
