@@ -402,9 +402,12 @@ def _open_output(reader, topics_info, variants_, output, overwrite):
     channel metadata (offered QoS, type hash), then each filter's estimate topics."""
     writer = BagWriter(output, overwrite=overwrite)
     topic_ids: Dict[str, int] = {}
+    # A live recording holds the node's own estimates on these topics: the replay's replace
+    # them (copied, both would share one channel, the node's logged after the replay's).
+    estimates = {t for v in variants_ for t in _topics_for(v.label).values()}
     try:
         for t in topics_info.values():
-            if t.readable:
+            if t.readable and t.name not in estimates:
                 topic_ids[t.name] = writer.add_topic(
                     t.name, t.type, schema=reader.schema_of(t.name),
                     metadata=reader.channel_metadata(t.name))
