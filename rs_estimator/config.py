@@ -261,10 +261,12 @@ def measurement_params(name: str) -> Tuple[ParamSpec, ...]:
     )
 
 
+DEFAULT_SIMULATOR_RATE = 100.0      # Hz, a simulator given neither model.dt nor simulator.rate
+
 SIMULATOR_PARAMS = MODEL_PARAMS + (
     ParamSpec('simulator.seed', 'integer', 0, 'seed of the noise sequence', 0, 2 ** 62),
     ParamSpec('simulator.rate', 'double', 0.0, 'sample rate 1/Δt of the plant; 0: '
-              '1/model.dt', 0.0, 1e6, unit='Hz'),
+              '1/model.dt (100 Hz without model.dt)', 0.0, 1e6, unit='Hz'),
     ParamSpec('simulator.rate_factor', 'double', 1.0, 'wall-clock speed-up (10: ten times '
               'faster than real time)', 1e-3, 1e6),
     ParamSpec('simulator.steps', 'integer', 0, 'number of samples; 0: unlimited', 0,
@@ -1068,8 +1070,7 @@ def load_simulator_config(path_or_mapping,
     rate = values['simulator.rate']
     dt = values['model.dt']
     if dt <= 0.0 and rate <= 0.0:
-        raise ConfigError(f'parameter model.dt={dt!r} is required: the period of the plant '
-                          f'(or simulator.rate, its inverse)')
+        rate = DEFAULT_SIMULATOR_RATE           # neither given (--defaults): as before
     if dt > 0.0:
         # the node declares every parameter, so the rate is in ``raw`` with its default 0
         if rate > 0.0 and abs(rate * dt - 1.0) > 1e-9:

@@ -31,7 +31,9 @@ def test_shipped_configs_load_for_both_nodes():
         cfg = load_config(path)
         sim = load_simulator_config(path)
         assert cfg.model.n_outputs == sim.model.n_outputs
-        assert cfg.measurements[0].topic == sim.measurement.topic, path
+        # the estimator's sensors are the simulator's (its sensors, else its measurement)
+        assert [m.topic for m in cfg.measurements] == \
+            ([s.topic for s in sim.sensors] or [sim.measurement.topic]), path
 
 
 def test_example_configs_hold_the_papers_numbers():

@@ -93,8 +93,7 @@ def test_model_dt_is_required_and_checked_against_the_simulator_rate():
     # what the simulator node passes: every parameter declared, the rate at its default 0
     assert load_simulator_config({**sim, 'model.dt': 0.02, 'simulator.rate': 0.0}).rate == \
         pytest.approx(50.0)
-    with pytest.raises(ConfigError, match=r'model\.dt=0\.0 is required'):
-        load_simulator_config(sim)
+    assert load_simulator_config(sim).rate == 100.0      # neither given: 100 Hz
 
 
 def test_the_held_value_step_keys_are_gone():

@@ -49,11 +49,14 @@ class SimulatorNode(Node):
         self.config = cfg = load_simulator_config(values)
         self.plant = PlantSimulator(cfg.schedule, seed=cfg.seed, x0=cfg.x0)
         mc = cfg.measurement
-        self._meas_cls = message_class(mc.type)
-        self._meas_writer = compile_writer(mc.type, mc.fields, mc.topic, cfg.frame_id).write
-        self._meas_pub = self.create_publisher(self._meas_cls, mc.topic, qos_profile(mc.qos))
         self._sensors = None
-        if cfg.sensors:
+        if not cfg.sensors:
+            self._meas_cls = message_class(mc.type)
+            self._meas_writer = compile_writer(mc.type, mc.fields, mc.topic,
+                                               cfg.frame_id).write
+            self._meas_pub = self.create_publisher(self._meas_cls, mc.topic,
+                                                   qos_profile(mc.qos))
+        else:       # the sensors' topics instead (no idle publisher on the measurement topic)
             self._sensors = SensorSchedule(cfg.sensors, cfg.seed)
             self._sensor_out = [
                 (message_class(sc.type), compile_writer(sc.type, sc.fields, sc.topic,
@@ -82,10 +85,13 @@ class SimulatorNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         period = min(0.01, 1.0 / self._wall_rate)
         self._timer = self.create_timer(period, self._tick)
+        where = f'{mc.topic} ({mc.type} {list(mc.fields)})' if not cfg.sensors else \
+            ', '.join(f'{sc.name} rows {list(sc.rows)} on {sc.topic} every {sc.divisor}'
+                      for sc in cfg.sensors)
         self.get_logger().info(
             f'plant N={cfg.model.n_states}, P={cfg.model.n_outputs}, seed={cfg.seed}, '
-            f'{cfg.rate:g} Hz x{cfg.rate_factor:g}; y on {mc.topic} ({mc.type} '
-            f'{list(mc.fields)}), x on {cfg.ground_truth_topic}')
+            f'{cfg.rate:g} Hz x{cfg.rate_factor:g}; y on {where}, x on '
+            f'{cfg.ground_truth_topic}')
 
     @staticmethod
     def _on_set_parameters(params):
