@@ -9,8 +9,9 @@ consecutive steps are complete, so Â never moves from the initial A; Ĉ is the 
 over the complete steps (1 in 10).
 
 What it costs, measured by bench/partial_adaptation.py (20 seeds x 2000 steps, position
-every step, velocity every 10th, KF driver, forgetting 1; README gives the numbers): Â stays at the nominal A (error 0.0200
-for a plant decay of 0.98 against the nominal 1.0; 0.0050 if every pair of consecutive
+every step, velocity every 10th, KF driver, forgetting 1; README gives the numbers): Â
+stays at the nominal A (error 0.0200 for a plant decay of 0.98 against the nominal 1.0;
+0.0050 if every pair of consecutive
 measurement-updated steps were used, 0.0049 with every step complete); Ĉ's position row
 0.0248 against 0.0080 from a per-row regression over every step with the row.
 """
