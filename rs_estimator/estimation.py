@@ -70,6 +70,11 @@ function (:func:`feedback_margins`) in batched form, and its equality with
    updates only the C statistics (y_k, x̂_k) and the A regression resumes with the pair after
    that, between two consecutive measurement-updated estimates. (A predict-only x̂ is A x̂ of
    the filter's own model: regressing on it would pull Â toward the model being estimated.)
+   *A partial step* (the node's pipeline: only some sensors' rows of y_k) is measurement
+   updated: the A regression takes its pair, the C regression does not (``y=None`` to
+   :meth:`AdaptiveEstimator.update`; T̂, Ô^C stay sums over complete steps). With a slow
+   sensor beside a fast one every step is partial or complete, so Â keeps learning; it never
+   moved when partial steps were skipped (README: Steps).
 2. *An adapted model under which θ would be inadmissible* is refused: the feedback is skipped
    (the filter keeps its model, θ stays the user's), with the reason, whenever the substituted
    model would violate Theorem 1 at the next step, or would lose the A-independent bound
@@ -444,7 +449,7 @@ class AdaptiveEstimator:
         x_prev : x̂_k-1, the filtered estimate before this step (N,), or None at the first
             measurement (k = 0) or after a gap: then only the C statistics are updated.
         x : x̂_k, the filtered estimate after y_k (N,).
-        y : y_k (P,).
+        y : y_k (P,); None for a partial step (rule 1): the A pair only, no C terms.
         P_prev, P : the filter's posterior covariances of x̂_k-1 and x̂_k (KF: P; RS: Σ).
             Needed only with ``statistics='covariance'`` (P for C, both for A).
         x_pred, smoother_gain : x̂_k|k-1 and L_k = P̃_k-1 A' R_k^-1 for the exact cross term of
@@ -471,7 +476,8 @@ class AdaptiveEstimator:
         m = self.model
         n, p = m.n_states, m.n_outputs
         estimate = self.estimate
-        eA, eC = estimate in ('A', 'both'), estimate in ('C', 'both')
+        # y None: a partial step (rule 1), the pair only
+        eA, eC = estimate in ('A', 'both'), estimate in ('C', 'both') and y is not None
         cov = self.statistics == 'covariance'
         need_pair = x_prev is not None and eA
         # Fast path: float64 arrays of the right shapes are what the validation would return
@@ -479,7 +485,7 @@ class AdaptiveEstimator:
         # — including a sum that overflowed — goes through the full validation, which raises
         # with the name of the offending argument or returns the converted arrays.
         vn, mn = (n,), (n, n)
-        given = [(x, vn), (y, (p,))]
+        given = [(x, vn)] if y is None else [(x, vn), (y, (p,))]
         if x_prev is not None:
             given.append((x_prev, vn))
         if cov:
@@ -599,10 +605,8 @@ class AdaptiveEstimator:
                              'the first step (pair=False links without a pair)')
         xp, x, y, Pp, P, x_pred, A, R = self._exact_inputs(x_prev, x, y, P_prev, P, x_pred,
                                                            A_filter, P_pred)
-        if y is None:
-            raise ValueError('AdaptiveEstimator.update: y is None (use propagate for a step '
-                             'without measurement)')
-        eA, eC = self.estimates_A, self.estimates_C
+        # y None: a partial step (rule 1), the A terms only
+        eA, eC = self.estimates_A, self.estimates_C and y is not None
         n = self.model.n_states
         need_pair = xp is not None and eA and (pair is None or bool(pair))
         self._k += 1
@@ -707,7 +711,7 @@ class AdaptiveEstimator:
         n, p = m.n_states, m.n_outputs
         cov = self.statistics == 'covariance'
         x = _vector('x', x, n, where)
-        y = _vector('y', y, p, where)
+        y = None if y is None else _vector('y', y, p, where)
         xp = None if x_prev is None else _vector('x_prev', x_prev, n, where)
         need_pair = xp is not None and self.estimates_A
         if cov:
@@ -866,8 +870,8 @@ class AdaptationLoop:
 
     def update(self, prev: FilterState, state: FilterState, y, A_used: np.ndarray):
         """The estimator update of a measurement-updated step from ``prev`` to ``state``
-        (y_k incorporated), predicted with ``A_used``. Raises ValueError on bad data (nothing
-        accumulated)."""
+        (y_k incorporated; None for a partial step: the A pair only, rule 1), predicted with
+        ``A_used``. Raises ValueError on bad data (nothing accumulated)."""
         est = self.estimator
         pair = prev.k >= 0 and not self._gap
         self._gap = False

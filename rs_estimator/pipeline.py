@@ -389,12 +389,13 @@ class Pipeline:
         self._counters['steps'] += 1
         self._last_step_ns = stamp_ns
         if self._loop is not None:
-            # Rule 1 for a predict-only, gated or partial step (the statistics need every
-            # row of y_k: rs_estimator.estimation).
-            self._adapt(before, None if gated or rows is not None else y,
-                        'gated: estimator not updated' if gated else
-                        'no measurement: estimator not updated' if y is None else
-                        'partial step: estimator not updated')
+            # Rule 1 (rs_estimator.estimation): a predict-only or gated step is skipped; a
+            # partial step updates the A regression (its pair), not the C regression.
+            if gated or y is None:
+                self._adapt(before, None, 'gated: estimator not updated' if gated else
+                            'no measurement: estimator not updated')
+            else:
+                self._adapt(before, y if rows is None else None, partial=rows is not None)
         if nis is not None and not gated and rows is None:
             # the windowed test is over full steps (P degrees of freedom each)
             self._consistency_watch(nis)
@@ -446,10 +447,11 @@ class Pipeline:
         filt.step(y, u, rows)
 
     def _adapt(self, before: Dict[str, FilterState], y: Optional[np.ndarray],
-               why: str = 'gated: estimator not updated'):
-        """The adaptation loop after the filter step (y None: no measurement update)."""
+               why: str = 'gated: estimator not updated', partial: bool = False):
+        """The adaptation loop after the filter step (y None: no measurement update, or
+        with ``partial`` a partial step: the A pair only)."""
         loop = self._loop
-        if y is None:
+        if y is None and not partial:
             loop.skip(why)       # rule 1
             return
         driver = self._filters[self._driver]
