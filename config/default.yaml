@@ -70,10 +70,16 @@ rs_estimator:
     measurements.position.type: geometry_msgs/msg/Vector3Stamped
     measurements.position.fields: [vector.x]
     measurements.position.qos: sensor_data
+    # best effort keeps only the newest `depth` samples: 100 (1 s) rides out a stall of this
+    # node or a catch-up burst of the simulator on a loaded machine; at the default 10 a
+    # stall lost runs of > 20 samples, and θ = 2 fails Theorem 1 after 20 predict-only steps
+    # (the last-resort clamp then lowered θ for the rest of the run)
+    measurements.position.depth: 100
     measurements.velocity.topic: /target/velocity
     measurements.velocity.type: geometry_msgs/msg/Vector3Stamped
     measurements.velocity.fields: [vector.x]
     measurements.velocity.qos: sensor_data
+    measurements.velocity.depth: 10
     measurements.velocity.divisor: 10        # counts its missed steps against 1 in 10
     measurements.velocity.timeout: 0.5
     measurements.position.timeout: 0.1
