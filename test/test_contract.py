@@ -64,8 +64,11 @@ def random_model(N, P, n_in, seed):
 
 
 def cases():
+    """Every kind of case the paths branch on: N = 1 (the scalar kernel, the elementwise
+    batch) and N > 1, P = 1 (scalar S) and P > 1, without and with G u, KF and θ at 50 / 95 %
+    of the bound. N = 2 was dropped (no path branches between N = 2 and N = 6)."""
     out = []
-    for N in (1, 2, 6):
+    for N in (1, 6):
         for P in (1, 3):
             for n_in in (0, 1):
                 m = random_model(N, P, n_in, seed=100 * N + 10 * P + n_in)
