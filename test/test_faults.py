@@ -454,7 +454,7 @@ def states_in_bag(path):
 # -- stops at any moment ------------------------------------------------------------------------
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-STOPS_PER_RATE = int(os.environ.get('RS_SHUTDOWN_STOPS', '6'))   # 20 for the full stress test
+STOPS_PER_RATE = int(os.environ.get('RS_SHUTDOWN_STOPS', '3'))   # each signal once; 20: stress
 
 
 @pytest.mark.ros
