@@ -161,8 +161,12 @@ def test_launch_arguments_and_command_lines(monkeypatch, tmp_path, ros_domain):
     assert yaml.safe_load(open(files[1]))['/**']['ros__parameters']['use_sim_time'] is True
 
 
-COMBINATIONS = [(lc, ns, st) for lc in ('false', 'true') for ns in ('', 'robot1')
-                for st in ('false', 'true')]
+# Every pair of values of the three arguments, in 4 graphs instead of the 8 of the full
+# product: the launch file treats each argument in a branch of its own (a namespace rewrites
+# the params file, use_sim_time one parameter, lifecycle the arguments), so no effect needs
+# all three.
+COMBINATIONS = [('false', '', 'false'), ('false', 'robot1', 'true'), ('true', '', 'true'),
+                ('true', 'robot1', 'false')]
 
 
 @pytest.mark.ros
