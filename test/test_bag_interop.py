@@ -6,6 +6,7 @@ are checked against the core Kalman filter run in the test on the same data. Eac
 issue 15 has a test here that failed on the hand-written container (commit e6ece45).
 """
 
+import functools
 import os
 import shutil
 import subprocess
@@ -49,7 +50,10 @@ def _reference(Y):
                         x0=cfg.filter.x0, P0=cfg.filter.P0)
 
 
+@functools.lru_cache(maxsize=None)
 def _typestore():
+    """One typestore per session: rosbags compiles its serialisers per typestore, so a new
+    one per message made writing a 2000-message bag take 17-25 s (0.04 s now)."""
     from rosbags.typesys import get_typestore, Stores
     return get_typestore(Stores.ROS2_JAZZY)
 
