@@ -175,15 +175,15 @@ def _without_time(out):
 
 @pytest.mark.parametrize('statistics', ['plugin', 'exact'])
 def test_chunks_in_any_order_give_the_whole_batch_bit_for_bit(statistics):
-    """Seeds in chunks of 1 and 2, completed in reverse, against one chunk of all seeds:
-    every number of the JSON equal (per-seed values joined in seed order, reduced after)."""
+    """5 seeds in chunks of 2, 2 and 1 (chunks of several seeds and of one), completed in
+    reverse, against one chunk of all seeds: every number of the JSON equal (per-seed values
+    joined in seed order, reduced after)."""
     kw = dict(seeds=5, length=LENGTH, passes=PASSES, seed_base=BASE, statistics=statistics)
     whole, traces = example2.compute(chunk_seeds=5, **kw)
-    for chunk in (1, 2):
-        out, tr = example2.compute(chunk_seeds=chunk, executor=_Reversed(), **kw)
-        assert json.dumps(_without_time(out)) == json.dumps(_without_time(whole))
-        for key in traces:
-            np.testing.assert_array_equal(tr[key], traces[key])
+    out, tr = example2.compute(chunk_seeds=2, executor=_Reversed(), **kw)
+    assert json.dumps(_without_time(out)) == json.dumps(_without_time(whole))
+    for key in traces:
+        np.testing.assert_array_equal(tr[key], traces[key])
 
 
 def test_two_dask_workers_print_the_in_process_json(capsys):
