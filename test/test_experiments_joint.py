@@ -31,10 +31,12 @@ def test_plugin_joint_estimation_with_feedback_is_refused_naming_the_parameters(
 
 def test_the_measurement_behind_the_rule(capsys):
     """Fed back, the plug-in Ĉ runs away from C = 1; with covariance or exact statistics the
-    KF-driven Ĉ stays near it (3 seeds x 800 steps: the effect is many spreads wide)."""
+    KF-driven Ĉ stays near it (3 seeds x 400 steps: plug-in C_5 1.99 / 5.16 against 1.5,
+    covariance and exact medians within 0.16 of 1 against 0.25; at 800 steps 2.10 / 5.60
+    and 0.14)."""
     parser = argparse.ArgumentParser()
     joint.add_arguments(parser)
-    assert joint.run(parser.parse_args(['--seeds', '3', '--steps', '800', '--json'])) == 0
+    assert joint.run(parser.parse_args(['--seeds', '3', '--steps', '400', '--json'])) == 0
     rows = json.loads(capsys.readouterr().out)['rows']
     by = {(r['DDt'], r['statistics'], r['driver']): r for r in rows}
     for ddt in (0.01, 0.05):
