@@ -66,14 +66,18 @@ def _alive(pid):
         return False
 
 
+FIRST_ROW = re.compile(r'^ +\d+\.\d +\d+ +-?\d', re.MULTILINE)
+
+
 def _start_demo(tmp_path, domain):
     log = open(tmp_path / 'demo.log', 'w+')
     proc = subprocess.Popen([os.path.join(BIN, 'rs-demo'), '--duration', '300'],
                             env=ros_environment(domain), stdout=log, stderr=subprocess.STDOUT,
                             start_new_session=True)
     deadline = time.monotonic() + 90.0
-    # The first printed row of data: all three nodes run and data flows.
-    while '   1.0 ' not in (tmp_path / 'demo.log').read_text():
+    # The first printed row of data (t [s], samples, ...): all three nodes run and data flows.
+    # Its time is 1.0 s only on a quiet machine (1.2 s was seen under load).
+    while not FIRST_ROW.search((tmp_path / 'demo.log').read_text()):
         assert proc.poll() is None, (tmp_path / 'demo.log').read_text()
         assert time.monotonic() < deadline, (tmp_path / 'demo.log').read_text()
         time.sleep(0.2)
