@@ -222,15 +222,15 @@ def replay_batch(m, theta, Q, Y, U):
     return dict(x=x, P=P, held_prediction=x_pred, P_next=P_next, nis=nis)
 
 
-def pipeline(m, theta, Q, Y, U):
-    """The node's pipeline, fed fake messages (Float64MultiArray, receive-time stamps)."""
-    pipe = Pipeline(config(m, theta, Q))
+def _feed(pipe, Y, U, check=lambda est: None):
+    """Fake messages (Float64MultiArray, receive-time stamps) through a pipeline."""
     out = {k: [] for k in ('x', 'P', 'held_prediction', 'P_next', 'nis')}
     for k in range(T):
         stamp = 10 ** 9 + k * DT_NS
         (est,) = pipe.on_measurement('/sens', Msg(Y[k]), stamp)
         if U is not None:
             pipe.on_control('/u', Msg(U[k]), stamp)
+        check(est)
         out['x'].append(est.x)
         out['P'].append(est.P)
         out['held_prediction'].append(est.x_pred)
@@ -238,6 +238,11 @@ def pipeline(m, theta, Q, Y, U):
         out['nis'].append(est.nis)
     assert pipe.rejected_total == 0, pipe.rejected
     return {k: np.array(v) for k, v in out.items()}
+
+
+def pipeline(m, theta, Q, Y, U):
+    """The node's pipeline."""
+    return _feed(Pipeline(config(m, theta, Q)), Y, U)
 
 
 def as_mm(cfg):
@@ -250,21 +255,10 @@ def pipeline_mm(m, theta, Q, Y, U):
     cfg = config(m, theta, Q)           # refuses an inadmissible θ as the pipeline does
     if theta != 0.0:
         pytest.skip('the bank is made of Kalman filters')
-    pipe = Pipeline(as_mm(cfg))
-    out = {k: [] for k in ('x', 'P', 'held_prediction', 'P_next', 'nis')}
-    for k in range(T):
-        stamp = 10 ** 9 + k * DT_NS
-        (est,) = pipe.on_measurement('/sens', Msg(Y[k]), stamp)
-        if U is not None:
-            pipe.on_control('/u', Msg(U[k]), stamp)
+
+    def check(est):
         assert est.mode == 'mm' and np.array_equal(est.probabilities, [0.5, 0.5])
-        out['x'].append(est.x)
-        out['P'].append(est.P)
-        out['held_prediction'].append(est.x_pred)
-        out['P_next'].append(est.P_pred)
-        out['nis'].append(est.nis)
-    assert pipe.rejected_total == 0, pipe.rejected
-    return {k: np.array(v) for k, v in out.items()}
+    return _feed(Pipeline(as_mm(cfg)), Y, U, check)
 
 
 IMPLEMENTATIONS = {
