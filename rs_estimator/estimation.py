@@ -86,7 +86,8 @@ function (:func:`feedback_margins`) in batched form, and its equality with
    itself: :class:`AdaptiveFilter` and :func:`batch_adaptive_filter` raise
    :class:`ExistenceError` (the caller's model and θ are inadmissible on this path); the node,
    which must not stop on data, lowers θ to 0.9 of that step's bound and reports it
-   (``theta_clamped``, WARN).
+   (``theta_clamped``, WARN while it runs below the user's θ), and returns to the user's θ at
+   the first measurement-updated step whose Σ_k admits it (``theta_restored``).
 """
 
 from __future__ import annotations

@@ -22,7 +22,8 @@ The pipeline is four parts, each readable alone:
   step is a step without measurement update (rule 1); an adapted model that would make θ
   inadmissible is refused (rule 2, counted ``feedback_rejected``), a later failure under a
   fed-back model reverts to the user's model, and the last resort, a failure under the user's
-  model itself, lowers θ below that step's bound (``theta_clamped``).
+  model itself, lowers θ below that step's bound (``theta_clamped``) and goes back to the
+  user's θ at the first measurement-updated step that admits it (``theta_restored``).
 
 What is left here is the filter step itself (:meth:`Pipeline._step`), the filters' KF <-> RS
 <-> MM switching, the estimates and the diagnostics.
@@ -155,8 +156,12 @@ class Pipeline:
         self._watch = NisWatch(config.consistency.window, self._p,
                                config.consistency.probability)
         self._action = config.consistency.action
-        self._counters = {'steps': 0, 'resets': 0, 'theta_clamped': 0, 'feedback_rejected': 0,
-                          'model_reverted': 0, 'consistency_actions': 0}
+        self._counters = {'steps': 0, 'resets': 0, 'theta_clamped': 0, 'theta_restored': 0,
+                          'feedback_rejected': 0, 'model_reverted': 0,
+                          'consistency_actions': 0}
+        # the θ the user asked for (configuration, then filter.theta): a clamped θ goes back
+        # to it at the first measurement-updated step where Theorem 1 admits it again
+        self._theta_user = self._rs.theta
         self._refusing = False        # the latest feedback decision was a refusal (rule 2)
         self._bound = ThetaBound()
         self.last_reset_reason = ''
@@ -410,6 +415,8 @@ class Pipeline:
         filt = self._filters[mode]
         try:
             filt.step(y, u, rows)
+            if mode == 'rs' and y is not None and filt.theta < self._theta_user:
+                self._restore_theta(filt)
             return
         except ExistenceError as exc:
             if mode != 'rs':
@@ -445,6 +452,19 @@ class Pipeline:
                 error = exc
         filt.set_risk(0.0)
         filt.step(y, u, rows)
+
+    def _restore_theta(self, filt):
+        """After a clamp: the user's θ again once the condition of Theorem 1 holds for it on
+        this step's Σ_k (``set_risk`` checks it and changes nothing when it fails), so that one
+        outage does not lower θ for the rest of the run."""
+        clamped = filt.theta
+        try:
+            filt.set_risk(self._theta_user)
+        except ExistenceError:
+            return
+        self._counters['theta_restored'] += 1
+        self.last_event = (f'theta_restored: θ={self._theta_user:.6g} admissible again at step '
+                           f'{filt.state.k} (it ran at {clamped:.6g})')
 
     def _adapt(self, before: Dict[str, FilterState], y: Optional[np.ndarray],
                why: str = 'gated: estimator not updated', partial: bool = False):
@@ -646,6 +666,7 @@ class Pipeline:
                 self._rs.reset()
             self._rs.set_risk(c.theta, c.Q)
             self._Q = c.Q
+        self._theta_user = c.theta
         if c.mode != self._mode:
             self._switch(c.mode)
         self._action = c.action
@@ -752,9 +773,9 @@ class Pipeline:
             level = 'ERROR' if persistent else 'WARN'
             messages.append('NIS above its bound' + (f' for {watch.high_run} consecutive steps'
                             if persistent else '') + ': filter overconfident or diverging')
-        if self._counters['theta_clamped'] and level == 'OK':
+        if self._rs.theta < self._theta_user and level == 'OK':
             level = 'WARN'
-            messages.append('theta was clamped to keep Theorem 1')
+            messages.append('theta is clamped to keep Theorem 1')
         if self._refusing:
             level = 'WARN' if level == 'OK' else level
             messages.append('feedback of the adapted model refused: θ would be inadmissible '

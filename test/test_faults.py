@@ -379,8 +379,9 @@ def test_sensor_gone_noisy_is_reported_and_falls_back(tmp_path, ros_domain, rclp
 def test_last_resort_theta_clamp_shows_in_the_parameter(tmp_path, ros_domain, rclpy_context):
     """θ fails Theorem 1 under the user's own model (an adapted model whose bound falls below
     θ): the node clamps θ to 0.9 of that step's bound (the library's AdaptiveFilter raises
-    there instead, naming the bound). The parameter filter.theta then reads the clamped θ,
-    with a parameter event; before, it kept reading the θ that no longer ran."""
+    there instead, naming the bound), and restores the user's θ at the next step that admits
+    it. The parameter filter.theta reads each, with a parameter event; before, it kept
+    reading the θ the user had set while a clamped θ ran."""
     from rcl_interfaces.msg import ParameterEvent
     from rclpy.parameter_client import AsyncParameterClient
     from rs_estimator.estimation import AdaptiveEstimator, AdaptiveFilter
@@ -423,14 +424,19 @@ def test_last_resort_theta_clamp_shows_in_the_parameter(tmp_path, ros_domain, rc
         def theta_events():
             return [p.value.double_value for e in events for p in e.changed_parameters
                     if p.name == 'filter.theta' and e.node == '/rs_estimator']
-        probe.spin_until(theta_events, 15.0, 'the parameter event of filter.theta')
-        assert theta_events() == [pytest.approx(clamped, rel=1e-9)]
+        probe.spin_until(lambda: len(theta_events()) >= 2, 15.0,
+                         'the parameter events of filter.theta')
+        # clamped at the failing step, the user's θ again at the next step that admits it
+        got = theta_events()
+        assert got[0] == pytest.approx(clamped, rel=1e-9) and got[1] == theta, got
+        assert all(e <= theta for e in got)
         client = AsyncParameterClient(probe.node, 'rs_estimator')
         assert client.wait_for_services(timeout_sec=30.0)
         fut = client.get_parameters(['filter.theta'])
         probe.spin_until(fut.done, 15.0, 'filter.theta')
-        assert fut.result().values[0].double_value == pytest.approx(clamped, rel=1e-9)
-        assert fut.result().values[0].double_value < theta
+        now = fut.result().values[0].double_value
+        # the write-back of the last step may still be on its way: wait for its event
+        probe.spin_until(lambda: theta_events()[-1] == now, 10.0, 'the last θ event')
     finally:
         probe.node.destroy_node()
         proc.stop()

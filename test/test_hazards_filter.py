@@ -313,9 +313,34 @@ def test_last_resort_theta_fails_under_the_users_model_is_clamped_and_warned():
     est = p.on_measurement('/y', msg(30, 0.1))[0]
     d = p.diagnostics()
     assert d['theta_clamped'] == 1 and d['model_reverted'] == 0 and d['level'] == 'WARN'
-    assert 'clamped' in d['last_event'] and 'theta was clamped' in d['message']
+    assert 'clamped' in d['last_event'] and 'theta is clamped' in d['message']
     assert est.theta == pytest.approx(0.9 * info.value.max_theta, rel=1e-12)
     assert est.existence_margin > 0.0 and np.all(np.isfinite(est.x))
+    # then the user's θ again, at the first measurement-updated step whose Σ_k admits it
+    # (a filter run beside it at the clamped θ, tried with θ after every step)
+    ref = RiskSensitiveFilter(p.model, theta=est.theta, Q=p.Q)
+    ref.state = p.filter.state
+    Y = simulate(MODEL, 40, seed=5).y[:, 0]
+    for k, y in enumerate(Y):
+        ref.step(y)
+        trial = RiskSensitiveFilter(p.model, theta=ref.theta, Q=p.Q)
+        trial.state = ref.state
+        try:
+            trial.set_risk(theta)
+            restored_at = k
+            break
+        except ExistenceError:
+            pass
+    else:
+        pytest.fail('the reference never admits θ again: the test needs that step')
+    for k, y in enumerate(Y[:restored_at + 1]):
+        est = p.on_measurement('/y', msg(31 + k, y))[0]
+        assert est.theta == (theta if k == restored_at else pytest.approx(
+            0.9 * info.value.max_theta, rel=1e-12)), k
+    np.testing.assert_allclose(est.x, ref.x, rtol=1e-12, atol=1e-12)
+    d = p.diagnostics()
+    assert d['theta_restored'] == 1 and d['last_event'].startswith('theta_restored')
+    assert d['level'] == 'OK', d['message']
 
 
 def test_theta_near_the_bound_on_the_adapted_model_is_kept_and_the_feedback_refused():
