@@ -73,7 +73,7 @@ rs_estimator:
     # best effort keeps only the newest `depth` samples: 100 (1 s) rides out a stall of this
     # node or a catch-up burst of the simulator on a loaded machine; at the default 10 a
     # stall lost runs of > 20 samples, and θ = 2 fails Theorem 1 after 20 predict-only steps
-    # (the last-resort clamp then lowered θ for the rest of the run)
+    # (the last-resort clamp then lowers θ until the covariance has shrunk back)
     measurements.position.depth: 100
     measurements.velocity.topic: /target/velocity
     measurements.velocity.type: geometry_msgs/msg/Vector3Stamped
