@@ -442,6 +442,34 @@ def test_last_resort_theta_clamp_shows_in_the_parameter(tmp_path, ros_domain, rc
         proc.stop()
 
 
+@pytest.mark.ros
+def test_a_rejected_control_input_is_logged_with_its_reason(tmp_path, ros_domain,
+                                                            rclpy_context):
+    """A NaN control input is counted (control_rejected.non_finite) and the node says so in
+    its log, naming the reason and the value; before, only the counter knew."""
+    from geometry_msgs.msg import Vector3Stamped
+    cfg = {**ESTIMATOR, 'model.G': [1.0], 'control.topic': '/fault/u',
+           'control.type': 'geometry_msgs/msg/Vector3Stamped', 'control.fields': ['vector.x'],
+           'control.qos': 'reliable'}
+    path = write_config(tmp_path, rs_estimator=cfg)
+    proc = NodeProcess('estimator_node', ros_domain, ['--params-file', path])
+    probe = Probe()
+    pub = probe.node.create_publisher(Vector3Stamped, '/fault/u', probe.qos)
+    try:
+        wait_matched(probe.node, pub, 1, 30.0, [proc])
+        m = Vector3Stamped()
+        m.header.stamp.sec = 90
+        m.vector.x = float('nan')
+        pub.publish(m)
+        probe.spin_until(lambda: 'control input rejected' in proc.output(), 15.0,
+                         'the log line of the rejected control input')
+        line = [ln for ln in proc.output().splitlines() if 'control input rejected' in ln][0]
+        assert '(1 so far): control non_finite: /fault/u: [nan]' in line, line
+    finally:
+        probe.node.destroy_node()
+        proc.stop()
+
+
 # -- a bag cut at an arbitrary byte ---------------------------------------------------------
 
 def run_cli(*args, timeout=120):

@@ -145,8 +145,15 @@ class _EstimatorMixin:
             topic = cfg.control.topic
 
             def on_control(msg):
-                if self._active:
-                    self.pipeline.on_control(topic, msg, self.get_clock().now().nanoseconds)
+                if not self._active:
+                    return
+                pipe = self.pipeline
+                pipe.on_control(topic, msg, self.get_clock().now().nanoseconds)
+                if pipe.control_rejected_total != self._control_rejected_seen:
+                    self._control_rejected_seen = pipe.control_rejected_total
+                    self.get_logger().warn(
+                        f'control input rejected ({pipe.control_rejected_total} so far): '
+                        f'{pipe.last_rejection}', throttle_duration_sec=WARN_PERIOD_S)
             self._subs.append(self.create_subscription(cls, topic, on_control,
                                                        qos_profile(cfg.control.qos)))
         # Odometry / Pose / Twist and markers beside the JointState layout (opt-in).
@@ -169,7 +176,7 @@ class _EstimatorMixin:
         self._decimation = cfg.output.decimation
         self._unpublished = 0           # estimates since the last one published (decimation)
         self._model_dirty = True
-        self._rejected_seen = 0
+        self._rejected_seen = self._control_rejected_seen = 0
         self._event_seen = ''
         self._mode_param, self._theta_param = self.pipeline.mode, self.pipeline.theta
         self.get_logger().info(
