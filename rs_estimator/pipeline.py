@@ -397,10 +397,10 @@ class Pipeline:
             # Rule 1 (rs_estimator.estimation): a predict-only or gated step is skipped; a
             # partial step updates the A regression (its pair), not the C regression.
             if gated or y is None:
-                self._adapt(before, None, 'gated: estimator not updated' if gated else
-                            'no measurement: estimator not updated')
+                self._loop.skip('gated: estimator not updated' if gated else
+                                'no measurement: estimator not updated')
             else:
-                self._adapt(before, y if rows is None else None, partial=rows is not None)
+                self._adapt(before, y if rows is None else None)
         if nis is not None and not gated and rows is None:
             # the windowed test is over full steps (P degrees of freedom each)
             self._consistency_watch(nis)
@@ -466,14 +466,10 @@ class Pipeline:
         self.last_event = (f'theta_restored: θ={self._theta_user:.6g} admissible again at step '
                            f'{filt.state.k} (it ran at {clamped:.6g})')
 
-    def _adapt(self, before: Dict[str, FilterState], y: Optional[np.ndarray],
-               why: str = 'gated: estimator not updated', partial: bool = False):
-        """The adaptation loop after the filter step (y None: no measurement update, or
-        with ``partial`` a partial step: the A pair only)."""
+    def _adapt(self, before: Dict[str, FilterState], y: Optional[np.ndarray]):
+        """The adaptation loop after a measurement-updated step (y None: a partial step, the
+        A pair only)."""
         loop = self._loop
-        if y is None and not partial:
-            loop.skip(why)       # rule 1
-            return
         driver = self._filters[self._driver]
         try:
             loop.update(before[self._driver], driver.state, y, driver.model.A)
