@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import List, Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import yaml
@@ -26,13 +26,14 @@ from rs_estimator.bag.bag import BagReader
 from rs_estimator.bag.mcap_io import BagError
 
 
-def load_messages(bag: str, topics: Optional[Sequence[str]] = None, log=print
-                  ) -> Tuple[List[Tuple[int, str, bytes]], dict, Optional[BagError]]:
+def load_messages(bag: Union[str, BagReader], topics: Optional[Sequence[str]] = None,
+                  log=print) -> Tuple[List[Tuple[int, str, bytes]], dict, Optional[BagError]]:
     """(log_time, topic, payload) in bag order, the topic types, and a read error if any.
+    ``bag``: a path or an open :class:`BagReader`.
 
     Service-event, action and non-CDR topics are skipped with a line saying so, unless
     ``topics`` names them."""
-    reader = BagReader(bag)
+    reader = bag if isinstance(bag, BagReader) else BagReader(bag)
     info = reader.topics()
     for t, i in info.items():
         if not i.readable and (topics is None or t not in topics):
@@ -90,8 +91,9 @@ def play(bag: str, rate: float = 1.0, loop: bool = False, start_offset: float = 
 
     if rate <= 0:
         raise ValueError(f'rate must be > 0, got {rate}')
-    msgs, types, error = load_messages(bag, topics, log=log)
-    latched = {t: d for t, i in BagReader(bag).topics().items()
+    reader = BagReader(bag)
+    msgs, types, error = load_messages(reader, topics, log=log)
+    latched = {t: d for t, i in reader.topics().items()
                if t in types and (d := latched_depth(i.qos)) is not None}
     if error is not None:
         log(f'rs-bag play: damaged: {error}; playing the {len(msgs)} messages before it',
