@@ -405,10 +405,9 @@ class AdaptiveEstimator:
         pipeline's history stores one per step): the statistics buffers are copied and their
         views rebound; the rest (the model, settings, index tuples) is never changed in place
         and is shared."""
-        new = object.__new__(AdaptiveEstimator)
-        new.__dict__.update({k: v.copy() if isinstance(v, np.ndarray) else v
-                             for k, v in self.__getstate__().items()})
-        new._bind_views()
+        new = object.__new__(type(self))
+        new.__setstate__({k: v.copy() if isinstance(v, np.ndarray) else v
+                          for k, v in self.__getstate__().items()})
         return new
 
     # read-only views
@@ -831,7 +830,7 @@ class AdaptationLoop:
     def copy(self) -> 'AdaptationLoop':
         """An independent copy (:meth:`AdaptiveEstimator.copy`; the filter states it holds
         are immutable)."""
-        new = object.__new__(AdaptationLoop)
+        new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
         new.estimator = self.estimator.copy()
         return new
