@@ -80,6 +80,26 @@ def stamped_vector(stamp_ns: int, *values):
               vector=NS(x=v[0], y=v[1], z=v[2]))
 
 
+def write_rosbags_vector_bag(path, topic: str, Y, t0_ns: int, dt_ns: int = 10_000_000):
+    """A rosbag2 MCAP bag written by rosbags' own writer: Vector3Stamped on ``topic``,
+    message k stamped (header and log time) t0 + k dt with vector.x = Y[k]."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    V = ts.types['geometry_msgs/msg/Vector3Stamped']
+    H = ts.types['std_msgs/msg/Header']
+    Tm = ts.types['builtin_interfaces/msg/Time']
+    V3 = ts.types['geometry_msgs/msg/Vector3']
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection(topic, V.__msgtype__, typestore=ts)
+        for k, y in enumerate(Y):
+            stamp = t0_ns + k * dt_ns
+            msg = V(header=H(stamp=Tm(sec=stamp // 10**9, nanosec=stamp % 10**9),
+                             frame_id='imu'), vector=V3(x=float(y), y=0.0, z=0.0))
+            w.write(c, stamp, ts.serialize_cdr(msg, V.__msgtype__))
+    return path
+
+
 def missing_data_filter(A, BBt, C, DDt, x0, P0, samples, theta=0.0, Q=None):
     """A plain missing-data KF/RS loop in the information form of (2.14)-(2.15), written
     apart from rs_estimator.kernels (which uses the gain and Joseph forms).

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import write_rosbags_vector_bag
 from rs_estimator.bag.bag import BagTopicError
 from rs_estimator.bag.record import record_simulation
 from rs_estimator.bag.replay import replay, variants
@@ -138,23 +139,10 @@ def test_two_state_model_with_control(tmp_path):
 
 
 def test_bag_written_by_rosbags_is_replayed(tmp_path):
-    from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import Stores, get_typestore
-    ts = get_typestore(Stores.ROS2_JAZZY)
-    V = ts.types['geometry_msgs/msg/Vector3Stamped']
-    H = ts.types['std_msgs/msg/Header']
-    Tm = ts.types['builtin_interfaces/msg/Time']
-    V3 = ts.types['geometry_msgs/msg/Vector3']
     rng = np.random.default_rng(4)
     Y = rng.standard_normal(300).cumsum() * 0.1
-    path = tmp_path / 'rosbags_bag'
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        c = w.add_connection('/measurement', V.__msgtype__, typestore=ts)
-        for k, y in enumerate(Y):
-            stamp = 3_000_000_000 + k * 10_000_000
-            msg = V(header=H(stamp=Tm(sec=stamp // 10**9, nanosec=stamp % 10**9),
-                             frame_id='imu'), vector=V3(x=float(y), y=0.0, z=0.0))
-            w.write(c, stamp, ts.serialize_cdr(msg, V.__msgtype__))
+    path = write_rosbags_vector_bag(tmp_path / 'rosbags_bag', '/measurement', Y,
+                                    3_000_000_000)
     vs = variants(FILTER, compare=['kf', 'rs'])
     for engine in ('step', 'batch'):
         res = replay(str(path), vs, engine=engine, progress=False)

@@ -6,6 +6,7 @@ bit; the batch engine refuses the mode with its reason."""
 import numpy as np
 import pytest
 
+from conftest import write_rosbags_vector_bag
 from rs_estimator.bag.replay import replay, variants
 from rs_estimator.model import LinearGaussianModel, ModelSet
 from rs_estimator.multiple_model import MultipleModelFilter
@@ -20,28 +21,11 @@ NOMINAL = LinearGaussianModel(0.95, 0.3, 1.0, 0.2)
 DAMAGED = NOMINAL.replace(A=np.array([[0.7]]))
 
 
-def _bag(path, Y):
-    from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import Stores, get_typestore
-    ts = get_typestore(Stores.ROS2_JAZZY)
-    V = ts.types['geometry_msgs/msg/Vector3Stamped']
-    H = ts.types['std_msgs/msg/Header']
-    Tm = ts.types['builtin_interfaces/msg/Time']
-    V3 = ts.types['geometry_msgs/msg/Vector3']
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        c = w.add_connection('/imu', V.__msgtype__, typestore=ts)
-        for k, y in enumerate(Y):
-            stamp = 2_000_000_000 + k * 10_000_000
-            msg = V(header=H(stamp=Tm(sec=stamp // 10**9, nanosec=stamp % 10**9),
-                             frame_id='imu'), vector=V3(x=float(y), y=0.0, z=0.0))
-            w.write(c, stamp, ts.serialize_cdr(msg, V.__msgtype__))
-
-
 def test_replay_in_mm_mode_is_the_imm_bank_bit_for_bit(tmp_path):
     # the damage scenario: A drops from 0.95 to 0.7 at step 150
     sim = simulate(Schedule(((0, NOMINAL), (150, DAMAGED))), 300, seed=3)
     Y = sim.y[:, 0]
-    _bag(tmp_path / 'bag', Y)
+    write_rosbags_vector_bag(tmp_path / 'bag', '/imu', Y, 2_000_000_000)
     res = replay(str(tmp_path / 'bag'), variants(CONFIG), progress=False)
     assert res.engine == 'step'
     (r,) = res.results
