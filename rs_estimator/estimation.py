@@ -400,15 +400,23 @@ class AdaptiveEstimator:
         self.__dict__.update(state)
         self._bind_views()
 
-    def copy(self) -> 'AdaptiveEstimator':
-        """An independent copy, as ``copy.deepcopy`` gives, at a fraction of its cost (the
-        pipeline's history stores one per step): the statistics buffers are copied and their
-        views rebound; the rest (the model, settings, index tuples) is never changed in place
-        and is shared."""
-        new = object.__new__(type(self))
-        new.__setstate__({k: v.copy() if isinstance(v, np.ndarray) else v
-                          for k, v in self.__getstate__().items()})
-        return new
+    def checkpoint(self) -> tuple:
+        """What an update changes, for :meth:`restore` (the pipeline's history keeps one per
+        step, so it costs one buffer copy): the statistics buffer (and the 'exact' forms)
+        copied; Â, Ĉ by reference, since an update replaces them and never writes into them;
+        the counts and flags. The scratch rows _W, _U are written before they are read."""
+        exact = (self._M.copy(), self._linked) if self.statistics == 'exact' else None
+        return (self._S.copy(), self._A, self._C, self._pairs, self._states, self._k,
+                self._A_ready, self._C_ready, self.last_reason, exact)
+
+    def restore(self, checkpoint: tuple):
+        """Back to the state :meth:`checkpoint` returned (which stays valid: restored from
+        again, it gives the same state)."""
+        (S, self._A, self._C, self._pairs, self._states, self._k, self._A_ready,
+         self._C_ready, self.last_reason, exact) = checkpoint
+        self._S[...] = S                # in place: the views into _S stay bound
+        if exact is not None:
+            self._M, self._linked = exact[0].copy(), exact[1]
 
     # read-only views
     @property
@@ -827,13 +835,16 @@ class AdaptationLoop:
         self._gap = False
         self._last: Optional[FilterState] = None   # 'exact': the state the statistics sit on
 
-    def copy(self) -> 'AdaptationLoop':
-        """An independent copy (:meth:`AdaptiveEstimator.copy`; the filter states it holds
-        are immutable)."""
-        new = object.__new__(type(self))
-        new.__dict__.update(self.__dict__)
-        new.estimator = self.estimator.copy()
-        return new
+    def checkpoint(self) -> tuple:
+        """What a step changes (:meth:`AdaptiveEstimator.checkpoint`; the filter state it
+        holds is immutable), for :meth:`restore`: the pipeline's history keeps one per step.
+        ``feedback`` and ``model0`` change only by a parameter set, which ends the history."""
+        return self.last_reason, self._gap, self._last, self.estimator.checkpoint()
+
+    def restore(self, checkpoint: tuple):
+        """Back to the state :meth:`checkpoint` returned (which stays valid)."""
+        self.last_reason, self._gap, self._last, est = checkpoint
+        self.estimator.restore(est)
 
     def reset(self, model0: Optional[LinearGaussianModel] = None):
         """Estimator back to Â_0, Ĉ_0; a new run starts (no pair with the last one)."""

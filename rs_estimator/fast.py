@@ -608,6 +608,9 @@ class FastStepper:
             self.step_scalar = self._kernel
         else:
             self._build_vector_map(m, F, K, H, Fz, Kz, Hz, s)
+        # what a steady step's results are read with (_Steady.state)
+        self._setup = (m, self._ss, self._pred_ok, self._rs, self._n_in, N,
+                       None if self._scalar else self._offsets)
         self._fast = True
 
     def _build_vector_map(self, m, F, K, H, Fz, Kz, Hz, s: FilterState):
@@ -653,38 +656,39 @@ class FastStepper:
         self._free = np.zeros(width)
         self._yshape = (P,)
 
-    def _materialise(self) -> FilterState:
-        """The FilterState the reference filter would hold now (built once per step)."""
+    def checkpoint(self):
+        """The state now, for :meth:`restore`, kept as cheaply as it can be (the pipeline's
+        history keeps one per step): the reference's FilterState, or while steady the step's
+        own results (the kernel's floats, a copy of the product), from which a FilterState
+        is built only when one is asked for."""
         if not self._fast:
             return self._ref.state
-        m = self._ref.model
-        Sigma, P_prop, P_pred, S = self._ss
         if self._scalar:
-            x, z, xprev, y, u, n = self._kernel_state()
-            if n == 0:
+            values = self._kernel_state()
+            if values[5] == 0:
                 return self._entry
-            k = self._k0 + n
-            if self._cached is not None and self._cached.k == k:
-                return self._cached
-            x = np.array([x])
-            z = np.array([z]) if self._rs else m.A @ x
-            x_pred = m.A @ np.array([xprev])
-            if u is not None and self._n_in:
-                x_pred = x_pred + m.G[:, 0] * u
-            nu = np.array([y]) - m.C @ x_pred
-        else:
-            if self._entry is not None:
-                return self._entry
-            if self._cached is not None:
-                return self._cached
-            N = self._N
-            o_xp, o_nu, o_y, _ = self._offsets
-            b = self._out[:o_y].copy()      # private: the views below are never written
-            k, x, z, x_pred, nu = self._k, b[:N], b[N:2 * N], b[o_xp:o_nu], b[o_nu:o_y]
-        self._cached = FilterState(k=k, x=x, P=Sigma, P_prop=P_prop, z=z, x_pred=x_pred,
-                                   P_pred=P_pred, innovation=nu, S=S,
-                                   prediction_ok=self._pred_ok)
-        return self._cached
+            k = self._k0 + values[5]
+            cached = self._cached
+            if cached is not None and cached.k == k:
+                return cached
+            return _Steady(self._setup, k, values)
+        if self._entry is not None:
+            return self._entry
+        if self._cached is not None:
+            return self._cached
+        return _Steady(self._setup, self._k, self._out[:self._offsets[2]].copy())
+
+    def restore(self, checkpoint):
+        """Back to the state :meth:`checkpoint` returned (through the reference, as setting
+        ``state`` does)."""
+        self.state = checkpoint.state() if checkpoint.__class__ is _Steady else checkpoint
+
+    def _materialise(self) -> FilterState:
+        """The FilterState the reference filter would hold now (built once per step)."""
+        state = self.checkpoint()
+        if state.__class__ is _Steady:
+            state = self._cached = state.state()
+        return state
 
     def _product(self, lo: int, hi: int) -> Optional[np.ndarray]:
         """A view of this step's outputs [lo:hi] in the product, or None where only the
@@ -933,6 +937,36 @@ class FastStepper:
         """x̂ (T, N) of a record, as the reference's ``filter``."""
         self._leave_fast()
         return self._ref.filter(Y, U)
+
+
+class _Steady:
+    """A steady step's state as the step left it: ``values`` (the scalar kernel's floats
+    x̂_k, z_k, x̂_k-1, y_k, u_k-1, n, or a copy of the vector map's product up to ν_k) at step
+    ``k``, with the ``setup`` of the steady phase (model, fixed covariances, predictor flags,
+    offsets) to read them with."""
+
+    __slots__ = ('setup', 'k', 'values')
+
+    def __init__(self, setup: tuple, k: int, values):
+        self.setup, self.k, self.values = setup, k, values
+
+    def state(self) -> FilterState:
+        """The FilterState the reference filter would hold at this step."""
+        m, (Sigma, P_prop, P_pred, S), pred_ok, rs, n_in, N, offsets = self.setup
+        if offsets is None:
+            x, z, xprev, y, u, _ = self.values
+            x = np.array([x])
+            z = np.array([z]) if rs else m.A @ x
+            x_pred = m.A @ np.array([xprev])
+            if u is not None and n_in:
+                x_pred = x_pred + m.G[:, 0] * u
+            nu = np.array([y]) - m.C @ x_pred
+        else:
+            o_xp, o_nu, o_y, _ = offsets
+            b = self.values         # private: the views below are never written
+            x, z, x_pred, nu = b[:N], b[N:2 * N], b[o_xp:o_nu], b[o_nu:o_y]
+        return FilterState(k=self.k, x=x, P=Sigma, P_prop=P_prop, z=z, x_pred=x_pred,
+                           P_pred=P_pred, innovation=nu, S=S, prediction_ok=pred_ok)
 
 
 def _u_scalar(u) -> float:

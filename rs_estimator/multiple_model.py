@@ -188,6 +188,13 @@ class MultipleModelFilter:
             f.state = fs
         self._mu, self._x, self._P, self._nu, self._S = s.mu, s.x, s.P, s.innovation, s.S
 
+    def checkpoint(self) -> MMState:
+        """The state now, for :meth:`restore` (the pipeline's history: as a FastStepper's)."""
+        return self.state
+
+    def restore(self, checkpoint: MMState):
+        self.state = checkpoint
+
     def set_models(self, models: Sequence[LinearGaussianModel]):
         """Swap the bank's models (same N, P) and keep every filter's estimate and μ."""
         models = tuple(models)

@@ -47,7 +47,7 @@ models), and a filter switched to from the bank starts from the mixture x̂_k, P
 from __future__ import annotations
 
 import copy
-from collections import OrderedDict
+from collections import deque
 from typing import Dict, List, NamedTuple, Optional
 
 import numpy as np
@@ -111,6 +111,51 @@ class Estimate(NamedTuple):
     probabilities: Optional[np.ndarray] = None
 
 
+class _History:
+    """The state stored before each step of the history: one per step of the contiguous
+    range ``k0``.. in step order; a re-run overwrites in place and the oldest leave from the
+    front, each in O(1) (a dict emptied from the front makes finding its first key O(removed
+    keys), and an OrderedDict's insert cost ~3 µs of each message)."""
+
+    __slots__ = ('k0', '_states')
+
+    def __init__(self):
+        self.k0 = 0
+        self._states: deque = deque()
+
+    def __len__(self) -> int:
+        return len(self._states)
+
+    def __iter__(self):
+        return iter(range(self.k0, self.k0 + len(self._states)))
+
+    def __getitem__(self, k: int):
+        i = k - self.k0
+        if not 0 <= i < len(self._states):
+            raise KeyError(k)
+        return self._states[i]
+
+    def put(self, k: int, state):
+        states = self._states
+        i = k - self.k0
+        if 0 <= i < len(states):
+            states[i] = state
+            return
+        if i != len(states):        # not the next step (the steps before it left already)
+            states.clear()
+            self.k0 = k
+        states.append(state)
+
+    def drop_before(self, k: int) -> range:
+        """Forget the states before step ``k``; return the steps forgotten."""
+        states, k0 = self._states, self.k0
+        n = min(max(k - k0, 0), len(states))
+        for _ in range(n):
+            states.popleft()
+        self.k0 = k0 + n
+        return range(k0, k0 + n)
+
+
 class Pipeline:
     """The estimator: KF/RS filters, the adaptation loop, step assembly and bookkeeping.
 
@@ -171,9 +216,7 @@ class Pipeline:
     # -- state of one run (since start or the last reset) ------------------------------------
     def _init_run(self):
         self._steps.reset_run()
-        # step k -> the state before step k, in increasing k (steps are stored in order and a
-        # re-run overwrites in place), so the steps leaving the history are at the front
-        self._snapshots: OrderedDict = OrderedDict()
+        self._snapshots = _History()             # step k -> the state before step k
         self._gated_steps: Dict[int, int] = {}    # step k -> samples its gate refused
         self._last_step_ns: Optional[int] = None
         self._watch.reset()
@@ -276,17 +319,18 @@ class Pipeline:
         last = len(steps) - 1
         est = None
         keep = self._steps.oldest_k
+        snapshots = self._snapshots
         for i, step in enumerate(steps):
             if keep is not None and step.k >= keep:
-                self._snapshots[step.k] = self._snapshot()
+                snapshots.put(step.k, self._snapshot())
             est = self._step(step, i == last)
         if keep is not None:
             # from the front only: a scan of every stored step cost O(history / Δt) per
             # message (10^4 steps at 10 kHz with a 1 s history: 0.16 ms of each message)
-            snapshots = self._snapshots
-            while snapshots and next(iter(snapshots)) < keep:
-                k, _ = snapshots.popitem(last=False)
-                self._gated_steps.pop(k, None)
+            gone = snapshots.drop_before(keep)
+            if self._gated_steps:
+                for k in gone:
+                    self._gated_steps.pop(k, None)
         return [] if est is None else [est]
 
     def predict_to(self, now_ns: int) -> Optional[Estimate]:
@@ -325,10 +369,12 @@ class Pipeline:
 
     def _snapshot(self) -> tuple:
         """Everything a step changes: filter states of the stepped modes, mode, θ, model,
-        estimator statistics, the consistency window, the counters."""
-        return ({m: self._filters[m].state for m in self._stepped_modes()}, self._mode,
-                self._rs.theta, self._model, None if self._loop is None else
-                self._loop.copy(), self._watch.copy(), dict(self._counters),
+        estimator statistics, the consistency window, the counters. The filters and the
+        loop keep checkpoints (restored in place), as cheap as each can make one: the
+        history takes one per step."""
+        return ({m: self._filters[m].checkpoint() for m in self._stepped_modes()},
+                self._mode, self._rs.theta, self._model, None if self._loop is None else
+                self._loop.checkpoint(), self._watch.copy(), dict(self._counters),
                 self._refusing, self._last_nis, self._adaptation_error)
 
     def _restore(self, snap: tuple):
@@ -341,9 +387,9 @@ class Pipeline:
             self._rs.set_risk(theta)
         self._mode = mode
         for m, st in states.items():
-            self._filters[m].state = st
+            self._filters[m].restore(st)
         if loop is not None:
-            self._loop = loop.copy()
+            self._loop.restore(loop)
         self._watch = watch.copy()
         self._counters = dict(counters)
         self._refusing, self._last_nis, self._adaptation_error = refusing, last_nis, err

@@ -100,6 +100,39 @@ def test_stepper_accessors_equal_reference_at_every_step(N, P, with_input, theta
 
 
 @pytest.mark.parametrize('N,P,with_input,theta', CASES)
+def test_checkpoint_restores_the_state_of_its_step(N, P, with_input, theta):
+    """A checkpoint taken at every step (what the pipeline's history keeps) stays the state
+    of its step while the stepper goes on, through the steady phase: restoring it and
+    re-running the same steps gives the same results as the first time."""
+    model = random_model(N, P, with_input, seed=1)
+    T = 300
+    U = inputs(model, T)
+    Y = simulate(model, T, seed=8, U=U).y
+    fast = FastStepper(make(model, theta))
+    kept, states = [], []
+    def u(k):
+        return None if U is None or k == 0 else U[k - 1]
+
+    for k in range(T):
+        kept.append(fast.checkpoint())
+        fast.step(Y[k], u(k))
+        states.append(fast.state)
+    assert fast.steady
+    for k in (1, T // 3, T - 20, T - 1):
+        reruns = []
+        for _ in range(2):
+            fast.restore(kept[k])
+            for f in FIELDS:
+                np.testing.assert_array_equal(getattr(fast.state, f), getattr(states[k - 1], f),
+                                              err_msg=f'{f} restored at step {k}')
+            reruns.append([fast.step(Y[j], u(j)) for j in range(k, T)])
+            # the re-run goes through the reference until the Riccati is fixed again
+            np.testing.assert_allclose(fast.state.x, states[-1].x, rtol=0, atol=TOL)
+        for a, b in zip(*reruns):
+            np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize('N,P,with_input,theta', CASES)
 def test_batch_equals_reference_filter(N, P, with_input, theta):
     model = random_model(N, P, with_input, seed=1)
     T = 400
