@@ -99,8 +99,10 @@ _NUMERIC_KINDS = frozenset('fiu')
 def _numeric(values) -> np.ndarray:
     """Values as a 1-D float64 array, or TypeError: no string is parsed as a number ('1e3'),
     no bool, object (an int beyond float64) or nested sequence (a list in a scalar field)
-    passes -- rclpy messages cannot hold them, but fakes and dynamic types can."""
-    arr = np.asarray(values)
+    passes -- rclpy messages cannot hold them, but fakes and dynamic types can. Always a copy:
+    an array field's values (a numpy array or array.array of the message) are not aliased
+    into the estimator's history, whatever the caller does with the message afterwards."""
+    arr = np.array(values)
     if arr.dtype.kind not in _NUMERIC_KINDS or arr.ndim != 1:
         raise TypeError(f'not a flat numeric sequence: {values!r:.80}')
     return arr if arr.dtype == np.float64 else arr.astype(np.float64)

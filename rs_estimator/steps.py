@@ -52,7 +52,7 @@ from __future__ import annotations
 
 from collections import deque
 from itertools import islice
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
@@ -90,12 +90,16 @@ class StepPlan(NamedTuple):
     steps: List[Step]
 
 
-@dataclass
 class _Record:
-    k: int
-    stamp_ns: int
-    u: Optional[np.ndarray]
-    samples: Dict[int, np.ndarray] = field(default_factory=dict)   # sensor index -> values
+    """Step ``k`` of the history: its grid time, its input u_k-1 and its samples (sensor
+    index -> values). One per step, so a slotted class (a dataclass with a default factory
+    cost ~1 µs more of each message)."""
+
+    __slots__ = ('k', 'stamp_ns', 'u', 'samples')
+
+    def __init__(self, k: int, stamp_ns: int, u: Optional[np.ndarray]):
+        self.k, self.stamp_ns, self.u = k, stamp_ns, u
+        self.samples: Dict[int, np.ndarray] = {}
 
 
 @dataclass
@@ -256,7 +260,9 @@ class StepAssembler:
             self.reject('wrong_length', f'{where}: {values.shape[0]} values, expected {size}',
                         control)
             return 'wrong_length'
-        if np.abs(values).max() <= MAX_ABS:     # one reduction; False for NaN and inf too
+        # False for NaN and inf too; on a few floats a Python loop costs a fifth of numpy's
+        # reductions
+        if all(-MAX_ABS <= v <= MAX_ABS for v in values.tolist()):
             return None
         if not np.all(np.isfinite(values)):
             self.reject('non_finite', f'{where}: {values.tolist()}', control)
@@ -366,9 +372,10 @@ class StepAssembler:
         # a new latest step: predict-only steps between, then step k
         first = 0 if self._latest is None else self._latest + 1
         new = []
+        control = self._control_read is not None
         for j in range(first, k + 1):
             t_j = grid.time_of(j)
-            u = self.input_at(t_j) if self._in_run else None
+            u = self.input_at(t_j) if control and self._in_run else None
             self._in_run = True
             new.append(_Record(j, t_j, u))
         grid.accept(k, stamp)
@@ -401,6 +408,9 @@ class StepAssembler:
         samples = rec.samples
         if not samples:
             return Step(rec.stamp_ns, None, rec.u, rec.k, None, 0)
+        if len(self._by_index) == 1:
+            # one sensor: its sample is y_k (the reader's own array, never written)
+            return Step(rec.stamp_ns, samples[0], rec.u, rec.k, None, 1)
         if len(samples) == len(self._by_index):
             y = np.empty(self._p)
             for i, v in samples.items():

@@ -74,8 +74,9 @@ class TimeGrid:
     def locate(self, t_ns: int) -> Tuple[int, float]:
         """(k, residual in ns) of stamp ``t_ns``."""
         t = float(t_ns - self.origin)
-        k = self.k_ref + int(round((t - self.t_ref) / self.period))
-        return k, t - self.time_of_float(k)
+        k_ref, t_ref, period = self.k_ref, self.t_ref, self.period
+        k = k_ref + int(round((t - t_ref) / period))
+        return k, t - (t_ref + (k - k_ref) * period)      # t - time_of_float(k)
 
     def on_grid(self, residual_ns: float) -> bool:
         return abs(residual_ns) <= self.tolerance * self.period
@@ -92,9 +93,10 @@ class TimeGrid:
         """An accepted in-order sample (k >= k_ref) at ``t_ns``: track phase and period."""
         if k < self.k_ref:
             return
-        r = float(t_ns - self.origin) - self.time_of_float(k)
+        t_k = self.time_of_float(k)
+        r = float(t_ns - self.origin) - t_k
         lever = k - self.k_ref
-        self.t_ref = self.time_of_float(k) + ALPHA * r
+        self.t_ref = t_k + ALPHA * r
         if lever > 0:
             period = self.period + BETA * r / lever
             lo, hi = self.dt_ns * (1.0 - MAX_DRIFT), self.dt_ns * (1.0 + MAX_DRIFT)
