@@ -110,6 +110,7 @@ def test_checkpoint_restores_the_state_of_its_step(N, P, with_input, theta):
     Y = simulate(model, T, seed=8, U=U).y
     fast = FastStepper(make(model, theta))
     kept, states = [], []
+
     def u(k):
         return None if U is None or k == 0 else U[k - 1]
 

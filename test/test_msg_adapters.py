@@ -83,6 +83,29 @@ def test_readers_on_fakes_and_mcap_like_objects():
         == [4.0, 5.0]
 
 
+def test_array_fields_are_read_into_an_owned_array():
+    """The estimator keeps what a reader returns in its history: a message written to
+    afterwards (an rclpy array field, numpy or array.array, or a fake's) leaves it alone."""
+    import array
+    from sensor_msgs.msg import Imu
+    from std_msgs.msg import Float64MultiArray
+    imu = Imu()
+    imu.orientation_covariance[4] = 0.5
+    r = compile_reader('sensor_msgs/msg/Imu', ['orientation_covariance[3:6]'], '/imu')
+    ros = Float64MultiArray(data=[1.0, 2.0, 3.0])
+    cases = [(r, imu, lambda: imu.orientation_covariance.__setitem__(4, 9.0), [0.0, 0.5, 0.0]),
+             (compile_reader('std_msgs/msg/Float64MultiArray', ['data'], '/a'), ros,
+              lambda: ros.data.__setitem__(0, 9.0), [1.0, 2.0, 3.0])]
+    for data in (np.array([1.0, 2.0]), array.array('d', [1.0, 2.0])):
+        fake = NS(layout=None, data=data)
+        cases.append((compile_reader('std_msgs/msg/Float64MultiArray', ['data[0:2]'], '/a'),
+                      fake, lambda d=data: d.__setitem__(0, 9.0), [1.0, 2.0]))
+    for reader, msg, write, want in cases:
+        y = reader.read(msg)[1]
+        write()
+        assert y.tolist() == want
+
+
 @pytest.mark.parametrize('spec, fragment', [
     ('vector.w', "has no field 'w'"),
     ('header.frame_id', 'not a numeric field'),
