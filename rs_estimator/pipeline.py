@@ -302,9 +302,10 @@ class Pipeline:
         return self._steps.last_rejection
 
     # -- input --------------------------------------------------------------------------------
-    def on_measurement(self, topic: str, msg, stamp_ns: Optional[int] = None) -> List[Estimate]:
-        """Take one sensor message (``stamp_ns``: receive or log time); return the estimate
-        of the latest step after it (none when the message is refused)."""
+    def on_measurement(self, topic: str, msg, stamp_ns=None) -> List[Estimate]:
+        """Take one sensor message (``stamp_ns``: receive or log time in ns, or a function
+        returning it, called only when the time is needed); return the estimate of the latest
+        step after it (none when the message is refused)."""
         plan = self._steps.on_measurement(topic, msg, stamp_ns)
         if plan is None:
             return []
@@ -394,8 +395,9 @@ class Pipeline:
         self._counters = dict(counters)
         self._refusing, self._last_nis, self._adaptation_error = refusing, last_nis, err
 
-    def on_control(self, topic: str, msg, stamp_ns: Optional[int] = None):
-        """Take one known-input message: u for the steps after its stamp (via G)."""
+    def on_control(self, topic: str, msg, stamp_ns=None):
+        """Take one known-input message: u for the steps after its stamp (via G);
+        ``stamp_ns`` as for :meth:`on_measurement`."""
         self._steps.on_control(topic, msg, stamp_ns)
 
     # -- the step -----------------------------------------------------------------------------
@@ -541,7 +543,7 @@ class Pipeline:
         filt = self._filters[self._mode]
         u_next = self._steps.input_at(stamp_ns, count=False)
         margin = max_theta_step = None
-        P_next = filt.prediction_cov()
+        k, x, P, innovation, x_pred, P_next = filt.readout(u_next)
         if self._mode == 'rs':
             margin = filt.existence_margin()
             max_theta_step = filt.max_theta_now()
@@ -553,12 +555,11 @@ class Pipeline:
             mu = filt.probabilities
         else:
             A_hat, C_hat = self._model.A, self._model.C
-        # the stepper's accessors, not its FilterState: in the steady state they read the
+        # the stepper's readout, not its FilterState: in the steady state it reads the
         # step's product directly, and building the state would cost more than the step
-        est = Estimate(stamp_ns=stamp_ns, k=filt.k, x=filt.x, P=filt.P,
-                       x_pred=filt.prediction(u_next), P_pred=P_next, A_hat=A_hat,
-                       C_hat=C_hat, mode=self._mode, theta=filt.theta,
-                       nis=None if gated else nis, innovation=filt.innovation, y=y, u=u,
+        est = Estimate(stamp_ns=stamp_ns, k=k, x=x, P=P, x_pred=x_pred, P_pred=P_next,
+                       A_hat=A_hat, C_hat=C_hat, mode=self._mode, theta=filt.theta,
+                       nis=None if gated else nis, innovation=innovation, y=y, u=u,
                        existence_margin=margin,
                        max_theta_step=max_theta_step, gated=gated, rows=rows,
                        probabilities=mu)

@@ -119,7 +119,6 @@ class _Sensor:
     first_k: Optional[int] = None
     first_ns: Optional[int] = None
     last_ns: Optional[int] = None     # newest sample stamp
-    last_receive_ns: Optional[int] = None
     missed: int = 0
 
     @property
@@ -273,22 +272,30 @@ class StepAssembler:
             return 'out_of_range'
         return None
 
-    def _stamp(self, where: str, header_stamp, stamped: bool, stamp_ns: int,
+    def _stamp(self, where: str, header_stamp, stamped: bool, stamp_ns,
                control: bool = False, latency_ns: int = 0) -> Optional[int]:
         if stamped and self._use_header:
             if header_stamp <= 0:
                 self.reject('zero_stamp', f'{where}: header stamp {header_stamp}', control)
                 return None
             stamp = int(header_stamp)
-            if stamp_ns is not None and stamp_ns > 0:
-                if self._clock_high is None or stamp_ns > self._clock_high:
-                    self._clock_high = stamp_ns
-                if stamp - self._clock_high > self._max_future_ns:
-                    self.reject('future_stamp', f'{where}: header stamp {stamp} is '
-                                f'{(stamp - self._clock_high) / 1e9:.6g} s ahead of the clock '
-                                f'(max {self._max_future_ns / 1e9:.6g} s)', control)
-                    return None
+            high = self._clock_high
+            # The clock only raises the reading the stamp is judged against: a stamp within
+            # max_future of it is not future whatever the clock reads now, so the clock is
+            # read (a callable stamp_ns: ~2.5 µs for rclpy's) only when that does not hold.
+            if high is None or stamp - high > self._max_future_ns:
+                now = stamp_ns() if callable(stamp_ns) else stamp_ns
+                if now is not None and now > 0:
+                    if high is None or now > high:
+                        self._clock_high = high = now
+                    if stamp - high > self._max_future_ns:
+                        self.reject('future_stamp', f'{where}: header stamp {stamp} is '
+                                    f'{(stamp - high) / 1e9:.6g} s ahead of the clock '
+                                    f'(max {self._max_future_ns / 1e9:.6g} s)', control)
+                        return None
         else:
+            if callable(stamp_ns):
+                stamp_ns = stamp_ns()
             if stamp_ns is None:
                 self.reject('no_stamp', f'{where}: no header and no receive time', control)
                 return None
@@ -304,10 +311,10 @@ class StepAssembler:
             return None
         return stamp
 
-    def on_measurement(self, topic: str, msg, stamp_ns: Optional[int] = None
-                       ) -> Optional[StepPlan]:
-        """Take one sensor message (``stamp_ns``: receive or log time); return the steps it
-        asks for, or None (refused, counted)."""
+    def on_measurement(self, topic: str, msg, stamp_ns=None) -> Optional[StepPlan]:
+        """Take one sensor message (``stamp_ns``: receive or log time in ns, or a function
+        returning it, called only when the time is needed); return the steps it asks for, or
+        None (refused, counted)."""
         self.counters['received'] += 1
         sensor = self._sensors.get(topic)
         if sensor is None:
@@ -325,7 +332,6 @@ class StepAssembler:
             return None
         if self._check_values(topic, values, sensor.stop - sensor.start) is not None:
             return None
-        sensor.last_receive_ns = stamp_ns
         return self._plan(sensor, stamp, values)
 
     def _plan(self, sensor: _Sensor, stamp: int, values: np.ndarray) -> Optional[StepPlan]:
@@ -425,8 +431,9 @@ class StepAssembler:
         y = np.concatenate([samples[i] for i in order])
         return Step(rec.stamp_ns, y, rec.u, rec.k, rows, len(samples))
 
-    def on_control(self, topic: str, msg, stamp_ns: Optional[int] = None):
-        """Take one known-input message: u for the steps after its stamp (via G)."""
+    def on_control(self, topic: str, msg, stamp_ns=None):
+        """Take one known-input message: u for the steps after its stamp (via G);
+        ``stamp_ns`` as for :meth:`on_measurement`."""
         self.counters['control_received'] += 1
         if self._control_read is None or topic != self.config.control.topic:
             self.reject('unknown_topic', f'{topic!r} is not the control topic', True)

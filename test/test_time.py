@@ -360,6 +360,41 @@ def test_future_stamp_is_refused_never_a_reset(ahead_ns):
     _check_refused(pipe, msg, now, 'future_stamp')
 
 
+def test_a_clock_read_on_demand_gives_the_verdicts_of_a_clock_read_per_message():
+    """The node hands the pipeline its clock as a function, read only when a stamp is more
+    than time.max_future past the highest reading so far. Against the same stream with the
+    time read for every message: the same estimates and the same refusals (future stamps
+    included, with a clock running behind the stamps and jumping back), and the clock read
+    for a small part of the messages."""
+    rng = np.random.default_rng(3)
+    sim = simulate(load_config(dict(ONE)).model, 400, seed=4)
+    stream = []
+    for k in range(400):
+        # a clock that wanders 30 ms about the sample times and jumps back 0.2 s at step 250
+        clock = T0_NS + k * DT_NS + int(rng.integers(-3 * DT_NS, 3 * DT_NS)) \
+            - (2 * 10 ** 8 if k >= 250 else 0)
+        ahead = 10 ** 9 if rng.uniform() < 0.05 else 0   # now and then a stamp 1 s ahead
+        stream.append((stamped_vector(T0_NS + k * DT_NS + ahead, float(sim.y[k, 0])), clock))
+    _, per_message = pipeline(ONE, time__max_future=0.3)
+    _, on_demand = pipeline(ONE, time__max_future=0.3)
+    reads = []
+
+    def reader(t):
+        def now():
+            reads.append(t)
+            return t
+        return now
+    for msg, t in stream:
+        a = per_message.on_measurement('/pos', msg, t)
+        b = on_demand.on_measurement('/pos', msg, reader(t))
+        assert [(e.k, e.x.tolist()) for e in a] == [(e.k, e.x.tolist()) for e in b]
+    da, db = per_message.diagnostics(), on_demand.diagnostics()
+    assert da['rejected.future_stamp'] > 10 and da['used'] > 300
+    assert {k: v for k, v in da.items() if k.startswith(('rejected', 'used', 'steps'))} == \
+        {k: v for k, v in db.items() if k.startswith(('rejected', 'used', 'steps'))}
+    assert len(reads) < len(stream) // 2, len(reads)
+
+
 def test_zero_and_below_min_stamp_are_refused_never_a_reset():
     pipe = _started(time__min_stamp=1.0)
     _check_refused(pipe, stamped_vector(0, 1.0), None, 'zero_stamp')

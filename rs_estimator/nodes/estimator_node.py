@@ -143,12 +143,13 @@ class _EstimatorMixin:
         if cfg.control.enabled:
             cls = message_class(cfg.control.type)
             topic = cfg.control.topic
+            now_ns = self._now_ns()
 
             def on_control(msg):
                 if not self._active:
                     return
                 pipe = self.pipeline
-                pipe.on_control(topic, msg, self.get_clock().now().nanoseconds)
+                pipe.on_control(topic, msg, now_ns)
                 if pipe.control_rejected_total != self._control_rejected_seen:
                     self._control_rejected_seen = pipe.control_rejected_total
                     self.get_logger().warn(
@@ -223,18 +224,27 @@ class _EstimatorMixin:
     def _measurement_callback(self, topic: str):
         on_measurement = self.pipeline.on_measurement
         publish = self._publish
-        clock = self.get_clock()
+        now_ns = self._now_ns()
 
         def callback(msg):
             if not self._active:
                 self._dropped_inactive += 1
                 return
             # the receive time stamps a header-less sample; for one with a header it bounds
-            # the header stamp (future_stamp): either way the clock is read
-            for est in on_measurement(topic, msg, clock.now().nanoseconds):
+            # the header stamp (future_stamp): the pipeline reads the clock when it needs to
+            for est in on_measurement(topic, msg, now_ns):
                 publish(est)
             self._after_input()
         return callback
+
+    def _now_ns(self):
+        """The node clock's time in ns, as a function (the pipeline calls it only when a
+        stamp needs it: rclpy's Clock.now costs ~2.5 µs of each message)."""
+        clock = self.get_clock()
+
+        def now_ns():
+            return clock.now().nanoseconds
+        return now_ns
 
     def _after_input(self):
         pipe = self.pipeline
