@@ -561,7 +561,7 @@ class FastStepper:
     # -- mode switching ----------------------------------------------------------------
     def _leave_fast(self):
         self._fast = False
-        self._cached = None
+        self._cached = self._cp = None
         self._scalar = False
         self.__dict__.pop('step_scalar', None)
         self._updates = 0       # measurement updates in a row under the current setup
@@ -589,7 +589,7 @@ class FastStepper:
             Fz, Kz = m.A @ (eye - Mg @ m.C), m.A @ Mg
             Hz = None if m.G is None else Fz @ m.G
         self._entry = s          # materialised as-is until the first fast step
-        self._cached = None
+        self._cached = self._cp = None
         # What the reference derives from the fixed covariances, evaluated once as it does.
         self._S_inv = np.linalg.inv(S)
         self._s_scalar = float(S[0, 0]) if P == 1 else None
@@ -676,7 +676,30 @@ class FastStepper:
             return self._entry
         if self._cached is not None:
             return self._cached
-        return _Steady(self._setup, self._k, self._out[:self._offsets[2]].copy())
+        cp = self._cp
+        if cp is None:
+            # one private copy per step, read-only: the step's estimate (readout) reads its
+            # results from it too, and nobody can write into what the history keeps
+            b = self._out[:self._offsets[2]].copy()
+            b.flags.writeable = False
+            cp = self._cp = _Steady(self._setup, self._k, b)
+        return cp
+
+    def readout(self, u=None) -> tuple:
+        """What an estimate reads after a step, at once: (k, x̂_k, its covariance, ν_k, the
+        prediction x̂_k+1|k with input ``u``, its covariance), as the accessors give them.
+        While steady (vector map) the arrays are read-only views of the step's checkpoint,
+        one copy of the product for all of them."""
+        if self._fast and not self._scalar and self._entry is None and self._cached is None:
+            cp = self.checkpoint()
+            b, N = cp.values, self._N
+            _, o_nu, o_y, _ = self._offsets
+            z = b[N:2 * N]
+            Gu = self._ref.model.input_term(u)
+            return (cp.k, b[:N], self._ss[0], b[o_nu:o_y], z if Gu is None else z + Gu,
+                    self._P_next)
+        return self.k, self.x, self.P, self.innovation, self.prediction(u), \
+            self.prediction_cov()
 
     def restore(self, checkpoint):
         """Back to the state :meth:`checkpoint` returned (through the reference, as setting
@@ -761,7 +784,7 @@ class FastStepper:
         self._free = out
         self._out = free
         self._k += 1
-        self._entry = self._cached = None
+        self._entry = self._cached = self._cp = None
         return free[:self._N].copy()
 
     # -- the reference filter's interface ------------------------------------------------

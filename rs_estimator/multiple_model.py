@@ -195,6 +195,11 @@ class MultipleModelFilter:
     def restore(self, checkpoint: MMState):
         self.state = checkpoint
 
+    def readout(self, u=None) -> tuple:
+        """(k, x̂_k, P_k, ν_k, prediction with ``u``, its covariance): as a FastStepper's."""
+        return self.k, self.x, self.P, self.innovation, self.prediction(u), \
+            self.prediction_cov()
+
     def set_models(self, models: Sequence[LinearGaussianModel]):
         """Swap the bank's models (same N, P) and keep every filter's estimate and μ."""
         models = tuple(models)
