@@ -75,7 +75,9 @@ class Estimate(NamedTuple):
     """One step's outputs, stamped with the stamp of the measurement it incorporates.
 
     Immutable; a NamedTuple rather than a frozen dataclass because one is built per
-    measurement and the frozen dataclass's __init__ costs ~2.5 µs more.
+    measurement and the frozen dataclass's __init__ costs ~2.5 µs more. The arrays are the
+    filter's own (no copy per estimate): read them, never write into them (in the steady
+    state they are read-only views of the state the history keeps).
 
     ``x``/``P``: x̂_k and its covariance (KF: P_k; RS: Σ_k). ``x_pred``/``P_pred``: the
     one-step prediction x̂_k+1|k (RS: the Banavar-Speyer predictor) with the latest input and
