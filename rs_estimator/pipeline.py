@@ -22,8 +22,9 @@ The pipeline is four parts, each readable alone:
   step is a step without measurement update (rule 1); an adapted model that would make θ
   inadmissible is refused (rule 2, counted ``feedback_rejected``), a later failure under a
   fed-back model reverts to the user's model, and the last resort, a failure under the user's
-  model itself, lowers θ below that step's bound (``theta_clamped``) and goes back to the
-  user's θ at the first measurement-updated step that admits it (``theta_restored``).
+  model itself, lowers θ below that step's bound (to 0 at a predict-only step:
+  ``theta_clamped``) and goes back to the user's θ at the first measurement-updated step that
+  admits it (``theta_restored``).
 
 What is left here is the filter step itself (:meth:`Pipeline._step`), the filters' KF <-> RS
 <-> MM switching, the estimates and the diagnostics.
@@ -486,22 +487,27 @@ class Pipeline:
             except ExistenceError as exc:
                 error = exc
         # The last resort: lower θ below the step's bound, say so, and redo the step (the
-        # atomic step left the state unchanged).
-        for _ in range(3):
+        # atomic step left the state unchanged). A predict-only step goes to θ = 0 at once:
+        # through a run of lost samples each step would fail again, and θ at 0.9 of each
+        # step's bound inflates (2.15)'s covariance 10x per step (1e16 within ~20 steps of
+        # a 10 kHz grid, then a numerically singular Σ_k).
+        for attempt in range(4):
             bound = error.max_theta if error.max_theta is not None else 0.0
-            new_theta = 0.9 * bound if np.isfinite(bound) else 0.0
+            new_theta = 0.9 * bound if np.isfinite(bound) and y is not None and attempt < 3 \
+                else 0.0
             self._counters['theta_clamped'] += 1
             self.last_event = (f'theta_clamped: θ={filt.theta:.6g} violated Theorem 1 at step '
-                               f'{error.k} under the initial model; clamped to '
+                               f'{error.k} under the initial model'
+                               f'{"" if y is not None else " (predict-only step)"}; clamped to '
                                f'{new_theta:.6g}')
             try:
                 filt.set_risk(new_theta)
                 filt.step(y, u, rows)
                 return
             except ExistenceError as exc:
+                if new_theta == 0.0:
+                    raise               # θ = 0 always exists: not Theorem 1's failure
                 error = exc
-        filt.set_risk(0.0)
-        filt.step(y, u, rows)
 
     def _restore_theta(self, filt):
         """After a clamp: the user's θ again once the condition of Theorem 1 holds for it on

@@ -454,6 +454,47 @@ def test_adaptive_estimator_with_loss_and_late_samples_equals_the_library(mode, 
         np.testing.assert_allclose(pipe.model.A, af.filter.model.A, rtol=0, atol=1e-12)
 
 
+def test_a_run_of_lost_samples_past_the_bound_of_theta_predicts_at_theta_zero():
+    """Theorem 1 fails for the user's θ a few steps into a run of lost samples. The last resort
+    clamps θ once, to 0, for the rest of the run; the covariance then grows as the KF's time
+    update, and the user's θ comes back at the first measured step that admits it. Before,
+    every step of the run clamped θ to 0.9 of its own bound, which inflates (2.15) 10x per
+    step: Σ reached ~1e16 and its posterior went singular (LinAlgError in the node). Against a
+    loop of (2.14)-(2.15) in the information form, written here."""
+    cfg, probe = pipeline(ONE, filter__mode='kf')
+    sim = simulate(cfg.model, 200, seed=9)
+    theta = 0.9 * probe.max_theta()        # the bound along (2.15) from the prior
+    cfg, pipe = pipeline(ONE, filter__mode='rs', filter__theta=theta)
+    before = feed(pipe, schedule(sim.y))[-1]
+    assert before.theta == theta and pipe.diagnostics()['theta_clamped'] == 0
+    gap, y = 300, 0.7
+    (est,) = pipe.on_measurement('/pos', stamped_vector(T0_NS + (199 + gap) * DT_NS, y))
+    m = cfg.model
+    A, BBt, C, DDt, Q = m.A, m.BBt, m.C, m.DDt, cfg.filter.Q
+    x, Sigma, th, clamped_at = before.x, before.P, theta, None
+
+    def step(Sigma, th, measured):
+        Pp = np.linalg.inv(np.linalg.inv(Sigma) - th * Q) if th else Sigma
+        R = A @ Pp @ A.T + BBt
+        return np.linalg.inv(np.linalg.inv(R) + C.T @ np.linalg.solve(DDt, C)) if measured \
+            else R
+    for j in range(1, gap + 1):
+        new = step(Sigma, th, j == gap)
+        if th and np.linalg.eigvalsh(np.linalg.inv(new) - th * Q).min() <= 0.0:
+            th, clamped_at = 0.0, j              # Theorem 1 fails at this step: θ = 0 from it
+            new = step(Sigma, th, j == gap)
+        Sigma = new
+    x = np.linalg.matrix_power(A, gap) @ x
+    x = x + Sigma @ C.T @ np.linalg.solve(DDt, y - C @ x)
+    assert clamped_at is not None and clamped_at < 50, 'the test needs θ to fail in the gap'
+    d = pipe.diagnostics()
+    assert d['theta_clamped'] == 1, d['last_event']
+    np.testing.assert_allclose(est.P, Sigma, rtol=1e-9)
+    np.testing.assert_allclose(est.x, x, rtol=1e-9)
+    admitted = np.linalg.eigvalsh(np.linalg.inv(Sigma) - theta * Q).min() > 0.0
+    assert est.theta == (theta if admitted else 0.0)
+
+
 # -- fixed-rate output and sensor health --------------------------------------------------------
 
 def test_predict_to_is_the_filter_predicted_through_m_steps_and_changes_nothing():
