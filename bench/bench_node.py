@@ -286,6 +286,16 @@ def _estimator_section(name, topic, decimation):
 '''
 
 
+def _fail(what: str, procs, tmp: str):
+    """A phase cannot be measured: say why (which process exited, its log's end) and stop."""
+    lines = [f'bench_node: {what}; logs in {tmp}']
+    for name, proc in procs.items():
+        if proc.poll() is not None:
+            lines.append(f'  {name} exited with {proc.returncode}')
+    print('\n'.join(lines), file=sys.stderr)
+    raise SystemExit(1)             # main's finally stops the processes
+
+
 def _drain(node, received, count, src, timeout):
     """Spin until ``count`` arrived, or the source ended and nothing came for 2 s."""
     state = {'n': -1, 't': time.monotonic()}
@@ -474,8 +484,12 @@ def main(argv=None) -> int:
                         _drain(node, got[path], count // DECIMATION.get(path, 1), src,
                                count / rate + 60.0)
                     src.wait(timeout=30)
+                    if src.returncode != 0:
+                        _fail(f'the source of {phase} {int(rate)} {tag} (run {rep + 1}) exited '
+                              f'with {src.returncode}', procs, tmp)
                     with open(stamps_file) as f:
                         record = json.load(f)
+                    os.remove(stamps_file)          # never read by the next phase
                     sent = record['stamps']
                     for j, (path, _, _, _) in enumerate(group):
                         when = dict(zip(sent[j], record['sent_ns'][j]))
