@@ -48,7 +48,6 @@ models), and a filter switched to from the bank starts from the mixture x̂_k, P
 from __future__ import annotations
 
 import copy
-from collections import deque
 from typing import Dict, List, NamedTuple, Optional
 
 import numpy as np
@@ -114,51 +113,6 @@ class Estimate(NamedTuple):
     probabilities: Optional[np.ndarray] = None
 
 
-class _History:
-    """The state stored before each step of the history: one per step of the contiguous
-    range ``k0``.. in step order; a re-run overwrites in place and the oldest leave from the
-    front, each in O(1) (a dict emptied from the front makes finding its first key O(removed
-    keys), and an OrderedDict's insert cost ~3 µs of each message)."""
-
-    __slots__ = ('k0', '_states')
-
-    def __init__(self):
-        self.k0 = 0
-        self._states: deque = deque()
-
-    def __len__(self) -> int:
-        return len(self._states)
-
-    def __iter__(self):
-        return iter(range(self.k0, self.k0 + len(self._states)))
-
-    def __getitem__(self, k: int):
-        i = k - self.k0
-        if not 0 <= i < len(self._states):
-            raise KeyError(k)
-        return self._states[i]
-
-    def put(self, k: int, state):
-        states = self._states
-        i = k - self.k0
-        if 0 <= i < len(states):
-            states[i] = state
-            return
-        if i != len(states):        # not the next step (the steps before it left already)
-            states.clear()
-            self.k0 = k
-        states.append(state)
-
-    def drop_before(self, k: int) -> range:
-        """Forget the states before step ``k``; return the steps forgotten."""
-        states, k0 = self._states, self.k0
-        n = min(max(k - k0, 0), len(states))
-        for _ in range(n):
-            states.popleft()
-        self.k0 = k0 + n
-        return range(k0, k0 + n)
-
-
 class Pipeline:
     """The estimator: KF/RS filters, the adaptation loop, step assembly and bookkeeping.
 
@@ -185,7 +139,6 @@ class Pipeline:
             self._mm = ModelBank(config.model, mm.overrides, mm.prior, mm.names, x0=fc.x0,
                                  P0=fc.P0, switching=mm.switching)
             self._filters['mm'] = self._mm
-        self._mode = fc.mode
         self._Q = fc.Q
         self._steps = StepAssembler(config, on_time_jump=self.reset)
         ac = config.adaptation
@@ -197,6 +150,7 @@ class Pipeline:
                                   forgetting=ac.forgetting, warmup=ac.warmup),
                 feedback=ac.feedback, model0=self._model0)
         self._driver = ac.driver if self._loop is not None else None
+        self._set_mode(fc.mode)
         self._p = config.model.n_outputs
         self._gate = gate_threshold(config.gating.probability, self._p) \
             if config.gating.enabled else None
@@ -219,8 +173,6 @@ class Pipeline:
     # -- state of one run (since start or the last reset) ------------------------------------
     def _init_run(self):
         self._steps.reset_run()
-        self._snapshots = _History()             # step k -> the state before step k
-        self._gated_steps: Dict[int, int] = {}    # step k -> samples its gate refused
         self._last_step_ns: Optional[int] = None
         self._watch.reset()
         self._last_nis: Optional[float] = None
@@ -316,25 +268,16 @@ class Pipeline:
 
     def _run_plan(self, plan: StepPlan) -> List[Estimate]:
         """Restore the state before ``plan.rewind`` (a late sample), then run the steps,
-        storing the state before each (the history a later late sample re-runs from)."""
-        if plan.rewind is not None:
-            self._restore(self._snapshots[plan.rewind])
+        storing the state before each in its record (the history a later late sample re-runs
+        from; it leaves the history with the record, at no cost per message)."""
         steps = plan.steps
+        if plan.rewind is not None:
+            self._restore(steps[0].record.state)
         last = len(steps) - 1
         est = None
-        keep = self._steps.oldest_k
-        snapshots = self._snapshots
         for i, step in enumerate(steps):
-            if keep is not None and step.k >= keep:
-                snapshots.put(step.k, self._snapshot())
+            step.record.state = self._snapshot()
             est = self._step(step, i == last)
-        if keep is not None:
-            # from the front only: a scan of every stored step cost O(history / Δt) per
-            # message (10^4 steps at 10 kHz with a 1 s history: 0.16 ms of each message)
-            gone = snapshots.drop_before(keep)
-            if self._gated_steps:
-                for k in gone:
-                    self._gated_steps.pop(k, None)
         return [] if est is None else [est]
 
     def predict_to(self, now_ns: int) -> Optional[Estimate]:
@@ -376,7 +319,7 @@ class Pipeline:
         estimator statistics, the consistency window, the counters. The filters and the
         loop keep checkpoints (restored in place), as cheap as each can make one: the
         history takes one per step."""
-        return ({m: self._filters[m].checkpoint() for m in self._stepped_modes()},
+        return ({m: self._filters[m].checkpoint() for m in self._modes},
                 self._mode, self._rs.theta, self._model, None if self._loop is None else
                 self._loop.checkpoint(), self._watch.copy(), dict(self._counters),
                 self._refusing, self._last_nis, self._adaptation_error)
@@ -389,7 +332,7 @@ class Pipeline:
             self._model = model
         if theta != self._rs.theta:
             self._rs.set_risk(theta)
-        self._mode = mode
+        self._set_mode(mode)
         for m, st in states.items():
             self._filters[m].restore(st)
         if loop is not None:
@@ -404,10 +347,12 @@ class Pipeline:
         self._steps.on_control(topic, msg, stamp_ns)
 
     # -- the step -----------------------------------------------------------------------------
-    def _stepped_modes(self):
-        if self._driver is None or self._driver == self._mode:
-            return (self._mode,)
-        return (self._mode, self._driver)
+    def _set_mode(self, mode: str):
+        """The active filter and ``_modes``, the filters each step steps: the active one and
+        the adaptation's driver (kept, not rebuilt per step)."""
+        self._mode = mode
+        self._modes = (mode,) if self._driver is None or self._driver == mode else \
+            (mode, self._driver)
 
     def _gate_for(self, dof: int) -> float:
         gate = self._gates.get(dof)
@@ -416,17 +361,17 @@ class Pipeline:
         return gate
 
     def _step(self, step: Step, final: bool = True) -> Optional[Estimate]:
-        stamp_ns, y, u, k, rows, n_samples = step
+        stamp_ns, y, u, _, rows, n_samples, record = step
         filt = self._filters[self._mode]
         # The state before the step, to undo a gated update or feed the estimator (a steady
         # stepper builds it from its last product only when asked, i.e. only here).
-        before = {m: self._filters[m].state for m in self._stepped_modes()} \
+        before = {m: self._filters[m].state for m in self._modes} \
             if self._gate is not None or self._loop is not None else {}
         gated = False
-        refused = self._gated_steps.pop(k, 0)
-        if refused:
-            self._steps.unreject_used('gated', refused)     # a re-run decides again
-        for m in self._stepped_modes():
+        if record.refused:
+            self._steps.unreject_used('gated', record.refused)     # a re-run decides again
+            record.refused = 0
+        for m in self._modes:
             self._filter_step(m, y, u, rows)
         nis = filt.nis if y is not None else None
         if self._gate is not None and nis is not None:
@@ -440,7 +385,7 @@ class Pipeline:
                     self._filter_step(m, None, u)
                 self._steps.reject_used('gated', f'NIS {nis:.6g} > χ²_{dof} quantile '
                                         f'{gate:.6g}', n_samples)
-                self._gated_steps[k] = n_samples
+                record.refused = n_samples
                 gated = True
         self._counters['steps'] += 1
         self._last_step_ns = stamp_ns
@@ -532,7 +477,7 @@ class Pipeline:
         except (ValueError, np.linalg.LinAlgError) as exc:
             self._adaptation_error = f'{type(exc).__name__}: {exc}'
             return
-        rs = self._rs if 'rs' in self._stepped_modes() else None
+        rs = self._rs if 'rs' in self._modes else None
         new, why = loop.proposal(self._model, self._rs.theta, self._Q,
                                  None if rs is None else rs.state.P_prop)
         if new is None:
@@ -628,14 +573,14 @@ class Pipeline:
     def _switch(self, mode: str):
         if mode == self._mode:
             return
-        if mode not in self._stepped_modes():
+        if mode not in self._modes:
             self._transfer(self._filters[self._mode], self._filters[mode])
-        self._mode = mode
+        self._set_mode(mode)
 
     def _bound_inputs(self):
         """The state θ would act on (the RS filter's while it steps, else the active one's,
         which the RS filter is seeded from on a switch): its step k, R_k and Σ_k."""
-        src = self._rs if 'rs' in self._stepped_modes() else self._filters[self._mode]
+        src = self._rs if 'rs' in self._modes else self._filters[self._mode]
         if src.k < 0:
             return -1, self.config.filter.P0, None
         s = self._state_of(src)
@@ -669,7 +614,7 @@ class Pipeline:
             # set_risk needs, checked here so that a round-off case is a ConfigError.
             trial = RiskSensitiveFilter(model, theta=0.0, Q=Q)
             s = self._state_of(self._filters[self._mode]) if 'rs' not in \
-                self._stepped_modes() else self._rs.state
+                self._modes else self._rs.state
             trial.state = FilterState(**{**s.__dict__, 'P_prop': s.P})
             try:
                 trial.set_risk(theta)
@@ -711,7 +656,7 @@ class Pipeline:
             if self._loop is not None:
                 self._loop.model0 = c.model
         if c.theta != self._rs.theta or c.Q is not self._Q:
-            if 'rs' not in self._stepped_modes():
+            if 'rs' not in self._modes:
                 # An idle RS filter is re-seeded from the active one when switched to (validated
                 # above on that state), so its own stale state must not veto the change.
                 self._rs.reset()

@@ -80,11 +80,13 @@ class Step(NamedTuple):
     k: int = 0
     rows: Optional[Tuple[int, ...]] = None
     sensors: int = 1                 # samples in the step (what a gated step refuses)
+    record: Optional['_Record'] = None   # where the filter side keeps its state for step k
 
 
 class StepPlan(NamedTuple):
     """What a message asks of the filter: restore the state stored before step ``rewind``
-    (None: go on from the latest step), then run ``steps`` in order."""
+    (None: go on from the latest step; else the first of ``steps``, whose record holds it),
+    then run ``steps`` in order."""
 
     rewind: Optional[int]
     steps: List[Step]
@@ -92,14 +94,19 @@ class StepPlan(NamedTuple):
 
 class _Record:
     """Step ``k`` of the history: its grid time, its input u_k-1 and its samples (sensor
-    index -> values). One per step, so a slotted class (a dataclass with a default factory
-    cost ~1 µs more of each message)."""
+    index -> values). The filter side keeps what it needs to re-run the step here, opaque to
+    this module: ``state``, its state before the step, and ``refused``, the samples it
+    refused after they were counted used (the NIS gate), so that both leave the history with
+    the step. One per step, so a slotted class (a dataclass with a default factory cost ~1 µs
+    more of each message)."""
 
-    __slots__ = ('k', 'stamp_ns', 'u', 'samples')
+    __slots__ = ('k', 'stamp_ns', 'u', 'samples', 'state', 'refused')
 
     def __init__(self, k: int, stamp_ns: int, u: Optional[np.ndarray]):
         self.k, self.stamp_ns, self.u = k, stamp_ns, u
         self.samples: Dict[int, np.ndarray] = {}
+        self.state = None
+        self.refused = 0
 
 
 @dataclass
@@ -377,18 +384,19 @@ class StepAssembler:
                                 islice(self._records, k - self._records[0].k, None)])
         # a new latest step: predict-only steps between, then step k
         first = 0 if self._latest is None else self._latest + 1
-        new = []
         control = self._control_read is not None
+        new = []
         for j in range(first, k + 1):
             t_j = grid.time_of(j)
-            u = self.input_at(t_j) if control and self._in_run else None
+            new.append(_Record(j, t_j, self.input_at(t_j) if control and self._in_run
+                               else None))
             self._in_run = True
-            new.append(_Record(j, t_j, u))
         grid.accept(k, stamp)
         self._records.extend(new)
         self._latest = k
         self._accept(sensor, new[-1], k, stamp, values)
-        self._prune()
+        if self._latest - self._records[0].k > self._hist_steps:
+            self._prune()
         return StepPlan(None, [self._step_of(r) for r in new])
 
     def _accept(self, sensor: _Sensor, rec: _Record, k: int, stamp: int, values: np.ndarray):
@@ -413,23 +421,23 @@ class StepAssembler:
     def _step_of(self, rec: _Record) -> Step:
         samples = rec.samples
         if not samples:
-            return Step(rec.stamp_ns, None, rec.u, rec.k, None, 0)
+            return Step(rec.stamp_ns, None, rec.u, rec.k, None, 0, rec)
         if len(self._by_index) == 1:
             # one sensor: its sample is y_k (the reader's own array, never written)
-            return Step(rec.stamp_ns, samples[0], rec.u, rec.k, None, 1)
+            return Step(rec.stamp_ns, samples[0], rec.u, rec.k, None, 1, rec)
         if len(samples) == len(self._by_index):
             y = np.empty(self._p)
             for i, v in samples.items():
                 s = self._by_index[i]
                 y[s.start:s.stop] = v
-            return Step(rec.stamp_ns, y, rec.u, rec.k, None, len(samples))
+            return Step(rec.stamp_ns, y, rec.u, rec.k, None, len(samples), rec)
         order = sorted(samples)
         rows: Tuple[int, ...] = ()
         for i in order:
             s = self._by_index[i]
             rows += tuple(range(s.start, s.stop))
         y = np.concatenate([samples[i] for i in order])
-        return Step(rec.stamp_ns, y, rec.u, rec.k, rows, len(samples))
+        return Step(rec.stamp_ns, y, rec.u, rec.k, rows, len(samples), rec)
 
     def on_control(self, topic: str, msg, stamp_ns=None):
         """Take one known-input message: u for the steps after its stamp (via G);

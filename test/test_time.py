@@ -271,9 +271,10 @@ def test_samples_late_by_1_to_20_steps_equal_the_in_order_run(mode, theta):
 
 
 def test_the_stored_states_are_exactly_the_steps_of_the_history():
-    """The pipeline keeps one stored state per step of the history, in step order, through
-    late samples, duplicates, a jump back (reset) and a restart: what leaves the history is
-    dropped from the front (the pruning relies on that order; memory stays bounded)."""
+    """The pipeline keeps one stored state per step of the history, in the step's record,
+    through late samples, duplicates, a jump back (reset) and a restart: the history is the
+    steps latest - history .. latest, each with the state stored before it (memory stays
+    bounded)."""
     cfg, pipe = pipeline(TWO, time__history=0.1, **{'measurements.vel.divisor': 5})
     sim = simulate(cfg.model, 300, seed=2)
     msgs = schedule(sim.y, loss=0.2, divisor=(1, 5), seed=5)
@@ -288,8 +289,9 @@ def test_the_stored_states_are_exactly_the_steps_of_the_history():
         pipe.on_measurement(('/pos', '/vel')[i], stamped_vector(T0_NS + k * DT_NS, *values))
         steps = pipe._steps
         if steps.latest_k is not None:
-            assert list(pipe._snapshots) == list(range(steps.oldest_k, steps.latest_k + 1))
-            assert len(pipe._snapshots) <= 11
+            records = list(steps._records)
+            assert [r.k for r in records] == list(range(steps.oldest_k, steps.latest_k + 1))
+            assert len(records) <= 11 and all(r.state is not None for r in records)
             seen += 1
     d = pipe.diagnostics()
     assert seen > 250 and d['late_refiltered'] > 20 and d['resets'] >= 1, d
