@@ -14,8 +14,7 @@ pyyaml (test_hazards_filter.py checks them against scipy's).
 from __future__ import annotations
 
 import math
-from collections import deque
-from typing import Optional, Tuple
+from typing import List, Optional, Tuple
 
 
 def _gamma_pq(a: float, x: float):
@@ -108,6 +107,11 @@ class NisWatch:
     :meth:`add` takes one step's NIS and returns the verdict: ``'filling'`` (fewer than W
     values since the last :meth:`clear`), ``'ok'``, ``'low'`` (underconfident) or ``'high'``
     (overconfident or diverging). :attr:`high_run` counts consecutive ``'high'`` verdicts.
+
+    The values are kept in an append-only list (compacted now and then), the window being its
+    last W entries since the last clear, so that :meth:`checkpoint` -- which the pipeline's
+    history takes at every step -- is the list's length and a few numbers, not a copy of the
+    window (a copy of 100 values cost ~2.5 µs of each message).
     """
 
     def __init__(self, window: int, p: int, probability: float):
@@ -119,47 +123,65 @@ class NisWatch:
         self.reset()
 
     def reset(self):
-        self._win = deque(maxlen=self.window)
+        self._values: List[float] = []
+        self._start = 0                 # index of the first value since the last clear
         self._sum = 0.0
         self._count = 0
         self.high_run = 0
         self.status = 'filling'
         self.total: Optional[float] = None
 
-    def copy(self) -> 'NisWatch':
-        """An independent copy (the pipeline's history stores one per step)."""
-        new = object.__new__(NisWatch)
-        new.__dict__.update(self.__dict__)
-        new._win = self._win.copy()
-        return new
+    def checkpoint(self) -> tuple:
+        """The state now, for :meth:`restore`. Values are only appended to the list after
+        it (a restore truncates back to its length; a compaction starts a new list), so the
+        checkpoint's prefix stays what it was."""
+        return (self._values, len(self._values), self._start, self._sum, self._count,
+                self.high_run, self.status, self.total)
+
+    def restore(self, checkpoint: tuple):
+        """Back to the state of ``checkpoint``. The checkpoints of later steps are invalid
+        after it (the pipeline re-runs and stores those steps again)."""
+        (values, n, self._start, self._sum, self._count, self.high_run, self.status,
+         self.total) = checkpoint
+        del values[n:]
+        self._values = values
 
     def clear(self):
         """Start a new window (after an action changed the filter); the verdict is kept."""
-        self._win.clear()
+        self._start = len(self._values)
         self._sum = 0.0
 
+    def _window(self) -> List[float]:
+        values = self._values
+        return values[max(self._start, len(values) - self.window):]
+
     def __len__(self) -> int:
-        return len(self._win)
+        return min(len(self._values) - self._start, self.window)
 
     @property
     def mean(self) -> Optional[float]:
         """Mean NIS over the window so far (None when empty)."""
-        win = self._win
+        win = self._window()
         return (math.fsum(win) / len(win)) if win else None
 
     def add(self, nis: float) -> str:
-        win = self._win
-        if len(win) == win.maxlen:
-            self._sum -= win[0]
-        win.append(nis)
+        values, W = self._values, self.window
+        filled = len(values) - self._start
+        if filled >= W:
+            self._sum -= values[-W]             # the oldest value leaves the window
+        values.append(nis)
         self._sum += nis
-        if len(win) < win.maxlen:
+        if filled + 1 < W:
             self.status = 'filling'
             return self.status
         lo, hi = self.bounds
         self._count += 1
-        if self._count % win.maxlen == 0:
-            self._sum = math.fsum(win)     # an exact re-sum bounds the running drift
+        if self._count % W == 0:
+            self._sum = math.fsum(values[-W:])  # an exact re-sum bounds the running drift
+            if len(values) > 4 * W:
+                # a new list, so that the checkpoints holding the old one stay valid
+                self._values = values[-W:]
+                self._start = 0
         self.total = self._sum
         self.status = 'high' if self.total > hi else ('low' if self.total < lo else 'ok')
         self.high_run = self.high_run + 1 if self.status == 'high' else 0

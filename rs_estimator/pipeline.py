@@ -321,7 +321,7 @@ class Pipeline:
         history takes one per step."""
         return ({m: self._filters[m].checkpoint() for m in self._modes},
                 self._mode, self._rs.theta, self._model, None if self._loop is None else
-                self._loop.checkpoint(), self._watch.copy(), dict(self._counters),
+                self._loop.checkpoint(), self._watch.checkpoint(), dict(self._counters),
                 self._refusing, self._last_nis, self._adaptation_error)
 
     def _restore(self, snap: tuple):
@@ -337,7 +337,7 @@ class Pipeline:
             self._filters[m].restore(st)
         if loop is not None:
             self._loop.restore(loop)
-        self._watch = watch.copy()
+        self._watch.restore(watch)
         self._counters = dict(counters)
         self._refusing, self._last_nis, self._adaptation_error = refusing, last_nis, err
 
