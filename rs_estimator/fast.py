@@ -40,7 +40,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -923,15 +923,19 @@ class FastStepper:
             self._margin_values = (ref.existence_margin(), ref.max_theta_now())
         return self._margin_values
 
+    def margins(self) -> Tuple[float, float]:
+        """RS only: (:meth:`existence_margin`, :meth:`max_theta_now`), in one call."""
+        ref = self._risk_reference()
+        return self._fixed_margins() if self._fast else \
+            (ref.existence_margin(), ref.max_theta_now())
+
     def existence_margin(self) -> float:
         """RS only: as ``RiskSensitiveFilter.existence_margin`` (Σ is fixed when steady)."""
-        self._risk_reference()
-        return self._fixed_margins()[0] if self._fast else self._ref.existence_margin()
+        return self.margins()[0]
 
     def max_theta_now(self) -> float:
         """RS only: the one-step bound of ``RiskSensitiveFilter.max_theta_now``."""
-        self._risk_reference()
-        return self._fixed_margins()[1] if self._fast else self._ref.max_theta_now()
+        return self.margins()[1]
 
     @state.setter
     def state(self, state: FilterState):

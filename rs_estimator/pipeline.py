@@ -498,8 +498,7 @@ class Pipeline:
         margin = max_theta_step = None
         k, x, P, innovation, x_pred, P_next = filt.readout(u_next)
         if self._mode == 'rs':
-            margin = filt.existence_margin()
-            max_theta_step = filt.max_theta_now()
+            margin, max_theta_step = filt.margins()
         mu = None
         if self._loop is not None:
             A_hat, C_hat = self._loop.estimator.A_hat, self._loop.estimator.C_hat
