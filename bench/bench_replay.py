@@ -33,7 +33,10 @@ from rs_estimator.bag.bag import BagWriter                     # noqa: E402
 from rs_estimator.bag.record import stamp_columns              # noqa: E402
 from rs_estimator.bag.replay import replay, variants           # noqa: E402
 
-CONFIG = {'model.dt': 0.01, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
+# model.dt is the bag's stamp step (make_bag: 1 ms), so that the batch engine applies
+STAMP_STEP_NS = 1_000_000
+CONFIG = {'model.dt': STAMP_STEP_NS / 1e9, 'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0],
+          'model.D': [1.2],
           'filter.mode': 'rs', 'filter.theta': 0.5,
           'measurements.names': ['y'], 'measurements.y.topic': '/measurement',
           'measurements.y.type': 'geometry_msgs/msg/Vector3Stamped',
@@ -45,7 +48,7 @@ def make_bag(path, n, seed=0):
     rng = np.random.default_rng(seed)
     x = lfilter([1.0], [1.0, -0.9], rng.standard_normal(n))
     y = x + 1.2 * rng.standard_normal(n)
-    st = 1_000_000_000 + np.arange(n, dtype=np.int64) * 1_000_000
+    st = 1_000_000_000 + np.arange(n, dtype=np.int64) * STAMP_STEP_NS
     with BagWriter(path, overwrite=True) as w:
         w.add_topic('/measurement', 'geometry_msgs/msg/Vector3Stamped')
         for a in range(0, n, 100_000):
