@@ -33,6 +33,12 @@ BASE = {'model.dt': 0.01, 'model.A': [1.0, 0.01, 0.0, 1.0], 'model.B': [0.001, 0
         'measurements.pos.fields': ['data[0]']}
 
 
+# N = P = 1, the model of issue 12's "node step" figure (27.9 µs before issue 12, 12.1-12.9
+# after it, thread CPU)
+ONE = dict(BASE, **{'model.A': [0.9], 'model.B': [1.0], 'model.C': [1.0], 'model.D': [1.2],
+                    'filter.Q': [1.0]})
+
+
 class Msg:
     __slots__ = ('data',)
 
@@ -40,16 +46,16 @@ class Msg:
         self.data = [v]
 
 
-def per_message(mode, history, n=20000):
-    cfg = load_config(dict(BASE, **{'filter.mode': mode, 'filter.theta': 0.01 if mode == 'rs'
+def per_message(mode, history, n=20000, base=BASE, clock=time.perf_counter):
+    cfg = load_config(dict(base, **{'filter.mode': mode, 'filter.theta': 0.01 if mode == 'rs'
                                     else 0.0, 'time.history': history}))
     pipe = Pipeline(cfg)
     Y = simulate(cfg.model, n, seed=1).y[:, 0]
     msgs = [Msg(float(y)) for y in Y]
-    t = time.perf_counter()
+    t = clock()
     for k, m in enumerate(msgs):
         pipe.on_measurement('/pos', m, T0 + k * DT_NS)
-    return (time.perf_counter() - t) / n * 1e6
+    return (clock() - t) / n * 1e6
 
 
 def refilter(mode, lag, reps=200):
@@ -216,3 +222,9 @@ if __name__ == '__main__':
         a, b = per_message(mode, 0.0), per_message(mode, 1.0)
         r = [refilter(mode, lag) for lag in (1, 10, 100)]
         print(f'| {mode} | {a:.1f} | {b:.1f} | {r[0]:.0f} | {r[1]:.0f} | {r[2]:.0f} |')
+    print()
+    print('| N = P = 1, history 1 s | per message, thread CPU, best of 3 (µs) |')
+    print('|---|---|')
+    for mode in ('kf', 'rs'):
+        best = min(per_message(mode, 1.0, base=ONE, clock=time.thread_time) for _ in range(3))
+        print(f'| {mode} | {best:.1f} |')
