@@ -666,33 +666,35 @@ def test_deepcopy_and_pickle_keep_the_statistics_working(statistics):
 def test_restore_of_a_checkpoint_replays_the_updates_bit_for_bit(statistics):
     """``restore(checkpoint())`` is what the pipeline's history re-runs a late sample from:
     after it, the same updates give the same statistics and estimates as the first time, and
-    the checkpoint stays valid for a second restore."""
+    the checkpoint stays valid for a second restore -- from before the first update (where
+    'exact' edits its forms in place) and from the middle of the run."""
     hist = _filtered_history(TWO, 30, 0.0)
-    est = AdaptiveEstimator(TWO, estimate='both', statistics=statistics, warmup=3)
-    for h in hist[:12]:
-        est.update(**h)
-    cp = est.checkpoint()
-    runs = []
-    for _ in range(2):
-        est.restore(cp)
-        seen = []
-        for h in hist[12:]:
+    for start in (0, 12):
+        est = AdaptiveEstimator(TWO, estimate='both', statistics=statistics, warmup=3)
+        for h in hist[:start]:
             est.update(**h)
-            seen.append((est.A_hat, est.C_hat, est.last_reason,
-                         {k: v.copy() for k, v in est.statistics_arrays.items()}))
-        runs.append(seen)
-    ref = AdaptiveEstimator(TWO, estimate='both', statistics=statistics, warmup=3)
-    for h in hist[:12]:
-        ref.update(**h)
-    for i, h in enumerate(hist[12:]):
-        ref.update(**h)
-        for seen in runs:
-            A, C, reason, arrays = seen[i]
-            np.testing.assert_array_equal(A, ref.A_hat)
-            np.testing.assert_array_equal(C, ref.C_hat)
-            assert reason == ref.last_reason
-            for key, value in ref.statistics_arrays.items():
-                np.testing.assert_array_equal(arrays[key], value)
+        cp = est.checkpoint()
+        runs = []
+        for _ in range(2):
+            est.restore(cp)
+            seen = []
+            for h in hist[start:]:
+                est.update(**h)
+                seen.append((est.A_hat, est.C_hat, est.last_reason,
+                             {k: v.copy() for k, v in est.statistics_arrays.items()}))
+            runs.append(seen)
+        ref = AdaptiveEstimator(TWO, estimate='both', statistics=statistics, warmup=3)
+        for h in hist[:start]:
+            ref.update(**h)
+        for i, h in enumerate(hist[start:]):
+            ref.update(**h)
+            for seen in runs:
+                A, C, reason, arrays = seen[i]
+                np.testing.assert_array_equal(A, ref.A_hat)
+                np.testing.assert_array_equal(C, ref.C_hat)
+                assert reason == ref.last_reason
+                for key, value in ref.statistics_arrays.items():
+                    np.testing.assert_array_equal(arrays[key], value)
 
 
 def test_filter_step_terms_is_the_smoother_gain_and_raises_on_singular_P_pred():
