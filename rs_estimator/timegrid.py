@@ -74,9 +74,8 @@ class TimeGrid:
     def locate(self, t_ns: int) -> Tuple[int, float]:
         """(k, residual in ns) of stamp ``t_ns``."""
         t = float(t_ns - self.origin)
-        k_ref, t_ref, period = self.k_ref, self.t_ref, self.period
-        k = k_ref + int(round((t - t_ref) / period))
-        return k, t - (t_ref + (k - k_ref) * period)      # t - time_of_float(k)
+        k = self.k_ref + int(round((t - self.t_ref) / self.period))
+        return k, t - self.time_of_float(k)
 
     def on_grid(self, residual_ns: float) -> bool:
         return abs(residual_ns) <= self.tolerance * self.period
