@@ -141,6 +141,10 @@ class MultipleModelFilter:
     def reset(self):
         for f in self._filters:
             f.reset()
+        self._restart_mixture()
+
+    def _restart_mixture(self):
+        """μ from the prior and the mixture of the filters' states as they are now."""
         self._mu = np.array(self.models.probabilities, dtype=float)
         self._x, self._P = _combine(self._mu, np.stack([f.x for f in self._filters]),
                                     np.stack([f.P for f in self._filters]))
@@ -222,10 +226,7 @@ class MultipleModelFilter:
         for f in self._filters:
             f.state = FilterState(k=s.k, x=s.x, P=s.P, P_prop=s.P, z=f.model.A @ s.x,
                                   x_pred=s.x_pred, P_pred=s.P_pred)
-        self._mu = np.array(self.models.probabilities, dtype=float)
-        self._x, self._P = _combine(self._mu, np.stack([f.x for f in self._filters]),
-                                    np.stack([f.P for f in self._filters]))
-        self._nu = self._S = None
+        self._restart_mixture()
 
     def combined_state(self) -> FilterState:
         """x̂_k, P_k (the mixture) as one filter's state: what a KF or RS filter switched to
