@@ -766,22 +766,22 @@ def _run_chunk(spec: _SweepSpec, bounds: Tuple[int, ...]) -> _Chunk:
             costs, (fw, fc) = _fused_scalar(spec, true_model, noises[L, Mw], keys)
             sim_w = time.perf_counter() - t0 - fw
             sim_c = time.thread_time() - c0 - fc
-        elif not spec.exact and true_model.n_states > 1:
-            X0, eps = noises[L, Mw]
-            x0 = None if spec.x0 is None else spec.x0.reshape(true_model.n_states)
-            XT, YT = _simulate_runs_last(true_model, eps, X0, x0, None, True,
-                                         time_major=False)
-            sim_w, sim_c = time.perf_counter() - t0, time.thread_time() - c0
-            costs = {(a, t): _costs_runs_last(spec.assumed[a], YT, spec.seqs[a, t], spec.fx0,
-                                              XT, spec.output_error,
-                                              None if U is None else U[a, t])
-                     for a, t in keys}
         else:
-            X, Y = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
-                                 exact=spec.exact, noise=noises[L, Mw], reuse=True)
+            one = true_model.n_states == 1 and true_model.n_outputs == 1
+            if not spec.exact and not one:
+                X0, eps = noises[L, Mw]
+                x0 = None if spec.x0 is None else spec.x0.reshape(true_model.n_states)
+                Xr, Yr = _simulate_runs_last(true_model, eps, X0, x0, None, True,
+                                             time_major=False)
+            else:
+                Xr, Yr = simulate_runs(true_model, T + 1, seeds, x0=spec.x0, prior=spec.prior,
+                                       exact=spec.exact, noise=noises[L, Mw], reuse=True)
+                if not one:     # copied to the filters' layout once, for all of them
+                    Xr, Yr = _runs_last(Xr), _runs_last(Yr)
             sim_w, sim_c = time.perf_counter() - t0, time.thread_time() - c0
-            costs = {(a, t): _costs(spec.assumed[a], Y, spec.seqs[a, t], spec.fx0, X,
-                                    spec.output_error, None if U is None else U[a, t])
+            cost_of = _costs if one else _costs_runs_last
+            costs = {(a, t): cost_of(spec.assumed[a], Yr, spec.seqs[a, t], spec.fx0, Xr,
+                                     spec.output_error, None if U is None else U[a, t])
                      for a, t in keys}
         for a, model in enumerate(spec.assumed):
             kf_cost, kf_out, kf_nees = costs[a, None]
@@ -880,7 +880,8 @@ def run_bytes(model: LinearGaussianModel, T: int, exact: bool = False) -> int:
     filtered (T + 1 samples): its noise (L + M per step) and a cost per filter, plus
     for the scalar plant (not ``exact``) a few blocks of :data:`_COST_BLOCK` steps (its
     records are never stored whole); for N > 1 x, y and D v in the runs-last layout the
-    filter reads; otherwise (``exact``, or N = 1 with P > 1) x, y, C x and D v time-major.
+    filter reads; otherwise (``exact``, or N = 1 with P > 1) x, y, C x and D v time-major,
+    and unless N = P = 1 x and y copied to the runs-last layout the filter reads.
     A worker holds one chunk: ``chunk_runs * run_bytes`` plus a block of 64 seeds' noise
     and the gain sequences."""
     L, M = model.D.shape[1], model.B.shape[1]
@@ -889,7 +890,9 @@ def run_bytes(model: LinearGaussianModel, T: int, exact: bool = False) -> int:
         return 8 * (T + 1) * (L + M) + 8 * 8 * _COST_BLOCK + 64
     if not exact and N > 1:
         return 8 * (T + 1) * (L + M + N + 2 * P) + 64
-    return 8 * (T + 1) * (L + M + 2 * N + 3 * P) + 64
+    if N == 1 and P == 1:
+        return 8 * (T + 1) * (L + M + 2 * N + 3 * P) + 64
+    return 8 * (T + 1) * (L + M + 2 * N + 4 * P) + 64
 
 
 def run_sweep(assumed: Union[LinearGaussianModel, Sequence[LinearGaussianModel]],
@@ -1062,79 +1065,38 @@ def _assemble(spec, names, mset, seed_ranges, groups, done, parts, chunk_runs, p
 
 
 def _costs(model, Y, seq, x0, Xt, output_error=True, U=None):
-    """Per-run W^m (2.7) and output error 1/T Σ |y_k - C x̂_k|² (or None), over k = 1..T.
+    """Per-run W^m (2.7) and output error 1/T Σ |y_k - C x̂_k|² (or None), over k = 1..T,
+    on time-major records Y (T+1, R, P) and Xt, the true x_0..x_T (T+1, R, N).
 
-    The recursion (2.14) and the sums run together, step by step over (runs, N) buffers, so
-    x̂ is never stored: the work per step stays in cache and only y_k and x_k stream from
-    memory. Every operation is elementwise over the runs or a product per run, so a run's
-    cost does not depend on how many runs share the chunk. Xt: true x_0..x_T (T+1, R, N).
-    """
+    The recursion (2.14) and the sums run together, step by step, so x̂ is never stored: the
+    work per step stays in cache and only y_k and x_k stream from memory. N = P = 1 runs
+    :class:`_ScalarCost`; otherwise the records are copied once to the runs-last layout of
+    :func:`_costs_runs_last`, the one loop for N > 1 or P > 1 (a sweep's chunk calls it
+    directly, with its records copied once for all its filters)."""
     T1, R, P = Y.shape
-    N = model.n_states
-    if seq.error is not None and T1 > seq.n:
-        raise seq.error
-    n_tv = min(T1, seq.n - 1 if seq.steady else seq.n)
-    if N == 1 and P == 1:
+    if model.n_states == 1 and P == 1:
         sums = _ScalarCost(model, seq, T1, x0, R, output_error,
                            None if U is None else U[:, 0, 0])
         for k0 in range(0, T1, _COST_BLOCK):
             sums.add(k0, Y[k0:k0 + _COST_BLOCK, :, 0], Xt[k0:k0 + _COST_BLOCK, :, 0])
         return sums.result(T1 - 1)
-    Ft = np.ascontiguousarray(seq.F.transpose(0, 2, 1))
-    Kt = np.ascontiguousarray(seq.K.transpose(0, 2, 1))               # (n, P, N)
-    Ct = np.ascontiguousarray(model.C.T)
-    scalar_y = P == 1
-    x = np.array(np.broadcast_to(np.asarray(x0, dtype=float), (R, N)))
-    nxt = np.empty((R, N))
-    tmp = np.empty((R, N))
-    acc = np.zeros((R, N))
-    acc_o = np.zeros((R, P)) if output_error else None
-    eo = np.empty((R, P))
-    otmp = np.empty(R)
-    acc_n = np.zeros((R, N)) if U is not None else None
-    zn = np.empty((R, N))
-    for k in range(T1):
-        i = k if k < n_tv else seq.n - 1
-        np.matmul(x, Ft[i], out=nxt)
-        if scalar_y:
-            np.multiply(Y[k], Kt[i], out=tmp)
-        else:
-            np.matmul(Y[k], Kt[i], out=tmp)
-        nxt += tmp
-        x, nxt = nxt, x
-        if k == 0:
-            continue
-        np.subtract(Xt[k], x, out=tmp)
-        if U is not None:           # NEES: |e_k U_k|² = e_k' Σ_k^-1 e_k
-            if N == 1:
-                np.multiply(tmp, U[i, 0, 0], out=zn)
-            else:
-                np.matmul(tmp, U[i], out=zn)
-            zn *= zn
-            acc_n += zn
-        tmp *= tmp
-        acc += tmp
-        if output_error:
-            if P == 1:                  # c x̂ term by term: see _row_product
-                _row_product(Ct[:, 0], x.T, eo[:, 0], otmp)
-            else:
-                np.matmul(x, Ct, out=eo)
-            np.subtract(Y[k], eo, out=eo)
-            eo *= eo
-            acc_o += eo
-    return _finish_costs(acc.sum(axis=1), None if acc_o is None else acc_o.sum(axis=1),
-                         None if acc_n is None else acc_n.sum(axis=1), T1 - 1)
+    return _costs_runs_last(model, _runs_last(Y), seq, x0, _runs_last(Xt), output_error, U)
+
+
+def _runs_last(records: np.ndarray) -> np.ndarray:
+    """(T, R, n) time-major records as (T, n, R), contiguous."""
+    return np.ascontiguousarray(records.transpose(0, 2, 1))
 
 
 def _costs_runs_last(model, YT, seq, x0, XT, output_error=True, U=None):
-    """:func:`_costs` for N > 1 on records with the runs along the last axis, YT (T+1, P, R)
-    and XT (T+1, N, R), as :func:`_simulate_runs_last` leaves them: x̂ is (N, R), so each
-    step's products F_k x̂, K_k y_k, C x̂ (and U_k' e for the NEES) are (N, N) times (N, R),
-    the runs the long dimension (20 against 34 ns per run-step for N = 6 in the time-major
-    layout here, bench_montecarlo), and the simulation skips its copies to the time-major
-    layout. Every product is per run (column), so a run's cost does not depend on the
-    others of the chunk (a lone run is padded to two: a one-column product takes BLAS's
-    matrix-vector path)."""
+    """:func:`_costs` on records with the runs along the last axis, YT (T+1, P, R) and
+    XT (T+1, N, R), as :func:`_simulate_runs_last` leaves them: x̂ is (N, R), so each step's
+    products F_k x̂, K_k y_k, C x̂ (and U_k' e for the NEES) are (N, N) times (N, R), the
+    runs the long dimension (20 against 34 ns per run-step for N = 6 in the time-major
+    layout, bench_montecarlo, which is why the time-major loop is gone), and the simulation
+    skips its copies to the time-major layout. Every product is per run (column), so a run's
+    cost does not depend on the others of the chunk (a lone run is padded to two: a
+    one-column product takes BLAS's matrix-vector path)."""
     T1, P, R = YT.shape
     N = model.n_states
     if seq.error is not None and T1 > seq.n:
