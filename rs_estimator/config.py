@@ -851,10 +851,6 @@ def measurement_names(raw: Mapping[str, Any]) -> List[str]:
     """The sensor names: ``measurements.names``, or every ``measurements.<name>.*`` key."""
     if 'measurements.names' in raw:
         names = raw['measurements.names']
-        if isinstance(names, str) or not all(isinstance(n, str) for n in names):
-            raise ConfigError(f'parameter measurements.names must be a list of strings, got '
-                              f'{names!r}')
-        names = list(names)
     else:
         names = []
         for key in raw:
@@ -862,30 +858,29 @@ def measurement_names(raw: Mapping[str, Any]) -> List[str]:
             if len(parts) == 3 and parts[0] == 'measurements' and parts[1] not in names:
                 names.append(parts[1])
         names = names or ['sensor']
-    if not names or len(set(names)) != len(names):
-        raise ConfigError(f'parameter measurements.names must be distinct and non-empty, got '
-                          f'{names!r}')
+    return _name_list('measurements.names', names, 'measurement', empty=False)
+
+
+def _name_list(key: str, names, noun: str, empty: bool) -> List[str]:
+    """``names`` (the value of parameter ``key``) as a list of distinct alphanumeric (and _)
+    names, non-empty unless ``empty``; else ConfigError naming the parameter and value."""
+    if isinstance(names, str) or not isinstance(names, (list, tuple)) or not all(
+            isinstance(n, str) for n in names):
+        raise ConfigError(f'parameter {key} must be a list of strings, got {names!r}')
+    names = list(names)
+    if len(set(names)) != len(names) or not (names or empty):
+        raise ConfigError(f'parameter {key} must be distinct{"" if empty else " and non-empty"}'
+                          f', got {names!r}')
     for n in names:
         if not n.replace('_', '').isalnum():
-            raise ConfigError(f'measurement name {n!r} must be alphanumeric (and _)')
+            raise ConfigError(f'parameter {key}: {noun} name {n!r} must be alphanumeric '
+                              f'(and _)')
     return names
 
 
 def mm_model_names(raw: Mapping[str, Any]) -> List[str]:
     """``mm.models.names`` (empty: no bank); distinct alphanumeric names."""
-    names = raw.get('mm.models.names', [])
-    if isinstance(names, str) or not isinstance(names, (list, tuple)) or not all(
-            isinstance(n, str) for n in names):
-        raise ConfigError(f'parameter mm.models.names must be a list of strings, got '
-                          f'{names!r}')
-    names = list(names)
-    if len(set(names)) != len(names):
-        raise ConfigError(f'parameter mm.models.names must be distinct, got {names!r}')
-    for n in names:
-        if not n or not n.replace('_', '').isalnum():
-            raise ConfigError(f'parameter mm.models.names: model name {n!r} must be '
-                              f'alphanumeric (and _)')
-    return names
+    return _name_list('mm.models.names', raw.get('mm.models.names', []), 'model', empty=True)
 
 
 def estimator_specs(names: Iterable[str], mm_names: Iterable[str] = ()
